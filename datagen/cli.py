@@ -1,0 +1,97 @@
+"""``drpose-data``: render, inspect and validate synthetic datasets (thin CLI)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from drpose.utils.config import ConfigError
+
+app = typer.Typer(help="CAMERA-style synthetic data: render HDF5 shards, inspect and validate them.",
+                  no_args_is_help=True, add_completion=False)
+
+
+def _fail(msg: str, code: int = 2):
+    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+@app.command()
+def render(
+    config: Path = typer.Option(..., "--config", "-c", help="YAML config (a pipeline config's 'data' section is used)"),
+    out: Path = typer.Option(..., "--out", "-o", help="dataset directory (resumes if it exists)"),
+    split: str = typer.Option("train", help="split to render: train | val | test"),
+    shard_index: int = typer.Option(0, "--shard-index", help="this job's partition of the shards"),
+    num_shards: int = typer.Option(1, "--num-shards", help="number of partitions (job-array size)"),
+    workers: int = typer.Option(1, "--workers", "-j", help="local worker processes (one GL context each)"),
+    strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="a bad mesh is an error"),
+    platform: Optional[str] = typer.Option(None, help="override render.platform: egl | osmesa"),
+    seed: Optional[int] = typer.Option(None, help="override the config's seed"),
+    frames: Optional[int] = typer.Option(None, help="override the split's frame count"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+):
+    """Render a split into HDF5 shards (deterministic, resumable, partitionable)."""
+    from datagen.config import load_data_config
+    from datagen.generate import render_split
+    from datagen.meshes import BadMeshError
+
+    try:
+        cfg = load_data_config(config)
+        if platform is not None:
+            cfg.render.platform = platform
+        if seed is not None:
+            cfg.seed = seed
+        if frames is not None:
+            cfg.frames = {**cfg.frames, split: frames}
+        summary = render_split(cfg, out, split, shard_index=shard_index, num_shards=num_shards,
+                               workers=workers, strict=strict, progress=not quiet,
+                               log=lambda m: typer.echo(m, err=True))
+    except (ConfigError, ValueError, FileNotFoundError, BadMeshError) as e:
+        _fail(str(e))
+    fps = summary.frames / summary.seconds if summary.seconds > 0 and summary.shards_written else 0.0
+    typer.echo(
+        f"{summary.out}: split {summary.split}, {summary.shards_written} shard(s) written, "
+        f"{summary.shards_skipped} already complete, {summary.shards_total} total"
+        + (f", {fps:.1f} frames/s" if fps else "")
+        + f"; skipped meshes: {len(summary.skipped_meshes)}"
+        + ("" if summary.complete else " (dataset incomplete: other partitions pending)")
+    )
+
+
+@app.command()
+def inspect(
+    root: Path = typer.Argument(..., help="dataset directory"),
+    out: Optional[Path] = typer.Option(None, help="where to write montages (default DIR/inspect)"),
+    max_frames: int = typer.Option(16, help="montages for at most this many frames"),
+):
+    """Counts per category, pixel/instance statistics and a PNG montage per frame."""
+    from datagen.inspect import inspect_dataset
+
+    try:
+        report = inspect_dataset(root, out=out, max_frames=max_frames)
+    except (FileNotFoundError, ValueError, OSError) as e:
+        _fail(str(e))
+    typer.echo(report.summary())
+
+
+@app.command()
+def validate(
+    root: Path = typer.Argument(..., help="dataset directory"),
+):
+    """Checksums and pose <-> NOCS <-> depth consistency; exit 1 on any failure."""
+    from datagen.validate import validate_dataset
+
+    try:
+        report = validate_dataset(root)
+    except (FileNotFoundError, ValueError, OSError) as e:
+        _fail(str(e))
+    typer.echo(report.summary())
+    if not report.ok:
+        for line in report.failures[:200]:
+            typer.echo(f"FAIL {line}", err=True)
+        raise typer.Exit(1)
+
+
+if __name__ == "__main__":
+    app()

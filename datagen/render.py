@@ -1,0 +1,178 @@
+"""Headless rendering of a :class:`SceneSpec` with pyrender.
+
+One SEG pass gives instance ids and depth (the only pass without multisampling, so mask
+and depth agree exactly); one lit pass gives RGB (multisampled, composited over the
+background with its coverage alpha). One OffscreenRenderer per process, reused.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen.scene import SceneSpec
+
+TABLE_SEG = 255  # seg colour of the table; maps to mask 0 but keeps its depth
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL camera axes
+
+
+def select_platform(platform: str) -> None:
+    """Set PYOPENGL_PLATFORM before pyrender/OpenGL are imported; refuse a conflicting switch."""
+    current = os.environ.get("PYOPENGL_PLATFORM")
+    if "OpenGL" in sys.modules and current and current != platform:
+        raise RuntimeError(
+            f"OpenGL was already imported with PYOPENGL_PLATFORM={current}; cannot switch to '{platform}' "
+            "in the same process"
+        )
+    os.environ["PYOPENGL_PLATFORM"] = platform
+
+
+@dataclass
+class RenderResult:
+    color: np.ndarray  # (H,W,3) uint8
+    depth: np.ndarray  # (H,W) float32 metres, 0 = nothing
+    instance: np.ndarray  # (H,W) uint8, 0 background/table, k = k-th object of the spec (1-based)
+    timings: dict = None  # seconds per step: build, seg, lit
+
+
+def procedural_texture(seed: int, colors: np.ndarray, pattern: int, size: int = 256) -> np.ndarray:
+    """Table texture (size,size,3) uint8: two-colour noise, checker or wood-like stripes."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(0, 1, size, endpoint=False), np.linspace(0, 1, size, endpoint=False))
+    noise = smooth_noise(rng, size, cells=8)
+    if pattern == 1:
+        n = int(rng.integers(4, 12))
+        w = ((np.floor(u * n) + np.floor(v * n)) % 2).astype(float)
+        w = 0.85 * w + 0.15 * noise
+    elif pattern == 2:
+        freq = rng.uniform(10, 30)
+        w = 0.5 + 0.5 * np.sin(2 * np.pi * (freq * v + 2.0 * noise))
+    else:
+        w = noise
+    img = colors[0][None, None] * (1 - w[..., None]) + colors[1][None, None] * w[..., None]
+    img = img * (0.9 + 0.1 * rng.uniform(size=(size, size, 1)))
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def smooth_noise(rng: np.random.Generator, size: int, cells: int = 8) -> np.ndarray:
+    """Bilinearly upsampled value noise (size,size) in [0,1]."""
+    g = rng.uniform(size=(cells + 1, cells + 1))
+    x = np.linspace(0, cells, size, endpoint=False)
+    i = x.astype(int)
+    f = x - i
+    f = f * f * (3 - 2 * f)
+    top = g[i][:, i] * (1 - f)[None] + g[i][:, i + 1] * f[None]
+    bot = g[i + 1][:, i] * (1 - f)[None] + g[i + 1][:, i + 1] * f[None]
+    return top * (1 - f)[:, None] + bot * f[:, None]
+
+
+def procedural_background(seed: int, width: int, height: int) -> np.ndarray:
+    """Background (H,W,3) uint8: a vertical gradient 'room' with soft blotches."""
+    rng = np.random.default_rng(seed)
+    c0, c1 = rng.uniform(0.1, 0.9, size=3), rng.uniform(0.1, 0.9, size=3)
+    t = np.linspace(0, 1, height)[:, None, None]
+    grad = c0 * (1 - t) + c1 * t
+    n = smooth_noise(rng, max(width, height), cells=int(rng.integers(3, 10)))[:height, :width]
+    img = grad * (0.75 + 0.5 * n[..., None])
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+class SceneRenderer:
+    """Owns one OffscreenRenderer and a cache of pyrender meshes, one per model key."""
+
+    def __init__(self, width: int, height: int, K: np.ndarray, platform: str = "egl",
+                 znear: float = 0.05, zfar: float = 20.0):
+        select_platform(platform)
+        import pyrender  # noqa: deferred until the platform is chosen
+
+        self._pr = pyrender
+        self.width, self.height = width, height
+        # pyrender samples pixel u at u + 0.5; the NOCS convention puts pixel centres at integer u,
+        # so shift the principal point by half a pixel (measured, see docs/shard-format.md).
+        self.camera = pyrender.IntrinsicsCamera(
+            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar
+        )
+        self.renderer = pyrender.OffscreenRenderer(width, height)
+        self._geometry: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._meshes: dict[str, object] = {}
+        self._table = None
+
+    def add_model(self, key: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> None:
+        """Register a canonical model: vertices (V,3), faces (F,3), vertex normals (V,3)."""
+        self._geometry[key] = (np.asarray(vertices, np.float32), np.asarray(faces, np.int64),
+                               np.asarray(normals, np.float32))
+
+    def _mesh(self, key: str):
+        if key not in self._meshes:
+            if key not in self._geometry:
+                raise KeyError(f"model '{key}' was not registered with the renderer")
+            v, f, n = self._geometry[key]
+            # Double-sided: a reversed copy with flipped normals, so SEG (always back-face
+            # culled) has no holes on open or badly wound meshes.
+            pos = np.concatenate([v, v])
+            nor = np.concatenate([n, -n])
+            idx = np.concatenate([f, f[:, ::-1] + len(v)]).astype(np.uint32)
+            mat = self._pr.MetallicRoughnessMaterial(baseColorFactor=[0.5, 0.5, 0.5, 1.0])
+            prim = self._pr.Primitive(positions=pos, normals=nor, indices=idx, material=mat)
+            self._meshes[key] = self._pr.Mesh([prim])
+        return self._meshes[key]
+
+    def _table_mesh(self, size: float, texture: np.ndarray):
+        pr = self._pr
+        h = size / 2
+        pos = np.array([[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h]], np.float32)
+        uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+        idx = np.array([[0, 2, 1], [0, 3, 2]], np.uint32)  # facing +y
+        nor = np.tile(np.array([[0, 1, 0]], np.float32), (4, 1))
+        mat = pr.MetallicRoughnessMaterial(
+            baseColorTexture=pr.Texture(source=texture, source_channels="RGB"),
+            metallicFactor=0.0, roughnessFactor=0.8,
+        )
+        return pr.Mesh([pr.Primitive(positions=pos, normals=nor, texcoord_0=uv, indices=idx, material=mat)])
+
+    def render(self, spec: SceneSpec, background: np.ndarray | None = None) -> RenderResult:
+        pr = self._pr
+        t0 = time.perf_counter()
+        scene = pr.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=spec.ambient)
+        seg_map = {}
+        for k, obj in enumerate(spec.objects, start=1):
+            mesh = self._mesh(obj.key)
+            mesh.primitives[0].material = pr.MetallicRoughnessMaterial(
+                baseColorFactor=[*obj.color, 1.0], metallicFactor=obj.metallic, roughnessFactor=obj.roughness
+            )
+            pose = np.eye(4)
+            pose[:3, :3] = obj.scale * obj.R
+            pose[:3, 3] = obj.t
+            node = scene.add(mesh, pose=pose)
+            seg_map[node] = (k, k, k)
+        tex = procedural_texture(spec.texture_seed, spec.table_color, spec.table_pattern)
+        table_node = scene.add(self._table_mesh(spec.table_size, tex), pose=np.eye(4))
+        seg_map[table_node] = (TABLE_SEG,) * 3
+        scene.add(self.camera, pose=spec.camera_pose @ GL_FROM_CV)
+        for light in spec.lights:
+            cls = pr.DirectionalLight if light.kind == "directional" else pr.PointLight
+            scene.add(cls(color=light.color, intensity=light.intensity), pose=light.pose)
+
+        t1 = time.perf_counter()
+        seg, depth = self.renderer.render(scene, flags=pr.RenderFlags.SEG, seg_node_map=seg_map)
+        inst = seg[..., 0].copy()
+        inst[inst == TABLE_SEG] = 0
+        t2 = time.perf_counter()
+        rgba, _ = self.renderer.render(scene, flags=pr.RenderFlags.RGBA)
+        t3 = time.perf_counter()
+        rgb = rgba[..., :3].astype(np.float32)
+        if background is not None:
+            alpha = rgba[..., 3:4].astype(np.float32) / 255.0
+            rgb = rgb + background.astype(np.float32) * (1.0 - alpha)  # pyrender's output is premultiplied
+        color = np.clip(rgb, 0, 255).astype(np.uint8)
+        timings = {"scene_build": t1 - t0, "seg_pass": t2 - t1, "lit_pass": t3 - t2,
+                   "composite": time.perf_counter() - t3}
+        return RenderResult(color=color, depth=depth.astype(np.float32), instance=inst, timings=timings)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.delete()
+            self.renderer = None

@@ -1,0 +1,229 @@
+"""Neighbour searches: kNN, ball query, three-NN interpolation, stacked radius neighbours.
+
+Brute force over chunks of queries (bounded memory), pure PyTorch, device-agnostic.
+Index searches run without autograd; returned distances are recomputed from the gathered
+points so they are exact and differentiable.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .sampling import _check_lengths, _require_float, gather_points
+
+__all__ = ["knn", "ball_query", "three_nn_interpolate", "radius_neighbors", "pairwise_dist"]
+
+# Elements of one (chunk, N) distance block; bounds temporary memory (~64 MB in float32).
+_CHUNK_ELEMS = 1 << 24
+
+
+def _check_pair(qname: str, query: Tensor, rname: str, ref: Tensor, dim: int | None = None) -> None:
+    _require_float(qname, query)
+    _require_float(rname, ref)
+    if query.dim() != 3 or ref.dim() != 3:
+        raise ValueError(
+            f"{qname} and {rname} must be (B, M, D) and (B, N, D), got "
+            f"{tuple(query.shape)} and {tuple(ref.shape)}"
+        )
+    if query.shape[0] != ref.shape[0] or query.shape[2] != ref.shape[2]:
+        raise ValueError(
+            f"{qname} {tuple(query.shape)} and {rname} {tuple(ref.shape)} differ in batch or feature size"
+        )
+    if dim is not None and query.shape[2] != dim:
+        raise ValueError(f"{qname} must have last dimension {dim}, got {query.shape[2]}")
+    if query.device != ref.device:
+        raise ValueError(f"{qname} is on {query.device} but {rname} is on {ref.device}")
+
+
+def _chunk_rows(b: int, n: int) -> int:
+    return max(1, _CHUNK_ELEMS // max(1, b * n))
+
+
+def pairwise_dist(a: Tensor, b: Tensor) -> Tensor:
+    """Euclidean distances without the matmul shortcut (exact 0 for identical points).
+
+    Args:
+        a: (B, M, D); b: (B, N, D).
+
+    Returns:
+        (B, M, N) distances. Not chunked: callers bound M.
+    """
+    return torch.cdist(a, b, p=2.0, compute_mode="donot_use_mm_for_euclid_dist")
+
+
+def knn(query: Tensor, ref: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """k nearest neighbours by Euclidean distance.
+
+    Args:
+        query: (B, M, D).
+        ref: (B, N, D).
+        k: 1 <= k <= N.
+
+    Returns:
+        dist2: (B, M, k) squared distances, ascending (differentiable in query and ref).
+        idx: (B, M, k) long indices into N. A point of ``ref`` equal to the query (self when
+            query is ref) comes first with distance 0. Note KNN_CUDA's layout is (B, k, M):
+            transpose if you need it.
+    """
+    _check_pair("query", query, "ref", ref)
+    b, m, _ = query.shape
+    n = ref.shape[1]
+    if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= n:
+        raise ValueError(f"k must be an int in [1, N={n}], got {k!r}")
+    idx = torch.empty(b, m, k, dtype=torch.long, device=query.device)
+    step = _chunk_rows(b, n)
+    with torch.no_grad():
+        q, r = query.detach(), ref.detach()
+        for s in range(0, m, step):
+            d = pairwise_dist(q[:, s : s + step], r)
+            idx[:, s : s + step] = d.topk(k, dim=-1, largest=False, sorted=True).indices
+    nb = gather_points(ref, idx.view(b, m * k), validate=False).view(b, m, k, -1)
+    dist2 = (query[:, :, None, :] - nb).square().sum(-1)
+    # Re-sort on the recomputed distances so ordering and values agree bit for bit.
+    order = dist2.detach().argsort(dim=-1, stable=True)
+    return dist2.gather(-1, order), idx.gather(-1, order)
+
+
+def ball_query(centers: Tensor, points: Tensor, radius: float, nsample: int) -> Tensor:
+    """Ball query (SGPA's pointnet2 semantics).
+
+    Args:
+        centers: (B, M, 3).
+        points: (B, N, 3).
+        radius: ball radius r > 0; a point is a hit when d^2 < r^2.
+        nsample: number of indices per centre.
+
+    Returns:
+        (B, M, nsample) long: the first ``nsample`` hits in ascending index order, padded
+        with the first hit. A centre without any hit gets all zeros (the CUDA kernel leaves
+        its zero-initialised output untouched), so callers cannot tell "no hit" from
+        "point 0": centres sampled from ``points`` always hit themselves.
+    """
+    _check_pair("centers", centers, "points", points, dim=3)
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a finite positive number, got {radius}")
+    if not isinstance(nsample, int) or isinstance(nsample, bool) or nsample < 1:
+        raise ValueError(f"nsample must be a positive int, got {nsample!r}")
+    b, m, _ = centers.shape
+    n = points.shape[1]
+    out = torch.zeros(b, m, nsample, dtype=torch.long, device=centers.device)
+    if n == 0:
+        return out
+    kk = min(nsample, n)
+    r2 = radius * radius
+    ar = torch.arange(n, device=centers.device)
+    step = _chunk_rows(b, n)
+    with torch.no_grad():
+        c, p = centers.detach(), points.detach()
+        for s in range(0, m, step):
+            hit = pairwise_dist(c[:, s : s + step], p).square() < r2
+            # Non-hits get key n, so the kk smallest keys are the first hits in index order.
+            key = torch.where(hit, ar, torch.full_like(ar, n))
+            first = key.topk(kk, dim=-1, largest=False, sorted=True).values
+            if kk < nsample:
+                first = torch.cat([first, first.new_full((*first.shape[:2], nsample - kk), n)], -1)
+            head = first[..., :1]
+            head = torch.where(head == n, torch.zeros_like(head), head)
+            out[:, s : s + step] = torch.where(first == n, head.expand_as(first), first)
+    return out
+
+
+def three_nn_interpolate(unknown: Tensor, known: Tensor, feats: Tensor) -> Tensor:
+    """Inverse-distance interpolation from the 3 nearest known points (PointNet++ FP).
+
+    Args:
+        unknown: (B, n, 3) target positions.
+        known: (B, m, 3) source positions, m >= 3.
+        feats: (B, C, m) features at ``known``.
+
+    Returns:
+        (B, C, n) with weights w_i = 1/(d_i + 1e-8) normalised over the 3 neighbours,
+        d_i the Euclidean distance. As in the CUDA op, gradients flow to ``feats`` only
+        (the weights are treated as constants).
+    """
+    _check_pair("unknown", unknown, "known", known, dim=3)
+    _require_float("feats", feats)
+    b, n, _ = unknown.shape
+    m = known.shape[1]
+    if m < 3:
+        raise ValueError(f"known needs at least 3 points, got {m}")
+    if feats.dim() != 3 or feats.shape[0] != b or feats.shape[2] != m:
+        raise ValueError(f"feats must be (B={b}, C, m={m}), got {tuple(feats.shape)}")
+    with torch.no_grad():
+        d2, idx = knn(unknown.detach(), known.detach(), 3)
+        w = 1.0 / (d2.sqrt() + 1e-8)
+        w = (w / w.sum(-1, keepdim=True)).to(feats.dtype)
+    c = feats.shape[1]
+    picked = feats.gather(2, idx.view(b, 1, n * 3).expand(b, c, n * 3)).view(b, c, n, 3)
+    return (picked * w[:, None]).sum(-1)
+
+
+def radius_neighbors(
+    queries: Tensor,
+    supports: Tensor,
+    q_lengths: Tensor,
+    s_lengths: Tensor,
+    radius: float,
+    max_neighbors: int,
+    *,
+    trim: bool = False,
+) -> Tensor:
+    """KPConv radius neighbours over stacked batches.
+
+    Args:
+        queries: (Nq, 3) stacked query clouds.
+        supports: (Ns, 3) stacked support clouds.
+        q_lengths: (B,) query cloud sizes (sum Nq).
+        s_lengths: (B,) support cloud sizes (sum Ns).
+        radius: a support is a neighbour when d^2 < r^2 (nanoflann's strict test).
+        max_neighbors: neighbours kept per query (the nearest ones).
+        trim: if True, return width min(max_neighbors, largest neighbour count), as
+            KPConv's ``batch_neighbors`` does; default keeps exactly ``max_neighbors``.
+
+    Returns:
+        (Nq, max_neighbors) long indices into the stacked ``supports``, sorted by
+        distance; queries of cloud b only see supports of cloud b; empty slots hold the
+        shadow index Ns.
+    """
+    _require_float("queries", queries)
+    _require_float("supports", supports)
+    for name, x in (("queries", queries), ("supports", supports)):
+        if x.dim() != 2 or x.shape[1] != 3:
+            raise ValueError(f"{name} must be (N, 3), got {tuple(x.shape)}")
+    if queries.device != supports.device:
+        raise ValueError(f"queries on {queries.device} but supports on {supports.device}")
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a finite positive number, got {radius}")
+    if not isinstance(max_neighbors, int) or isinstance(max_neighbors, bool) or max_neighbors < 1:
+        raise ValueError(f"max_neighbors must be a positive int, got {max_neighbors!r}")
+    dev = queries.device
+    ql = _check_lengths("q_lengths", q_lengths, queries.shape[0], dev)
+    sl = _check_lengths("s_lengths", s_lengths, supports.shape[0], dev)
+    if ql.shape != sl.shape:
+        raise ValueError(f"q_lengths has {ql.numel()} clouds but s_lengths has {sl.numel()}")
+    ns = supports.shape[0]
+    out = torch.full((queries.shape[0], max_neighbors), ns, dtype=torch.long, device=dev)
+    r2 = radius * radius
+    q_off, s_off = 0, 0
+    with torch.no_grad():
+        for nq_b, ns_b in zip(ql.tolist(), sl.tolist()):
+            if nq_b and ns_b:
+                kk = min(max_neighbors, ns_b)
+                sup = supports[s_off : s_off + ns_b].detach()
+                step = _chunk_rows(1, ns_b)
+                for s in range(0, nq_b, step):
+                    q = queries[q_off + s : q_off + min(s + step, nq_b)].detach()
+                    d2 = pairwise_dist(q, sup).square()
+                    d2 = torch.where(d2 < r2, d2, torch.full_like(d2, math.inf))
+                    val, ind = d2.topk(kk, dim=-1, largest=False, sorted=True)
+                    ind = torch.where(torch.isinf(val), torch.full_like(ind, ns), ind + s_off)
+                    out[q_off + s : q_off + s + q.shape[0], :kk] = ind
+            q_off += nq_b
+            s_off += ns_b
+    if trim and out.numel():
+        width = int((out < ns).sum(1).max())
+        out = out[:, : max(1, min(width, max_neighbors))]
+    return out

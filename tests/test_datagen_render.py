@@ -1,0 +1,258 @@
+"""End-to-end rendering: ground truth exactness, determinism, partitioning, resume, bad meshes."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from datagen.config import DataConfig, load_data_config  # noqa: E402
+from datagen.generate import render_split  # noqa: E402
+from datagen.meshes import BadMeshError  # noqa: E402
+from datagen.shards import read_dataset_index  # noqa: E402
+from drpose.geometry import backproject, umeyama  # noqa: E402
+
+SMALL_CAMERA = {"width": 320, "height": 240, "fx": 288.75, "fy": 288.75, "cx": 159.5, "cy": 119.5}
+
+
+def small_config(**over) -> DataConfig:
+    base = {
+        "seed": 3,
+        "frames": {"train": 6, "val": 2},
+        "frames_per_shard": 3,
+        "categories": [
+            {"name": c, "symmetry": "y" if c in ("bottle", "bowl", "can") else "none", "models": 3}
+            for c in ("bottle", "bowl", "camera", "can", "laptop", "mug")
+        ],
+        "camera": SMALL_CAMERA,
+        "scene": {"objects": [3, 5], "distractors": [0, 1]},
+    }
+    base.update(over)
+    return DataConfig.model_validate(base)
+
+
+def shard_arrays(root: Path) -> dict[str, np.ndarray]:
+    out = {}
+    for p in sorted(root.glob("shard-*.h5")):
+        with h5py.File(p, "r") as f:
+            def visit(name, obj):
+                if isinstance(obj, h5py.Dataset):
+                    out[f"{p.name}/{name}"] = obj.asstr()[...] if obj.dtype.kind == "O" else obj[...]
+            f.visititems(visit)
+    return out
+
+
+def iter_instances(root: Path):
+    """Yield (K, depth_m, mask, nocs, row dict, model points) for every stored instance."""
+    for p in sorted(root.glob("shard-*.h5")):
+        with h5py.File(p, "r") as f:
+            K = f.attrs["K"]
+            g = f["instances"]
+            for i in range(len(g["frame"])):
+                fr = int(g["frame"][i])
+                key = g["model"].asstr()[i]
+                yield (K, f["depth"][fr].astype(np.float64) / 1000.0, f["mask"][fr], f["nocs"][fr].astype(np.float64),
+                       {k: g[k][i] for k in ("index", "category", "R", "t", "s", "size", "handle_visible",
+                                               "visible_pixels")},
+                       f[f"models/{key}/points"][...])
+
+
+def rot_err_deg(R1, R2):
+    c = (np.trace(R1 @ R2.T) - 1) / 2
+    return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+
+def check_pose_recovery(root: Path, min_pixels: int = 100) -> int:
+    """Umeyama NOCS -> back-projected depth recovers the stored pose; returns instances checked."""
+    checked = 0
+    for K, depth, mask, nocs, row, _ in iter_instances(root):
+        sel = (mask == row["index"]) & (depth > 0)
+        assert int(sel.sum()) == row["visible_pixels"]
+        if row["visible_pixels"] < min_pixels:
+            continue
+        pts, pix = backproject(torch.from_numpy(depth), torch.from_numpy(K), torch.from_numpy(sel))
+        src = torch.from_numpy(nocs[pix[:, 0].numpy(), pix[:, 1].numpy()])
+        s, R, t = umeyama(src, pts)
+        assert abs(float(s) / row["s"] - 1) < 0.005, (float(s), row["s"])
+        assert rot_err_deg(R.numpy(), row["R"]) < 0.5
+        assert np.linalg.norm(t.numpy() - row["t"]) < 0.001
+        checked += 1
+    return checked
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "train"
+    summary = render_split(small_config(), out, "train", progress=False)
+    assert summary.complete and summary.shards_written == 2
+    return out
+
+
+def test_pose_recovery_all_categories(rendered):
+    index = read_dataset_index(rendered)
+    cats = set()
+    for *_, row, _ in iter_instances(rendered):
+        cats.add(int(row["category"]))
+    assert cats >= {1, 2, 3, 4, 5, 6} or len(cats) >= 4, cats
+    assert check_pose_recovery(rendered) >= 10
+    assert index["complete"] and index["num_frames"] == 6
+
+
+def test_masks_depth_nocs_consistent(rendered):
+    for p in sorted(rendered.glob("shard-*.h5")):
+        with h5py.File(p, "r") as f:
+            depth, mask, nocs = f["depth"][...], f["mask"][...], f["nocs"][...].astype(np.float32)
+            assert ((mask > 0) <= (depth > 0)).all(), "mask pixel without depth"
+            assert (nocs[mask == 0] == 0).all()
+            assert np.abs(nocs).max() <= 0.5 + 1e-3
+            assert (depth[mask == 0] > 0).any(), "table depth expected"
+            idx = f["instances/index"][...]
+            frames = f["instances/frame"][...]
+            for fr in range(len(depth)):
+                present = set(np.unique(mask[fr])) - {0}
+                assert present == set(idx[frames == fr].tolist())
+
+
+def test_nocs_on_model_surface_and_projection(rendered):
+    """Non-circular checks: NOCS pixels lie on the model; projected model points land on the mask."""
+    for K, depth, mask, nocs, row, points in iter_instances(rendered):
+        if row["visible_pixels"] < 100:
+            continue
+        sel = (mask == row["index"]) & (depth > 0)
+        p = nocs[sel]
+        tree_d = np.min(np.linalg.norm(p[:500, None, :] - points[None, :, :], axis=-1), axis=1)
+        assert np.median(tree_d) < 0.02
+        x = row["s"] * points @ row["R"].T + row["t"]
+        uv = x[:, :2] / x[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        H, W = mask.shape
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        u, v, z = u[inside], v[inside], x[inside, 2]
+        visible = (depth[v, u] > 0) & (z <= depth[v, u] + 0.003)
+        if visible.sum() < 20:
+            continue
+        hit = mask[v[visible], u[visible]] == row["index"]
+        assert hit.mean() > 0.9, hit.mean()
+
+
+def test_completion_points_and_sizes(rendered):
+    with h5py.File(sorted(rendered.glob("shard-*.h5"))[0], "r") as f:
+        for key in f["models"]:
+            pts = f[f"models/{key}/points"][...]
+            assert pts.shape[0] >= 2048 and pts.dtype == np.float32
+            assert np.abs(pts).max() <= 0.5 + 1e-5
+            ext = pts.max(0) - pts.min(0)
+            assert abs(np.linalg.norm(ext) - 1.0) < 0.05
+
+
+def test_same_seed_same_arrays_and_partitions(tmp_path, rendered):
+    a = tmp_path / "a"
+    render_split(small_config(), a, "train", shard_index=0, num_shards=2, progress=False)
+    s1 = render_split(small_config(), a, "train", shard_index=1, num_shards=2, progress=False)
+    assert s1.complete
+    ref, got = shard_arrays(rendered), shard_arrays(a)
+    assert ref.keys() == got.keys()
+    for k in ref:
+        np.testing.assert_array_equal(ref[k], got[k], err_msg=k)
+    ia, ib = read_dataset_index(rendered), read_dataset_index(a)
+    assert [s["sha256"] for s in ia["shards"]] == [s["sha256"] for s in ib["shards"]]
+
+
+def test_workers_equal_single_process(tmp_path, rendered):
+    out = tmp_path / "w"
+    render_split(small_config(), out, "train", workers=2, progress=False)
+    ref, got = shard_arrays(rendered), shard_arrays(out)
+    for k in ref:
+        np.testing.assert_array_equal(ref[k], got[k], err_msg=k)
+
+
+def test_resume_after_interruption(tmp_path, rendered):
+    out = tmp_path / "r"
+    render_split(small_config(), out, "train", progress=False)
+    # Simulate a kill mid-shard: the second shard never got renamed, a temp file is left over.
+    (out / "shard-00001.h5").rename(out / ".tmp-shard-00001.h5.abc.h5")
+    (out / "shard-00001.h5.sha256").unlink()
+    first_mtime = (out / "shard-00000.h5").stat().st_mtime_ns
+    s = render_split(small_config(), out, "train", progress=False)
+    assert s.shards_written == 1 and s.shards_skipped == 1 and s.complete
+    assert not list(out.glob(".tmp-*"))
+    assert (out / "shard-00000.h5").stat().st_mtime_ns == first_mtime  # not redone
+    ref, got = shard_arrays(rendered), shard_arrays(out)
+    for k in ref:
+        np.testing.assert_array_equal(ref[k], got[k], err_msg=k)
+
+
+def test_different_seed_differs(tmp_path, rendered):
+    out = tmp_path / "d"
+    render_split(small_config(seed=4), out, "train", progress=False)
+    a, b = shard_arrays(rendered), shard_arrays(out)
+    k = "shard-00000.h5/depth"
+    assert not np.array_equal(a[k], b[k])
+
+
+def write_custom_meshes(folder: Path, bad: bool = False) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    # A z-up "spray bottle": cylinder body + offset nozzle box, exported in several formats.
+    for i, fmt in enumerate(("obj", "ply", "stl")):
+        body = trimesh.creation.cylinder(radius=0.03 + 0.005 * i, height=0.18, sections=24)
+        nozzle = trimesh.creation.box((0.05, 0.02, 0.02))
+        nozzle.apply_translation([0.03, 0, 0.1])
+        trimesh.util.concatenate([body, nozzle]).export(folder / f"spray{i}.{fmt}")
+    if bad:
+        (folder / "broken.obj").write_text("this is not a mesh\nv 1 2\nf 1 2 3\n")
+        (folder / "empty.obj").write_text("# nothing\n")
+
+
+def custom_config(folder: Path, **over) -> DataConfig:
+    return small_config(
+        frames={"train": 3},
+        categories=[{"name": "spray", "symmetry": "none", "source": "folder", "folder": str(folder),
+                     "up": "+z", "front": "+x", "scale": [0.15, 0.25], "models": 10}],
+        meshes={"val_fraction": 0.0},
+        **over,
+    )
+
+
+def test_custom_category_folder(tmp_path):
+    folder = tmp_path / "meshes"
+    write_custom_meshes(folder)
+    out = tmp_path / "custom"
+    s = render_split(custom_config(folder), out, "train", progress=False)
+    assert s.complete and not s.skipped_meshes
+    assert check_pose_recovery(out, min_pixels=100) >= 2
+
+
+def test_bad_meshes_skipped_and_counted(tmp_path):
+    folder = tmp_path / "meshes"
+    write_custom_meshes(folder, bad=True)
+    out = tmp_path / "bad"
+    lines = []
+    s = render_split(custom_config(folder), out, "train", progress=False, log=lines.append)
+    assert len(s.skipped_meshes) == 2
+    assert {Path(m["path"]).name for m in s.skipped_meshes} == {"broken.obj", "empty.obj"}
+    assert all("broken.obj" in ln or "empty.obj" in ln for ln in lines if ln.startswith("skipping"))
+    assert len(read_dataset_index(out)["skipped_meshes"]) == 2
+    with pytest.raises(BadMeshError, match="broken.obj|empty.obj"):
+        render_split(custom_config(folder), tmp_path / "strict", "train", progress=False, strict=True)
+
+
+def test_config_errors_name_the_key(tmp_path):
+    from drpose.utils.config import ConfigError
+
+    p = tmp_path / "c.yaml"
+    p.write_text("data:\n  seed: 1\n  scene:\n    objets: [1, 2]\n")
+    with pytest.raises(ConfigError, match=r"c.yaml: data.scene.objets: unknown key"):
+        load_data_config(p)
+
+
+def test_ci_config_loads():
+    cfg = load_data_config(Path(__file__).resolve().parents[1] / "configs" / "ci.yaml")
+    assert cfg.frames["train"] > 0 and len(cfg.categories) == 6
+    json.dumps(cfg.model_dump(mode="json"))
