@@ -140,7 +140,6 @@ class RenderConfig(StrictModel):
     completion_points: int = Field(2048, ge=256)
     handle_min_pixels: int = Field(20, ge=1)
     min_visible_pixels: int = Field(1, ge=0)  # instances below are dropped from the tables
-    recycle_every: int = Field(0, ge=0)  # restart worker after N frames (OSMesa leaks); 0 = auto
 
 
 class DataConfig(StrictModel):

@@ -77,12 +77,13 @@ def _model_from_mesh(mesh, key, category, category_id, source, split, n_points) 
     from datagen.meshes import sample_surface_points
 
     points = sample_surface_points(mesh, n_points, stable_seed("points", key))
-    lo, hi = v.min(0), v.max(0)
     return Model(
         key=key, category=category, category_id=category_id, source=source, split=split,
         vertices=v.astype(np.float32), faces=np.asarray(mesh.faces, np.int64),
         normals=np.asarray(mesh.vertex_normals, np.float32), hull=hull, points=points,
-        size=(hi - lo).astype(np.float64), body_radius=mug_body_radius(v) if category == "mug" else 0.0,
+        # NOCS size: extents of the origin-centred box (2 max|v|), as SPD's gt 'size'; equal to the
+        # tight extents except for mugs, whose origin lies on the body axis.
+        size=(2.0 * np.abs(v).max(0)).astype(np.float64), body_radius=mug_body_radius(v) if category == "mug" else 0.0,
     )
 
 
@@ -307,7 +308,10 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
         if skipped:
             bar.set_postfix(skipped_meshes=len(skipped))
     try:
-        if todo and workers <= 1:
+        # OSMesa leaks a few MB per render: it always renders in worker processes that are
+        # replaced after every shard.
+        osmesa = cfg.render.platform == "osmesa"
+        if todo and workers <= 1 and not osmesa:
             r = FrameRenderer(cfg, split, models)
             try:
                 for i in todo:
@@ -318,8 +322,9 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
         elif todo:
             ctx = mp.get_context("spawn")  # a fresh GL context per process; no forked GL state
             q = ctx.Queue()
-            with ctx.Pool(min(workers, len(todo)), initializer=_worker_init,
-                          initargs=(cfg.model_dump_json(), split, models, q)) as pool:
+            with ctx.Pool(max(1, min(workers, len(todo))), initializer=_worker_init,
+                          initargs=(cfg.model_dump_json(), split, models, q),
+                          maxtasksperchild=1 if osmesa else None) as pool:
                 pending = pool.imap_unordered(_worker_shard, [(i, str(out)) for i in todo])
                 done = 0
                 it = iter(pending)

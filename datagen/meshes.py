@@ -136,7 +136,11 @@ def read_mesh_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_geometry(path, vertices: np.ndarray, faces: np.ndarray, stage: str = "") -> None:
-    """Raise BadMeshError for no faces, non-finite or flat geometry (over referenced vertices)."""
+    """Raise BadMeshError for no faces, non-finite or flat geometry (over referenced vertices).
+
+    Axis names in 'zero extent along <axis>' are those of the arrays given (load_canonical
+    checks the file's own axes, before rotating, so the message matches what a viewer shows).
+    """
     where = f" {stage}" if stage else ""
     if len(faces) == 0:
         raise BadMeshError(path, f"empty mesh (no faces){where}")

@@ -96,6 +96,15 @@ class SceneRenderer:
             fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar
         )
         self.renderer = pyrender.OffscreenRenderer(width, height)
+
+        class OrderedScene(pyrender.Scene):
+            # pyrender keeps lights in a set, so their summation order (and the last bit of the
+            # colour) would follow memory addresses; a fixed order makes renders reproducible.
+            @property
+            def light_nodes(self):
+                return sorted(super().light_nodes, key=lambda n: n.name)
+
+        self._scene_cls = OrderedScene
         self._geometry: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._meshes: dict[str, object] = {}
         self._table = None
@@ -136,7 +145,7 @@ class SceneRenderer:
     def render(self, spec: SceneSpec, background: np.ndarray | None = None) -> RenderResult:
         pr = self._pr
         t0 = time.perf_counter()
-        scene = pr.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=spec.ambient)
+        scene = self._scene_cls(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=spec.ambient)
         seg_map = {}
         for k, obj in enumerate(spec.objects, start=1):
             mesh = self._mesh(obj.key)
@@ -152,9 +161,9 @@ class SceneRenderer:
         table_node = scene.add(self._table_mesh(spec.table_size, tex), pose=np.eye(4))
         seg_map[table_node] = (TABLE_SEG,) * 3
         scene.add(self.camera, pose=spec.camera_pose @ GL_FROM_CV)
-        for light in spec.lights:
+        for i, light in enumerate(spec.lights):
             cls = pr.DirectionalLight if light.kind == "directional" else pr.PointLight
-            scene.add(cls(color=light.color, intensity=light.intensity), pose=light.pose)
+            scene.add(cls(color=light.color, intensity=light.intensity), pose=light.pose, name=f"light-{i:02d}")
 
         t1 = time.perf_counter()
         seg, depth = self.renderer.render(scene, flags=pr.RenderFlags.SEG, seg_node_map=seg_map)
@@ -165,7 +174,10 @@ class SceneRenderer:
         t3 = time.perf_counter()
         rgb = rgba[..., :3].astype(np.float32)
         if background is not None:
-            alpha = rgba[..., 3:4].astype(np.float32) / 255.0
+            if rgba.shape[-1] == 4:
+                alpha = rgba[..., 3:4].astype(np.float32) / 255.0
+            else:  # OSMesa ignores RGBA (and has no multisampling): coverage is the SEG silhouette
+                alpha = (seg[..., :1] > 0).astype(np.float32)
             rgb = rgb + background.astype(np.float32) * (1.0 - alpha)  # pyrender's output is premultiplied
         color = np.clip(rgb, 0, 255).astype(np.uint8)
         timings = {"scene_build": t1 - t0, "seg_pass": t2 - t1, "lit_pass": t3 - t2,

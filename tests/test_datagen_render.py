@@ -138,8 +138,14 @@ def test_nocs_on_model_surface_and_projection(rendered):
         visible = (depth[v, u] > 0) & (z <= depth[v, u] + 0.003)
         if visible.sum() < 20:
             continue
-        hit = mask[v[visible], u[visible]] == row["index"]
-        assert hit.mean() > 0.9, hit.mean()
+        # Silhouette points round onto neighbouring pixels: accept a hit within one pixel.
+        own = np.pad(mask == row["index"], 1)
+        near = np.zeros_like(own)
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                near |= np.roll(np.roll(own, dv, 0), du, 1)
+        hit = near[v[visible] + 1, u[visible] + 1]
+        assert hit.mean() > 0.97, hit.mean()
 
 
 def test_completion_points_and_sizes(rendered):
@@ -148,7 +154,7 @@ def test_completion_points_and_sizes(rendered):
             pts = f[f"models/{key}/points"][...]
             assert pts.shape[0] >= 2048 and pts.dtype == np.float32
             assert np.abs(pts).max() <= 0.5 + 1e-5
-            ext = pts.max(0) - pts.min(0)
+            ext = 2 * np.abs(pts).max(0)  # the origin-centred box (mugs: origin on the body axis)
             assert abs(np.linalg.norm(ext) - 1.0) < 0.05
 
 
@@ -211,8 +217,8 @@ def write_custom_meshes(folder: Path, bad: bool = False) -> None:
 
 
 def custom_config(folder: Path, **over) -> DataConfig:
+    over.setdefault("frames", {"train": 3})
     return small_config(
-        frames={"train": 3},
         categories=[{"name": "spray", "symmetry": "none", "source": "folder", "folder": str(folder),
                      "up": "+z", "front": "+x", "scale": [0.15, 0.25], "models": 10}],
         meshes={"val_fraction": 0.0},
@@ -256,3 +262,31 @@ def test_ci_config_loads():
     cfg = load_data_config(Path(__file__).resolve().parents[1] / "configs" / "ci.yaml")
     assert cfg.frames["train"] > 0 and len(cfg.categories) == 6
     json.dumps(cfg.model_dump(mode="json"))
+
+
+def test_osmesa_matches_egl(tmp_path):
+    """The OSMesa fallback (Debian libosmesa6) renders the same mask and depth as EGL."""
+    import subprocess
+    import sys
+
+    folder = tmp_path / "meshes"
+    write_custom_meshes(folder)
+    outs = {}
+    for plat in ("egl", "osmesa"):
+        out = tmp_path / plat
+        code = (
+            "import sys; sys.path.insert(0, %r)\n"
+            "from pathlib import Path\n"
+            "from tests.test_datagen_render import custom_config\n"
+            "from datagen.generate import render_split\n"
+            "cfg = custom_config(Path(%r), frames={'train': 1}); cfg.render.platform = %r\n"
+            "render_split(cfg, Path(%r), 'train', progress=False)\n"
+        ) % (str(Path(__file__).resolve().parents[1]), str(folder), plat, str(out))
+        env = {**os.environ, "PYOPENGL_PLATFORM": plat}
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr[-2000:]
+        outs[plat] = shard_arrays(out)
+    a, b = outs["egl"], outs["osmesa"]
+    np.testing.assert_array_equal(a["shard-00000.h5/mask"], b["shard-00000.h5/mask"])
+    assert np.abs(a["shard-00000.h5/depth"].astype(int) - b["shard-00000.h5/depth"]).max() <= 1
+    assert np.abs(a["shard-00000.h5/color"].astype(int) - b["shard-00000.h5/color"]).mean() < 3.0

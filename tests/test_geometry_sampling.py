@@ -144,3 +144,17 @@ def test_grid_subsample_hand_case_and_errors():
         grid_subsample(pts, torch.tensor([3, 2]), 0.1)
     with pytest.raises(ValueError):
         grid_subsample(pts, torch.tensor([4]), 0.0)
+
+
+def test_grid_subsample_return_index_averages_values():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    lengths = torch.tensor([15, 0, 25])
+    sub, n, idx = grid_subsample(pts, lengths, 0.3, return_index=True)
+    assert idx.shape == (40,) and int(idx.max()) < sub.shape[0]
+    counts = torch.bincount(idx, minlength=sub.shape[0]).double()
+    torch.testing.assert_close(torch.zeros_like(sub).index_add_(0, idx, pts) / counts[:, None], sub)
+    # Points of cloud b map into cloud b's block of outputs.
+    bounds = torch.cumsum(n, 0)
+    cloud_of_out = torch.bucketize(idx, bounds, right=True)
+    assert cloud_of_out.tolist() == [0] * 15 + [2] * 25

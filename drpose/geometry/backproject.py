@@ -62,7 +62,10 @@ def backproject(depth: Tensor, K: Tensor, mask: Tensor | None = None) -> tuple[T
     valid = torch.isfinite(depth) & (depth > 0)
     if mask is not None:
         if mask.shape != depth.shape or mask.dtype != torch.bool:
-            raise ValueError(f"mask must be a bool tensor of shape {tuple(depth.shape)}, got {mask.dtype} {tuple(mask.shape)}")
+            raise ValueError(
+                f"mask must be a bool tensor of shape {tuple(depth.shape)}, "
+                f"got {mask.dtype} {tuple(mask.shape)}"
+            )
         valid = valid & mask.to(depth.device)
     k = _intrinsics(K, depth)
     pix = valid.nonzero()

@@ -7,7 +7,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from .neighbors import _check_pair, knn
+from .neighbors import _check_pair, _chunk_rows, knn, pairwise_dist
+from .sampling import gather_points
 
 __all__ = ["nn_dist2", "chamfer_distance"]
 
@@ -25,6 +26,27 @@ def nn_dist2(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     """
     d2, idx = knn(a, b, 1)
     return d2[..., 0], idx[..., 0]
+
+
+def _nn_both(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest-neighbour indices a->b (B, N) and b->a (B, M) from one distance pass."""
+    bsz, n, _ = a.shape
+    m = b.shape[1]
+    i_ab = torch.empty(bsz, n, dtype=torch.long, device=a.device)
+    best_ba = torch.full((bsz, m), float("inf"), dtype=a.dtype, device=a.device)
+    i_ba = torch.zeros(bsz, m, dtype=torch.long, device=a.device)
+    step = _chunk_rows(bsz, m)
+    with torch.no_grad():
+        a_, b_ = a.detach(), b.detach()
+        for s in range(0, n, step):
+            d = pairwise_dist(a_[:, s : s + step], b_)  # (B, c, M)
+            i_ab[:, s : s + step] = d.topk(1, dim=-1, largest=False).indices[..., 0]
+            col, arg = d.min(1)
+            # Strict < keeps the earliest row on ties, like a global argmin.
+            better = col < best_ba
+            best_ba = torch.where(better, col, best_ba)
+            i_ba = torch.where(better, arg + s, i_ba)
+    return i_ab, i_ba
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -59,8 +81,9 @@ def chamfer_distance(
         raise ValueError(f"variant must be 'l2' or 'l1', got {variant!r}")
     if reduction not in ("mean", "none"):
         raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
-    d_ab, _ = nn_dist2(a, b)
-    d_ba, _ = nn_dist2(b, a)
+    i_ab, i_ba = _nn_both(a, b)
+    d_ab = (a - gather_points(b, i_ab, validate=False)).square().sum(-1)
+    d_ba = (b - gather_points(a, i_ba, validate=False)).square().sum(-1)
     if variant == "l2":
         per = d_ab.mean(1) + d_ba.mean(1)
     else:

@@ -52,7 +52,9 @@ class RansacResult:
         return similarity_matrix(self.scale, self.R, self.t)
 
 
-def ransac_stop_index(counts: Sequence[int], n_points: int, confidence: float, sample_size: int = 5) -> tuple[int, int]:
+def ransac_stop_index(
+    counts: Sequence[int], n_points: int, confidence: float, sample_size: int = 5
+) -> tuple[int, int]:
     """Replay NOCS' sequential loop on per-hypothesis inlier counts.
 
     The best hypothesis is updated on a strictly larger count; after iteration i (0-based)

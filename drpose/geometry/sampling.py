@@ -67,14 +67,17 @@ def farthest_point_sample(
         dist = torch.where(valid, dist, torch.full_like(dist, -1.0))
     else:
         valid = None
-    batch = torch.arange(b, device=points.device)
+    # (B, D, N) layout: reducing over a middle dim of size D is ~10x faster than over a
+    # trailing dim of size 3 on CPU.
+    pts_t = pts.transpose(1, 2).contiguous()
+    d_dim = pts_t.shape[1]
     cur = torch.full((b,), start, dtype=torch.long, device=points.device)
     for j in range(n):
         idx[:, j] = cur
         if j == n - 1:
             break
-        last = pts[batch, cur]  # (B, D)
-        d = (pts - last[:, None, :]).square().sum(-1)
+        last = pts_t.gather(2, cur.view(b, 1, 1).expand(b, d_dim, 1))  # (B, D, 1)
+        d = (pts_t - last).square_().sum(1)
         upd = torch.minimum(dist, d)
         dist = upd if valid is None else torch.where(valid, upd, dist)
         cur = dist.argmax(dim=1)
@@ -109,17 +112,23 @@ def gather_points(points: Tensor, idx: Tensor, *, validate: bool = True) -> Tens
     return points[batch, idx.long()]
 
 
-def grid_subsample(points: Tensor, lengths: Tensor, voxel: float) -> tuple[Tensor, Tensor]:
+def grid_subsample(
+    points: Tensor, lengths: Tensor, voxel: float, *, return_index: bool = False
+) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
     """KPConv grid subsampling of a stacked batch: one barycentre per occupied voxel.
 
     Args:
         points: (N, 3) clouds concatenated along dim 0.
         lengths: (B,) long sizes of the clouds, summing to N (zeros allowed).
         voxel: voxel edge length > 0.
+        return_index: also return each input point's output row, so other per-point
+            values can be averaged over the same voxels (``index_add_`` / counts).
 
     Returns:
-        sub_points: (N', 3) barycentres, stacked per cloud in cloud order.
+        sub_points: (N', 3) barycentres, stacked per cloud in cloud order
+            (differentiable in points).
         sub_lengths: (B,) long number of occupied voxels per cloud.
+        index: (N,) long in [0, N'), only if ``return_index``.
 
     The grid origin of each cloud is floor(min / voxel) * voxel (per axis); a point falls in
     voxel floor((p - origin) / voxel). Within a cloud, voxels are ordered by KPConv's linear
@@ -136,7 +145,8 @@ def grid_subsample(points: Tensor, lengths: Tensor, voxel: float) -> tuple[Tenso
     b = lengths.shape[0]
     dev = points.device
     if points.shape[0] == 0:
-        return points.new_zeros(0, 3), torch.zeros(b, dtype=torch.long, device=dev)
+        empty = (points.new_zeros(0, 3), torch.zeros(b, dtype=torch.long, device=dev))
+        return (*empty, torch.zeros(0, dtype=torch.long, device=dev)) if return_index else empty
 
     cloud = torch.repeat_interleave(torch.arange(b, device=dev), lengths)  # (N,)
     pts = points.detach()
@@ -154,6 +164,8 @@ def grid_subsample(points: Tensor, lengths: Tensor, voxel: float) -> tuple[Tenso
     sums = torch.zeros(m, 3, dtype=points.dtype, device=dev).index_add_(0, inverse, points)
     sub_points = sums / counts[:, None]
     sub_lengths = torch.bincount(uniq[:, 0], minlength=b)
+    if return_index:
+        return sub_points, sub_lengths, inverse
     return sub_points, sub_lengths
 
 

@@ -73,7 +73,9 @@ def apply_similarity(T: Tensor, pts: Tensor) -> Tensor:
         (..., N, 3) = pts @ T[:3, :3]^T + T[:3, 3].
     """
     if T.shape[-2:] != (4, 4) or pts.shape[-1] != 3:
-        raise ValueError(f"T must be (..., 4, 4) and pts (..., N, 3), got {tuple(T.shape)}, {tuple(pts.shape)}")
+        raise ValueError(
+            f"T must be (..., 4, 4) and pts (..., N, 3), got {tuple(T.shape)}, {tuple(pts.shape)}"
+        )
     return pts @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
 
 
@@ -138,7 +140,8 @@ def random_rotation(
     gdev = generator.device if generator is not None else torch.device("cpu")
     q = torch.randn(n, 4, generator=generator, dtype=torch.float64, device=gdev)
     # A near-zero quaternion has probability ~0; guard anyway rather than divide by 0.
-    q = torch.where(q.norm(dim=-1, keepdim=True) > 1e-12, q, torch.tensor([1.0, 0, 0, 0], dtype=q.dtype, device=gdev))
+    unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=gdev)
+    q = torch.where(q.norm(dim=-1, keepdim=True) > 1e-12, q, unit)
     return quaternion_to_matrix(q).to(dtype=dtype, device=device if device is not None else gdev)
 
 
@@ -156,6 +159,8 @@ def rotation_angle_deg(R1: Tensor, R2: Tensor) -> Tensor:
         raise ValueError(f"R1, R2 must be (..., 3, 3), got {tuple(R1.shape)}, {tuple(R2.shape)}")
     M = R1 @ R2.transpose(-1, -2)
     cos2 = M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0  # 2 cos(angle)
-    v = torch.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
+    v = torch.stack(
+        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1
+    )
     sin2 = v.norm(dim=-1)  # 2 sin(angle)
     return torch.atan2(sin2, cos2) * (180.0 / math.pi)

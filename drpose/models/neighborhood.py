@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import torch
-import torch.autograd.forward_ad as fwAD
 from torch import Tensor
 
 from drpose.geometry import grid_subsample, radius_neighbors
@@ -184,10 +183,10 @@ def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
     for every layer-``layer`` point, the same nested average of ``values`` (e.g. the GT
     NOCS of the raw points becomes the GT NOCS of the coarse points).
 
-    For a fixed voxel partition ``grid_subsample`` is linear in the coordinates, so its
-    Jacobian-vector product with tangent ``values`` is exactly the voxel mean of
-    ``values``; this reuses the partition of :func:`drpose.geometry.grid_subsample`
-    instead of re-deriving voxel keys.
+    For a fixed voxel partition ``grid_subsample`` is a linear map M of the coordinates
+    (voxel means), so M @ values is read off its Jacobian with two vector-Jacobian
+    products; this reuses the partition of :func:`drpose.geometry.grid_subsample` instead
+    of re-deriving voxel keys.
 
     Args:
         pyramid: the pyramid the points went through.
@@ -195,31 +194,40 @@ def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
         layer: target layer, 0 <= layer < pyramid.num_layers.
 
     Returns:
-        (N_layer, C) values at the layer's points.
+        (N_layer, C) values at the layer's points (no gradient).
     """
     if not 0 <= layer < pyramid.num_layers:
         raise ValueError(f"layer must be in [0, {pyramid.num_layers}), got {layer}")
     n0 = pyramid.points[0].shape[0]
     if values.dim() != 2 or values.shape[0] != n0 or not values.is_floating_point():
         raise ValueError(f"values must be a float (N_0={n0}, C) tensor, got {tuple(values.shape)}")
-    c = values.shape[1]
-    # Tangents must be shaped like the points: carry the channels three at a time.
-    pad = (-c) % 3
-    vals = torch.cat([values, values.new_zeros(n0, pad)], 1) if pad else values
+    out_dtype = values.dtype
+    vals = values.detach()
     for L in range(layer):
-        pts = pyramid.points[L]
-        vals = vals.to(pts.dtype)
+        vals = _voxel_mean(pyramid.points[L], pyramid.lengths[L], pyramid.grids[L], vals.to(pyramid.points[L].dtype))
+        if vals.shape[0] != pyramid.points[L + 1].shape[0]:
+            raise RuntimeError("grid_subsample output differs from the pyramid's layer")
+    return vals.to(out_dtype)
+
+
+def _voxel_mean(points: Tensor, lengths: Tensor, voxel: float, values: Tensor) -> Tensor:
+    """(N, 3), (C,), voxel, (N, K) -> (N', K): M @ values for sub = M @ points."""
+    with torch.enable_grad():
+        p = points.detach().requires_grad_(True)
+        sub, _ = grid_subsample(p, lengths, voxel)
+        if not sub.requires_grad:
+            raise RuntimeError("grid_subsample is not differentiable in the points; cannot carry values")
+        u = torch.zeros_like(sub, requires_grad=True)
+        (mtu,) = torch.autograd.grad(sub, p, grad_outputs=u, create_graph=True)  # M^T u, linear in u
+        k = values.shape[1]
         chunks = []
-        for k in range(0, vals.shape[1], 3):
-            with fwAD.dual_level():
-                sub, _ = grid_subsample(fwAD.make_dual(pts, vals[:, k : k + 3]), pyramid.lengths[L], pyramid.grids[L])
-                tangent = fwAD.unpack_dual(sub).tangent
-                primal = fwAD.unpack_dual(sub).primal
-            if tangent is None or primal.shape != pyramid.points[L + 1].shape:
-                raise RuntimeError("grid_subsample is not linear in the points; cannot carry values")
-            chunks.append(tangent)
-        vals = torch.cat(chunks, 1)
-    return vals[:, :c].to(values.dtype)
+        for c in range(0, k, 3):  # the Jacobian acts on (N, 3) blocks
+            v = values[:, c : c + 3]
+            if v.shape[1] < 3:
+                v = torch.cat([v, v.new_zeros(v.shape[0], 3 - v.shape[1])], 1)
+            (mv,) = torch.autograd.grad(mtu, u, grad_outputs=v, retain_graph=c + 3 < k)
+            chunks.append(mv)
+    return torch.cat(chunks, 1)[:, :k].detach()
 
 
 def nearest_raw_index(pyramid: Pyramid, layer: int) -> Tensor:

@@ -1,0 +1,609 @@
+"""PyTorch datasets over ``drpose-shards`` directories (schema: docs/shard-format.md).
+
+A dataset directory holds ``dataset.json`` and ``shard-NNNNN.h5`` files. Two views:
+
+* :class:`InstanceDataset` — one training sample per annotated (non-distractor) instance:
+  observed points extracted as DR-Pose/SPD do (spec §1.2), their GT NOCS, the complete model
+  points, the pose, and the completion target in the observed points' normalisation.
+* :class:`FrameDataset` — whole frames (depth, mask, intrinsics, instance table) for
+  evaluation and prediction.
+
+Only small index arrays are built at construction. HDF5 handles are opened lazily in the
+process that reads (keyed by pid), because an HDF5 handle carried over ``fork`` into a
+DataLoader worker is not safe to use.
+
+Randomness is explicit: sample ``i`` of epoch ``e`` draws from
+``np.random.default_rng([seed, e, i])``, so results do not depend on worker count or order.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import h5py
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+__all__ = [
+    "ShardFormatError",
+    "DatasetIndex",
+    "ShardInfo",
+    "read_dataset",
+    "InstanceDataset",
+    "FrameDataset",
+    "collate_instances",
+    "resample_indices",
+    "backproject_pixels",
+    "normalize_observed",
+]
+
+REQUIRED_DATASETS = (
+    "color",
+    "depth",
+    "mask",
+    "nocs",
+    "instances/frame",
+    "instances/index",
+    "instances/category",
+    "instances/model",
+    "instances/R",
+    "instances/t",
+    "instances/s",
+    "instances/size",
+    "instances/handle_visible",
+    "instances/visible_pixels",
+)
+REQUIRED_ATTRS = ("K", "depth_unit")
+# HDF5 handles kept open per process; beyond this the oldest is closed.
+MAX_OPEN_SHARDS = 64
+
+
+class ShardFormatError(ValueError):
+    """A dataset directory or shard does not follow the shard format; the message names the file."""
+
+
+# ------------------------------------------------------------------------------- index
+@dataclass(frozen=True)
+class ShardInfo:
+    """Metadata of one shard, read once at construction."""
+
+    path: Path
+    num_frames: int
+    height: int
+    width: int
+    K: np.ndarray  # (3,3) float64
+    depth_unit: float
+    first_frame: int
+
+
+@dataclass(frozen=True)
+class DatasetIndex:
+    """``dataset.json`` of one dataset directory plus its validated shards."""
+
+    root: Path
+    meta: dict
+    categories: list[dict]  # [{"id", "name", "symmetry"}], ids 1-based
+    shards: list[ShardInfo]
+
+    def category_name(self, cat_id: int) -> str | None:
+        for c in self.categories:
+            if int(c["id"]) == int(cat_id):
+                return str(c["name"])
+        return None
+
+
+def _shard_error(path: Path, why: str) -> ShardFormatError:
+    return ShardFormatError(f"{path}: not a valid shard: {why}")
+
+
+def _open_shard(path: Path) -> h5py.File:
+    if not path.exists():
+        raise ShardFormatError(f"{path}: shard listed in dataset.json is missing")
+    if path.stat().st_size == 0:
+        raise _shard_error(path, "empty file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise _shard_error(path, f"cannot open as HDF5 ({e})") from None
+
+
+def _check_shard(path: Path, f: h5py.File, listed_frames: int | None) -> ShardInfo:
+    """Check the required keys and their mutual shapes (metadata only, no pixel reads)."""
+    for key in REQUIRED_DATASETS:
+        if key not in f:
+            raise _shard_error(path, f"missing dataset '{key}'")
+    if "models" not in f:
+        raise _shard_error(path, "missing group 'models'")
+    for key in REQUIRED_ATTRS:
+        if key not in f.attrs:
+            raise _shard_error(path, f"missing attribute '{key}'")
+    depth = f["depth"]
+    if depth.ndim != 3:
+        raise _shard_error(path, f"'depth' must be (N,H,W), got {depth.shape}")
+    n, h, w = depth.shape
+    if n == 0:
+        raise _shard_error(path, "no frames")
+    if listed_frames is not None and int(listed_frames) != n:
+        raise _shard_error(path, f"dataset.json lists {listed_frames} frames, the shard has {n}")
+    for key, shape in (("mask", (n, h, w)), ("nocs", (n, h, w, 3)), ("color", (n, h, w, 3))):
+        if f[key].shape != shape:
+            raise _shard_error(path, f"'{key}' must be {shape}, got {f[key].shape}")
+    g = f["instances"]
+    m = g["frame"].shape[0]
+    for key, tail in (("index", ()), ("category", ()), ("model", ()), ("R", (3, 3)), ("t", (3,)), ("s", ()),
+                      ("size", (3,)), ("handle_visible", ()), ("visible_pixels", ())):
+        if g[key].shape != (m, *tail):
+            raise _shard_error(path, f"'instances/{key}' must be {(m, *tail)}, got {g[key].shape}")
+    K = np.asarray(f.attrs["K"], np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise _shard_error(path, f"attribute 'K' must be a finite (3,3) intrinsics matrix, got {K.tolist()}")
+    unit = float(f.attrs["depth_unit"])
+    if not unit > 0:
+        raise _shard_error(path, f"attribute 'depth_unit' must be > 0, got {unit}")
+    first = int(f.attrs.get("first_frame", 0))
+    return ShardInfo(path, n, h, w, K, unit, first)
+
+
+def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndarray]]]:
+    """Read ``root/dataset.json`` and every listed shard's instance table.
+
+    Returns the index and, per shard, the instance columns ``frame, index, category,
+    visible_pixels, handle_visible`` (M,) and ``model`` (M,) str. Raises
+    :class:`ShardFormatError` naming the file for anything missing or inconsistent.
+    """
+    root = Path(root)
+    meta_path = root / "dataset.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise ShardFormatError(f"{meta_path}: no dataset.json (not a drpose-shards dataset directory)") from None
+    except json.JSONDecodeError as e:
+        raise ShardFormatError(f"{meta_path}: corrupt JSON: {e}") from None
+    for key in ("categories", "shards"):
+        if key not in meta:
+            raise ShardFormatError(f"{meta_path}: missing key '{key}'")
+    categories = list(meta["categories"])
+    for c in categories:
+        if not isinstance(c, dict) or "id" not in c or "name" not in c:
+            raise ShardFormatError(f"{meta_path}: every category needs 'id' and 'name', got {c!r}")
+    if not meta["shards"]:
+        raise ShardFormatError(f"{meta_path}: lists no shards")
+    shards, tables = [], []
+    for entry in meta["shards"]:
+        if "file" not in entry:
+            raise ShardFormatError(f"{meta_path}: shard entry without 'file': {entry!r}")
+        path = root / entry["file"]
+        with _open_shard(path) as f:
+            try:
+                info = _check_shard(path, f, entry.get("frames"))
+                g = f["instances"]
+                table = {k: g[k][...] for k in ("frame", "index", "category", "visible_pixels", "handle_visible")}
+                table["model"] = np.asarray(g["model"].asstr()[...], dtype=object)
+                models = f["models"]
+                for key in set(table["model"][table["category"] > 0].tolist()):
+                    if f"{key}/points" not in models:
+                        raise _shard_error(path, f"instance model '{key}' has no 'models/{key}/points'")
+            except (KeyError, OSError, RuntimeError, TypeError) as e:  # h5py raises these on damaged files
+                raise _shard_error(path, f"unreadable ({type(e).__name__}: {e})") from None
+        if np.any(table["frame"] < 0) or np.any(table["frame"] >= info.num_frames):
+            raise _shard_error(path, f"'instances/frame' outside [0, {info.num_frames})")
+        shards.append(info)
+        tables.append(table)
+    return DatasetIndex(root, meta, categories, shards), tables
+
+
+class _LazyShards:
+    """Per-process HDF5 handles: opened on first use in each process, never reused across fork."""
+
+    def __init__(self, paths: Sequence[Path]):
+        self.paths = [Path(p) for p in paths]
+        self._pid: int | None = None
+        self._handles: dict[int, h5py.File] = {}
+
+    def get(self, i: int) -> h5py.File:
+        pid = os.getpid()
+        if self._pid != pid:
+            # Handles inherited over fork belong to the parent's HDF5 state: forget, don't close.
+            self._handles = {}
+            self._pid = pid
+        h = self._handles.get(i)
+        if h is None:
+            if len(self._handles) >= MAX_OPEN_SHARDS:
+                self._handles.pop(next(iter(self._handles))).close()
+            h = self._handles[i] = _open_shard(self.paths[i])
+        return h
+
+    @property
+    def open_count(self) -> int:
+        """Handles open in the current process (0 right after construction or fork)."""
+        return len(self._handles) if self._pid == os.getpid() else 0
+
+    def close(self) -> None:
+        if self._pid == os.getpid():
+            for h in self._handles.values():
+                try:
+                    h.close()
+                except Exception:  # closing at interpreter exit may find h5py half torn down
+                    pass
+        self._handles = {}
+
+    def __getstate__(self) -> dict:  # pickling (spawn workers) carries paths only
+        return {"paths": self.paths, "_pid": None, "_handles": {}}
+
+
+# ------------------------------------------------------------------- pure helpers
+def resample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices into ``range(n)`` giving exactly ``k`` items, as DR-Pose/SPD resample.
+
+    More than ``k``: a random subset without replacement, kept in ascending order.
+    Fewer: all of them, cyclically repeated (``np.pad(..., 'wrap')``). Returns (k,) int64.
+    """
+    if n <= 0:
+        raise ValueError(f"cannot resample {k} items from an empty set")
+    if n > k:
+        return np.sort(rng.choice(n, size=k, replace=False)).astype(np.int64)
+    return np.pad(np.arange(n, dtype=np.int64), (0, k - n), mode="wrap")
+
+
+def backproject_pixels(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (row v, column u) with metric depth z (P,) -> camera-frame points (P,3) float64.
+
+    Pixel centres at integer coordinates: x = (u - cx) z / fx, y = (v - cy) z / fy
+    (with the skew term when K[0,1] != 0), as drpose.geometry.backproject.
+    """
+    fx, fy, cx, cy, sk = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    yn = (rows - cy) / fy
+    xn = (cols - cx - sk * yn) / fx
+    return np.stack([xn * z, yn * z, z], axis=-1)
+
+
+def normalize_observed(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre c (3,) = mean of points (P,3) and scale D = 2 max ||p - c|| (spec §1.3).
+
+    p_hat = (p - c) / D lies in a ball of radius 0.5.
+    """
+    c = points.mean(axis=0)
+    D = 2.0 * float(np.sqrt(((points - c) ** 2).sum(axis=1).max()))
+    if not D > 0:
+        raise ValueError("observed points are all identical: cannot normalise (D = 0)")
+    return c, D
+
+
+def _as_tensor(x: np.ndarray, dtype=torch.float32) -> Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x)).to(dtype)
+
+
+# --------------------------------------------------------------------- instances
+class InstanceDataset(Dataset):
+    """One sample per instance of the selected categories with >= ``min_points`` valid pixels.
+
+    Args:
+        roots: dataset directories (each with dataset.json); samples are concatenated in order.
+        categories: category names defining the 0-based ``category`` label; instances of other
+            categories are left out. ``None``: every category of the roots, in order of first
+            appearance (first root's order first).
+        n_points: observed points per sample (``points``/``nocs``).
+        n_full_points: cap on the registration point set (``full_points``/``full_nocs``).
+        n_model_points: size of the ``model_points``/``complete_points`` subsample.
+        min_points: instances with fewer valid pixels (mask and depth > 0) are left out
+            (the reference's 32-pixel validity rule).
+        augment: SGPA-style augmentation (a global shift U(-0.01, 0.01) m per axis added to the
+            observations and the translation; per-point jitter N(0, 0.001) clipped to ±0.005 m).
+        seed: base of the per-sample RNG ``default_rng([seed, epoch, index])``.
+
+    Sample (torch tensors, float32 unless stated):
+        points (n_points,3) metric camera frame; nocs (n_points,3) their GT NOCS;
+        full_points, full_nocs (L,3) with L = min(valid pixels, n_full_points) (variable: batch
+        with :func:`collate_instances`); category () int64 0-based; symmetric () bool;
+        model_points (n_model_points,3) complete surface points in NOCS;
+        complete_points (n_model_points,3) = ((s R model_points + t) - c) / D, the complete shape
+        in the normalisation of ``points`` (c = norm_center (3,), D = norm_scale ());
+        sRT (4,4); R (3,3); t (3,); s (); size (3,) NOCS extents; handle_visible () bool;
+        sample, root, shard (global shard number), frame (in shard), instance (k in mask): () int64.
+    """
+
+    def __init__(
+        self,
+        roots: Sequence[str | Path],
+        *,
+        categories: Sequence[str] | None = None,
+        n_points: int = 1024,
+        n_full_points: int = 6000,
+        n_model_points: int = 1024,
+        min_points: int = 32,
+        augment: bool = False,
+        seed: int = 0,
+    ):
+        if isinstance(roots, (str, Path)):
+            roots = [roots]
+        if not roots:
+            raise ValueError("InstanceDataset needs at least one dataset directory")
+        for name, v in (("n_points", n_points), ("n_full_points", n_full_points),
+                        ("n_model_points", n_model_points), ("min_points", min_points)):
+            if int(v) < 1:
+                raise ValueError(f"{name} must be >= 1, got {v}")
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
+        self.n_points, self.n_full_points, self.n_model_points = int(n_points), int(n_full_points), int(n_model_points)
+        self.min_points, self.augment, self.seed = int(min_points), bool(augment), int(seed)
+        self.epoch = 0
+
+        indices = [read_dataset(r) for r in roots]
+        if categories is None:
+            categories = []
+            for idx, _ in indices:
+                for c in idx.categories:
+                    if c["name"] not in categories:
+                        categories.append(str(c["name"]))
+        self.categories: list[str] = list(categories)
+        if len(set(self.categories)) != len(self.categories):
+            raise ValueError(f"duplicate names in categories: {self.categories}")
+        known = {c["name"] for idx, _ in indices for c in idx.categories}
+        missing = [c for c in self.categories if c not in known]
+        if missing:
+            raise ValueError(f"categories {missing} are in none of the datasets {[str(r) for r in roots]} "
+                             f"(they have {sorted(known)})")
+        self.symmetry: dict[str, str] = {}
+        for idx, _ in indices:
+            for c in idx.categories:
+                self.symmetry.setdefault(str(c["name"]), str(c.get("symmetry", "none")))
+
+        self.shards: list[ShardInfo] = []
+        self.roots = [Path(r) for r in roots]
+        self._model_keys: list[str] = []
+        key_ids: dict[str, int] = {}
+        cols: dict[str, list[np.ndarray]] = {k: [] for k in ("root", "shard", "row", "frame", "k", "cat", "model")}
+        for ri, (idx, tables) in enumerate(indices):
+            # dataset category id -> 0-based label (-1 = not selected, distractors included)
+            max_id = max([int(c["id"]) for c in idx.categories] + [0])
+            lut = np.full(max_id + 1, -1, np.int64)
+            for c in idx.categories:
+                if c["name"] in self.categories and int(c["id"]) > 0:
+                    lut[int(c["id"])] = self.categories.index(c["name"])
+            for info, tab in zip(idx.shards, tables):
+                si = len(self.shards)
+                self.shards.append(info)
+                cat = tab["category"].astype(np.int64)
+                ids = [0] + [int(c["id"]) for c in idx.categories]
+                bad = np.setdiff1d(cat, ids)
+                if bad.size:
+                    raise _shard_error(info.path, f"'instances/category' has ids {bad.tolist()} that are neither 0 "
+                                                  f"(distractor) nor in dataset.json's categories {ids[1:]}")
+                label = lut[cat]
+                keep = np.flatnonzero((label >= 0) & (tab["visible_pixels"] >= self.min_points))
+                mids = np.array([key_ids.setdefault(m, len(key_ids)) for m in tab["model"][keep]], np.int64)
+                cols["root"].append(np.full(len(keep), ri, np.int32))
+                cols["shard"].append(np.full(len(keep), si, np.int32))
+                cols["row"].append(keep.astype(np.int32))
+                cols["frame"].append(tab["frame"][keep].astype(np.int32))
+                cols["k"].append(tab["index"][keep].astype(np.int32))
+                cols["cat"].append(label[keep].astype(np.int32))
+                cols["model"].append(mids.astype(np.int32))
+        self._model_keys = list(key_ids)
+        self._index = {k: (np.concatenate(v) if v else np.zeros(0, np.int32)) for k, v in cols.items()}
+        self._files = _LazyShards([s.path for s in self.shards])
+
+    # -- bookkeeping
+    def __len__(self) -> int:
+        return int(self._index["shard"].shape[0])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the random stream of ``epoch`` (resampling and augmentation)."""
+        self.epoch = int(epoch)
+
+    def describe(self, i: int) -> dict[str, Any]:
+        """Where sample ``i`` comes from: shard path, frame in shard, instance value k."""
+        i = self._check_index(i)
+        return {"shard": str(self.shards[self._index["shard"][i]].path), "frame": int(self._index["frame"][i]),
+                "instance": int(self._index["k"][i]), "category": self.categories[self._index["cat"][i]]}
+
+    def category_counts(self) -> dict[str, int]:
+        counts = np.bincount(self._index["cat"], minlength=len(self.categories))
+        return {c: int(n) for c, n in zip(self.categories, counts)}
+
+    @property
+    def labels(self) -> np.ndarray:
+        """(len,) int 0-based category of every sample (for balanced samplers)."""
+        return self._index["cat"].copy()
+
+    def close(self) -> None:
+        self._files.close()
+
+    def _check_index(self, i: int) -> int:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"sample {i} out of range for {n} samples")
+        return int(i) % n
+
+    # -- loading
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        i = self._check_index(i)
+        si = int(self._index["shard"][i])
+        info = self.shards[si]
+        f = self._files.get(si)
+        fr, k, row = int(self._index["frame"][i]), int(self._index["k"][i]), int(self._index["row"][i])
+        key = self._model_keys[int(self._index["model"][i])]
+        try:
+            depth = f["depth"][fr]
+            mask = f["mask"][fr]
+            nocs_img = f["nocs"][fr]
+            g = f["instances"]
+            R, t, s = g["R"][row].astype(np.float64), g["t"][row].astype(np.float64), float(g["s"][row])
+            size = g["size"][row].astype(np.float64)
+            handle = bool(g["handle_visible"][row])
+            model = f[f"models/{key}/points"][...].astype(np.float64)
+        except (KeyError, OSError, RuntimeError) as e:
+            raise _shard_error(info.path, f"cannot read frame {fr} ({type(e).__name__}: {e})") from None
+
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        pix = np.flatnonzero((mask.reshape(-1) == k) & (depth.reshape(-1) > 0))
+        if len(pix) == 0:
+            raise _shard_error(info.path, f"frame {fr} instance {k}: no pixels with depth, "
+                                          "but the instance table says it is visible")
+        if len(pix) > self.n_full_points:  # registration set: <= n_full_points random pixels
+            pix = pix[np.sort(rng.choice(len(pix), size=self.n_full_points, replace=False))]
+        pick = resample_indices(len(pix), self.n_points, rng)
+        rows, cols = np.divmod(pix, info.width)
+        z = depth.reshape(-1)[pix].astype(np.float64) * info.depth_unit
+        full = backproject_pixels(rows.astype(np.float64), cols.astype(np.float64), z, info.K)
+        full_nocs = nocs_img.reshape(-1, 3)[pix].astype(np.float64)
+        if len(model) == 0:
+            raise _shard_error(info.path, f"'models/{key}/points' is empty")
+        model_pts = model[resample_indices(len(model), self.n_model_points, rng)]
+
+        if self.augment:
+            shift = rng.uniform(-0.01, 0.01, size=3)
+            jitter = np.clip(rng.normal(0.0, 0.001, size=full.shape), -0.005, 0.005)
+            full = full + shift + jitter
+            t = t + shift
+        points = full[pick]  # the resampled set shares the full set's coordinates (and jitter)
+        nocs = full_nocs[pick]
+
+        c, D = normalize_observed(points)
+        complete = ((s * model_pts @ R.T + t) - c) / D
+        sRT = np.eye(4)
+        sRT[:3, :3], sRT[:3, 3] = s * R, t
+        name = self.categories[int(self._index["cat"][i])]
+        symmetric = self.symmetry.get(name, "none") == "y" or (name == "mug" and not handle)
+        return {
+            "points": _as_tensor(points),
+            "nocs": _as_tensor(nocs),
+            "full_points": _as_tensor(full),
+            "full_nocs": _as_tensor(full_nocs),
+            "category": torch.tensor(int(self._index["cat"][i]), dtype=torch.int64),
+            "symmetric": torch.tensor(symmetric),
+            "model_points": _as_tensor(model_pts),
+            "complete_points": _as_tensor(complete),
+            "norm_center": _as_tensor(c),
+            "norm_scale": torch.tensor(D, dtype=torch.float32),
+            "sRT": _as_tensor(sRT),
+            "R": _as_tensor(R),
+            "t": _as_tensor(t),
+            "s": torch.tensor(s, dtype=torch.float32),
+            "size": _as_tensor(size),
+            "handle_visible": torch.tensor(handle),
+            "sample": torch.tensor(i, dtype=torch.int64),
+            "root": torch.tensor(int(self._index["root"][i]), dtype=torch.int64),
+            "shard": torch.tensor(si, dtype=torch.int64),
+            "frame": torch.tensor(fr, dtype=torch.int64),
+            "instance": torch.tensor(k, dtype=torch.int64),
+        }
+
+
+VARIABLE_KEYS = ("full_points", "full_nocs")
+
+
+def collate_instances(batch: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    """Batch :class:`InstanceDataset` samples.
+
+    Fixed-size entries are stacked (B, ...). ``full_points``/``full_nocs`` (L_b,3) are zero-padded
+    to (B, L_max, 3), with ``full_lengths`` (B,) int64 and ``full_mask`` (B, L_max) bool.
+    """
+    if not batch:
+        raise ValueError("cannot collate an empty batch")
+    out: dict[str, Tensor] = {}
+    for key in batch[0]:
+        if key in VARIABLE_KEYS:
+            continue
+        out[key] = torch.stack([b[key] for b in batch])
+    lengths = torch.tensor([b["full_points"].shape[0] for b in batch], dtype=torch.int64)
+    L = int(lengths.max())
+    for key in VARIABLE_KEYS:
+        if key not in batch[0]:
+            continue
+        x = batch[0][key]
+        padded = x.new_zeros((len(batch), L, x.shape[-1]))
+        for j, b in enumerate(batch):
+            padded[j, : b[key].shape[0]] = b[key]
+        out[key] = padded
+    out["full_lengths"] = lengths
+    out["full_mask"] = torch.arange(L)[None, :] < lengths[:, None]
+    return out
+
+
+# ------------------------------------------------------------------------- frames
+class FrameDataset(Dataset):
+    """Whole frames of one dataset directory, for evaluation and prediction.
+
+    Item ``i`` (frames in shard order):
+        depth (H,W) float32 metres (0 = no depth); mask (H,W) uint8 (k = k-th instance);
+        K (3,3) float64; color (H,W,3) uint8 and nocs (H,W,3) float32 when requested;
+        instances: dict of index (M,) int64 (k in mask), category (M,) int64 1-based into
+        :attr:`categories` (distractors, category 0, only with ``include_distractors``),
+        model list[str], R (M,3,3), t (M,3), s (M,), size (M,3), sRT (M,4,4) float64,
+        handle_visible (M,) bool, visible_pixels (M,) int64;
+        shard (str file name), shard_frame (int, frame in shard), frame_index (int, frame id in
+        the split).
+    Use ``batch_size=None`` or ``collate_fn=FrameDataset.collate`` (a list) in a DataLoader.
+    """
+
+    def __init__(self, root: str | Path, *, include_distractors: bool = False, load_color: bool = False,
+                 load_nocs: bool = False):
+        self.index, tables = read_dataset(root)
+        self.root = Path(root)
+        self.categories: list[dict] = self.index.categories
+        self.include_distractors, self.load_color, self.load_nocs = include_distractors, load_color, load_nocs
+        self._frames = np.array([(si, fr) for si, sh in enumerate(self.index.shards) for fr in range(sh.num_frames)],
+                                np.int64).reshape(-1, 2)
+        self._files = _LazyShards([s.path for s in self.index.shards])
+
+    def __len__(self) -> int:
+        return int(self._frames.shape[0])
+
+    @staticmethod
+    def collate(batch: list[dict]) -> list[dict]:
+        return list(batch)
+
+    def close(self) -> None:
+        self._files.close()
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"frame {i} out of range for {n} frames")
+        si, fr = (int(v) for v in self._frames[int(i) % n])
+        info = self.index.shards[si]
+        f = self._files.get(si)
+        try:
+            g = f["instances"]
+            rows = np.flatnonzero(g["frame"][...] == fr)
+            if not self.include_distractors:
+                rows = rows[g["category"][...][rows] > 0]
+            table = {k: g[k][...][rows] for k in ("index", "category", "R", "t", "s", "size", "handle_visible",
+                                                   "visible_pixels")}
+            models = g["model"].asstr()[...]
+            item: dict[str, Any] = {
+                "depth": torch.from_numpy(f["depth"][fr].astype(np.float32) * np.float32(info.depth_unit)),
+                "mask": torch.from_numpy(f["mask"][fr]),
+                "K": torch.from_numpy(info.K.copy()),
+            }
+            if self.load_color:
+                item["color"] = torch.from_numpy(f["color"][fr])
+            if self.load_nocs:
+                item["nocs"] = torch.from_numpy(f["nocs"][fr].astype(np.float32))
+            frame_index = int(f["frame_index"][fr]) if "frame_index" in f else info.first_frame + fr
+        except (KeyError, OSError, RuntimeError) as e:
+            raise _shard_error(info.path, f"cannot read frame {fr} ({type(e).__name__}: {e})") from None
+        m = len(rows)
+        sRT = np.tile(np.eye(4), (m, 1, 1))
+        sRT[:, :3, :3] = table["s"].astype(np.float64)[:, None, None] * table["R"]
+        sRT[:, :3, 3] = table["t"]
+        item["instances"] = {
+            "index": torch.from_numpy(table["index"].astype(np.int64)),
+            "category": torch.from_numpy(table["category"].astype(np.int64)),
+            "model": [str(models[r]) for r in rows],
+            "R": torch.from_numpy(table["R"].astype(np.float64)),
+            "t": torch.from_numpy(table["t"].astype(np.float64)),
+            "s": torch.from_numpy(table["s"].astype(np.float64)),
+            "size": torch.from_numpy(table["size"].astype(np.float64)),
+            "sRT": torch.from_numpy(sRT),
+            "handle_visible": torch.from_numpy(table["handle_visible"].astype(bool)),
+            "visible_pixels": torch.from_numpy(table["visible_pixels"].astype(np.int64)),
+        }
+        item.update(shard=info.path.name, shard_frame=fr, frame_index=frame_index)
+        return item

@@ -1,0 +1,70 @@
+"""Networks of the DR-Pose pipeline: shape-prior autoencoder, completion (PoinTr variant),
+completion-aided deformation, and the shared checkpoint helpers.
+
+``MODEL_REGISTRY`` maps a checkpoint ``kind`` to its network class, for
+:func:`build_from_checkpoint`.
+"""
+from .checkpoint import (
+    CheckpointError,
+    CheckpointNotFoundError,
+    build_from_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+    unwrap_model,
+)
+from .common import PresetConfig
+from .completion import (
+    CompletionConfig,
+    CompletionNet,
+    CompletionOutput,
+    complete_points,
+    completion_loss,
+)
+from .deformation import DeformationConfig, DeformationNet, DeformationOutput, deformation_loss
+from .pointnet2 import PointNet2Config, PointNet2MSG
+from .points import (
+    apply_normalization,
+    denormalize_points,
+    normalize_points,
+    resample_indices,
+    resample_points,
+)
+from .prior import PriorOutput, ShapePriorAE, ShapePriorConfig, category_prior, prior_loss
+
+MODEL_REGISTRY: dict[str, type] = {
+    "prior": ShapePriorAE,
+    "completion": CompletionNet,
+    "deformation": DeformationNet,
+}
+
+__all__ = [
+    "MODEL_REGISTRY",
+    "CheckpointError",
+    "CheckpointNotFoundError",
+    "CompletionConfig",
+    "CompletionNet",
+    "CompletionOutput",
+    "DeformationConfig",
+    "DeformationNet",
+    "DeformationOutput",
+    "PointNet2Config",
+    "PointNet2MSG",
+    "PresetConfig",
+    "PriorOutput",
+    "ShapePriorAE",
+    "ShapePriorConfig",
+    "apply_normalization",
+    "build_from_checkpoint",
+    "category_prior",
+    "complete_points",
+    "completion_loss",
+    "deformation_loss",
+    "denormalize_points",
+    "load_checkpoint",
+    "normalize_points",
+    "prior_loss",
+    "resample_indices",
+    "resample_points",
+    "save_checkpoint",
+    "unwrap_model",
+]

@@ -1,0 +1,1 @@
+"""drpose pipeline stages and the ``drpose-pipeline`` command line."""

@@ -1,0 +1,205 @@
+"""Typed pipeline config: one YAML file describes a whole run (data -> ... -> evaluate).
+
+Every section is a :class:`~drpose.utils.config.StrictModel`, so an unknown key is an error
+naming the file and the dotted key. Defaults follow the reference optimisers of spec §7 where
+one exists (see docs/pipeline.md for the table and what is ours).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+import torch
+from pydantic import Field, field_validator, model_validator
+
+from datagen.config import DataConfig
+from drpose.utils.config import StrictModel, read_yaml, validate_config
+
+__all__ = [
+    "ScheduleConfig",
+    "TrainConfig",
+    "ModelSpec",
+    "PriorStage",
+    "CompletionStage",
+    "DeformationStage",
+    "RegistrationStage",
+    "EvaluateStage",
+    "PipelineConfig",
+    "load_pipeline_config",
+    "resolve_device",
+    "lr_factor",
+]
+
+
+class ScheduleConfig(StrictModel):
+    """Learning-rate factor as a function of the step (fractions are of ``TrainConfig.steps``).
+
+    * ``none``: constant 1.
+    * ``step``: piecewise constant; ``factors[i]`` applies from step ``milestones[i] * steps`` on,
+      1 before the first milestone (SGPA: milestones [0, 1/3, 2/3], factors [1, 0.6, 0.3]).
+    * ``exp``: ``max(gamma ** (step / (every * steps)), min_factor)`` (smooth exponential).
+    * ``lambda``: ``max(gamma ** floor(step / (every * steps)), min_factor)`` — PoinTr's LambdaLR
+      staircase (x0.9 every 21 of 300 epochs, floor 0.02) and Lepard's per-epoch ExponentialLR.
+    """
+
+    kind: Literal["none", "step", "exp", "lambda"] = "none"
+    milestones: list[float] = Field(default_factory=list)
+    factors: list[float] = Field(default_factory=list)
+    gamma: float = Field(1.0, gt=0)
+    every: float = Field(1.0, gt=0)
+    min_factor: float = Field(0.0, ge=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> "ScheduleConfig":
+        if self.kind == "step":
+            if len(self.milestones) != len(self.factors) or not self.milestones:
+                raise ValueError("schedule kind 'step' needs milestones and factors of the same, non-zero length")
+            if any(not 0.0 <= m <= 1.0 for m in self.milestones) or self.milestones != sorted(self.milestones):
+                raise ValueError(f"milestones must be ascending fractions in [0, 1], got {self.milestones}")
+            if any(f < 0 for f in self.factors):
+                raise ValueError(f"factors must be >= 0, got {self.factors}")
+        return self
+
+
+def lr_factor(step: int, schedule: ScheduleConfig, total_steps: int) -> float:
+    """Learning-rate multiplier at ``step`` (0-based) of a run of ``total_steps``."""
+    if schedule.kind == "none":
+        return 1.0
+    if schedule.kind == "step":
+        f = 1.0
+        for m, fac in zip(schedule.milestones, schedule.factors):
+            if step >= m * total_steps:
+                f = fac
+        return f
+    period = max(schedule.every * total_steps, 1e-12)
+    n = step / period if schedule.kind == "exp" else float(int(step // period))
+    return max(schedule.gamma**n, schedule.min_factor)
+
+
+class TrainConfig(StrictModel):
+    """Knobs shared by every training stage (consumed by :func:`pipelines.training.train_loop`)."""
+
+    steps: int = Field(1000, ge=1)  # optimiser steps (batches) in total, over all ranks' epochs
+    batch_size: int = Field(24, ge=1)  # per process
+    lr: float = Field(1e-4, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    optimizer: Literal["adam", "adamw", "sgd"] = "adam"
+    momentum: float = Field(0.9, ge=0, lt=1)  # sgd only
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+    grad_clip: Optional[float] = Field(None, gt=0)  # max global gradient norm
+    amp: bool = False  # mixed precision; CUDA only (ignored on CPU)
+    checkpoint_every: int = Field(500, ge=1)
+    val_every: int = Field(0, ge=0)  # 0: validate only at the end (when there is a val_fn)
+    num_workers: int = Field(2, ge=0)
+    log_every: int = Field(50, ge=1)
+    max_nonfinite: int = Field(20, ge=1)  # consecutive NaN/inf steps before stopping
+
+
+class ModelSpec(StrictModel):
+    """Network preset plus overrides; the stage validates it against the network's config class."""
+
+    preset: str = "small"
+    overrides: dict[str, Any] = Field(default_factory=dict)
+
+
+def _train(**kw: Any) -> Any:
+    return Field(default_factory=lambda: TrainConfig.model_validate(kw))
+
+
+class _TrainStage(StrictModel):
+    split: str = "train"  # data split trained on
+    val_split: Optional[str] = "val"  # data split validated on (None: no validation)
+
+
+class PriorStage(_TrainStage):
+    """Shape-prior autoencoder (categorical mean shapes). SPD's recipe: Adam 1e-4, batch 32,
+    decays [1, 0.6, 0.3, 0.1, 0.01] at 0/10/20/30/40 of 50 epochs."""
+
+    train: TrainConfig = _train(
+        steps=50000, batch_size=32, lr=1e-4, optimizer="adam",
+        schedule={"kind": "step", "milestones": [0.0, 0.2, 0.4, 0.6, 0.8], "factors": [1.0, 0.6, 0.3, 0.1, 0.01]},
+    )
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    points: int = Field(1024, ge=16)  # points per prior shape
+
+
+NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion (spec §1.3)
+
+
+class CompletionStage(_TrainStage):
+    """PoinTr-style completion. Stock PoinTr (PCN): AdamW 5e-4, wd 5e-4, x0.9 every 21 of 300
+    epochs down to 0.02, batch 48."""
+
+    train: TrainConfig = _train(
+        steps=100000, batch_size=48, lr=5e-4, weight_decay=5e-4, optimizer="adamw",
+        schedule={"kind": "lambda", "gamma": 0.9, "every": 21 / 300, "min_factor": 0.02},
+    )
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    enabled_categories: list[str] = Field(default_factory=lambda: list(NOCS_COMPLETION))
+
+
+class DeformationStage(_TrainStage):
+    """Prior deformation. SGPA: Adam 1e-4, batch 24, 15 x 8000 iterations, factors 1 / 0.6 / 0.3
+    per third."""
+
+    train: TrainConfig = _train(
+        steps=120000, batch_size=24, lr=1e-4, optimizer="adam",
+        schedule={"kind": "step", "milestones": [0.0, 1 / 3, 2 / 3], "factors": [1.0, 0.6, 0.3]},
+    )
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    completion_categories: list[str] = Field(default_factory=lambda: list(NOCS_COMPLETION))
+
+
+class RegistrationStage(_TrainStage):
+    """KPConv/transformer registration. Lepard: SGD 0.015, momentum 0.93, wd 1e-6, x0.95 per
+    epoch, batch 8 (the epoch length, 1/30 of the run, is ours)."""
+
+    train: TrainConfig = _train(
+        steps=60000, batch_size=8, lr=0.015, momentum=0.93, weight_decay=1e-6, optimizer="sgd",
+        schedule={"kind": "lambda", "gamma": 0.95, "every": 1 / 30},
+    )
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    scaling_factors: bool = True
+
+
+class EvaluateStage(StrictModel):
+    split: str = "val"  # data split evaluated
+    masks: Union[Literal["gt"], Path] = "gt"  # 'gt' masks or a folder of detections
+    symmetric: Optional[list[str]] = None  # None: categories with symmetry 'y' in the data config
+
+
+class PipelineConfig(StrictModel):
+    name: str = Field(..., min_length=1, pattern=r"^[A-Za-z0-9._-]+$")  # run directory name
+    seed: int = Field(0, ge=0)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    data: DataConfig = Field(default_factory=DataConfig)
+    prior: PriorStage = Field(default_factory=PriorStage)
+    completion: CompletionStage = Field(default_factory=CompletionStage)
+    deformation: DeformationStage = Field(default_factory=DeformationStage)
+    registration: RegistrationStage = Field(default_factory=RegistrationStage)
+    evaluate: EvaluateStage = Field(default_factory=EvaluateStage)
+
+    @field_validator("name")
+    @classmethod
+    def _not_dots(cls, v: str) -> str:
+        if v in (".", ".."):
+            raise ValueError("name must not be '.' or '..'")
+        return v
+
+
+def load_pipeline_config(path: str | Path) -> PipelineConfig:
+    """Load a pipeline YAML; ``name`` defaults to the file's stem. Errors name file and dotted key."""
+    data = read_yaml(path)
+    data.setdefault("name", Path(path).stem)
+    return validate_config(PipelineConfig, data, str(path))
+
+
+def resolve_device(spec: str) -> torch.device:
+    """'auto' -> cuda when available else cpu; 'cuda' without a GPU is an error."""
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if spec == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device 'cuda' requested but torch.cuda.is_available() is False")
+    if spec not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {spec!r}")
+    return torch.device(spec)

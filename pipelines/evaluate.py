@@ -1,0 +1,43 @@
+"""Stage: evaluate predictions under the NOCS protocol and write metrics, report and plots."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+from drpose.eval.plots import plot_ap_curves
+from drpose.eval.predictions import read_predictions, read_result_pickles
+from drpose.eval.protocol import compute_metrics, resolve_settings
+from drpose.eval.report import render_report
+from drpose.utils.io import write_json_atomic, write_text_atomic
+
+
+def run_evaluate(predictions: Path | None, out: Path, categories: list[str] | None = None,
+                 symmetric: list[str] | None = None,
+                 iou_conventions: Sequence[str] = ("legacy", "correct"), *,
+                 handle_symmetric: list[str] | None = None, pickles: Path | None = None,
+                 trust_pickles: bool = False, plots: bool = True, full_pose_grid: bool = False,
+                 chamfer: dict | None = None) -> dict[str, Any]:
+    """Evaluate ``predictions`` (predictions.jsonl) or a folder of result ``pickles``.
+
+    Writes ``out/ap_curves_<convention>.png``, ``out/report.md`` and, last,
+    ``out/metrics.json`` (each atomically, so a present metrics.json means a finished
+    run). Returns the metrics dict. Raises ValueError (PredictionFormatError) on bad input
+    and UntrustedPickleError when pickles are given without ``trust_pickles``.
+    """
+    if (predictions is None) == (pickles is None):
+        raise ValueError("evaluate: give exactly one of a predictions file or a pickles folder")
+    settings = resolve_settings(categories, symmetric, handle_symmetric, iou_conventions, full_pose_grid)
+    n_cat = len(settings.categories)
+    if pickles is not None:
+        preds = read_result_pickles(Path(pickles), trust_pickles=trust_pickles, num_categories=n_cat)
+    else:
+        preds = read_predictions(Path(predictions), num_categories=n_cat)
+    metrics = compute_metrics(preds, settings=settings).to_dict()
+    metrics["source"] = preds.source
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if plots:
+        metrics["plots"] = [p.name for p in plot_ap_curves(metrics, out)]
+    write_text_atomic(out / "report.md", render_report(metrics, source=preds.source, chamfer=chamfer))
+    write_json_atomic(out / "metrics.json", metrics)
+    return metrics

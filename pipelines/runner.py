@@ -1,0 +1,381 @@
+"""Run directory, stage registry, completion markers and staleness (docs/pipeline.md).
+
+``runs/<name>/`` holds ``config.yaml`` (the resolved config) and one folder per stage. A stage's
+*input hash* is the hash of its own config section (plus the run seed for training stages) and
+of the input hashes of the stages it depends on, so any upstream config change makes every
+downstream stage stale. Markers inside a stage folder:
+
+* ``STARTED.json`` — written when the stage starts: input hash and the upstream run ids.
+* ``DONE.json`` — written only after the stage body returned: ``{stage, hash, run_id,
+  started_at, finished_at, seconds, summary, upstream}``. ``upstream`` maps each dependency to
+  the ``run_id`` of the marker it was built on, so re-running an upstream stage (``--force``)
+  also makes its dependants stale even when no config changed.
+
+The bodies of the stages live elsewhere and are passed in as a registry
+``{stage: callable(StageContext) -> dict | None}``; the returned dict is the marker's summary.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import uuid
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Optional
+
+import torch
+import yaml
+
+from drpose.utils.config import config_hash
+from drpose.utils.io import write_json_atomic, write_text_atomic
+from pipelines.config import PipelineConfig, resolve_device
+
+__all__ = [
+    "STAGES",
+    "DEPENDENCIES",
+    "TRAINING_STAGES",
+    "RunnerError",
+    "JsonlLogger",
+    "StageContext",
+    "StageFn",
+    "run_dir_for",
+    "stage_hashes",
+    "upstream_of",
+    "stage_status",
+    "run_stages",
+    "write_run_config",
+    "read_marker",
+]
+
+STAGES = ["data", "prior", "completion", "deformation", "registration", "evaluate"]
+# Direct dependencies (listed before the stage in STAGES). Transitive ones follow via the hashes.
+DEPENDENCIES: dict[str, tuple[str, ...]] = {
+    "data": (),
+    "prior": ("data",),
+    "completion": ("data",),
+    "deformation": ("data", "prior", "completion"),
+    "registration": ("data", "deformation"),
+    "evaluate": ("data", "completion", "deformation", "registration"),
+}
+TRAINING_STAGES = ("prior", "completion", "deformation", "registration")
+DONE = "DONE.json"
+STARTED = "STARTED.json"
+LOG = "log.jsonl"
+# Files that do not count as resumable output when deciding 'partial'.
+_BOOKKEEPING = {STARTED, LOG}
+
+
+class RunnerError(RuntimeError):
+    """A stage cannot run (unknown stage, missing dependency, no registered body)."""
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, torch.Tensor):
+        return x.item() if x.numel() == 1 else x.tolist()
+    if hasattr(x, "tolist"):  # numpy scalars/arrays
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    return str(x)
+
+
+def _dist() -> tuple[int, bool]:
+    """(rank, initialized) of torch.distributed."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), True
+    return 0, False
+
+
+def _barrier() -> None:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+class JsonlLogger:
+    """Append one JSON object per call to ``path`` (``time`` and ``stage`` added).
+
+    Disabled loggers (non-zero ranks) accept calls and write nothing. ``echo`` (e.g. ``print``)
+    also receives a one-line rendering of each record.
+    """
+
+    def __init__(self, path: str | Path, *, stage: str = "", enabled: bool = True,
+                 echo: Optional[Callable[[str], None]] = None):
+        self.path, self.stage, self.enabled, self.echo = Path(path), stage, enabled, echo
+
+    def __call__(self, event: str = "info", **fields: Any) -> None:
+        if not self.enabled:
+            return
+        rec = {"time": _now(), "stage": self.stage, "event": event, **fields}
+        line = json.dumps(rec, default=_jsonable)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a") as f:
+            f.write(line + "\n")
+        if self.echo is not None:
+            body = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+            self.echo(f"[{self.stage}] {event} {body}".rstrip())
+
+
+@dataclass
+class StageContext:
+    """What a stage body gets.
+
+    ``inputs`` maps every upstream stage (direct and transitive) to its folder; ``resume`` is
+    True when the folder holds partial output of an earlier run with the same inputs (a
+    training body then resumes from its ``last.pt``).
+    """
+
+    stage: str
+    run_dir: Path
+    stage_dir: Path
+    cfg: PipelineConfig
+    device: torch.device
+    log: JsonlLogger
+    inputs: dict[str, Path] = field(default_factory=dict)
+    resume: bool = False
+    rank: int = 0
+
+    @property
+    def section(self) -> Any:
+        """This stage's config section (``cfg.<stage>``)."""
+        return getattr(self.cfg, self.stage)
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+StageFn = Callable[[StageContext], Optional[Mapping[str, Any]]]
+
+
+# --------------------------------------------------------------------------- hashes
+def run_dir_for(cfg: PipelineConfig, root: str | Path = "runs") -> Path:
+    return Path(root) / cfg.name
+
+
+def upstream_of(stage: str) -> list[str]:
+    """All stages ``stage`` depends on, directly or transitively, in STAGES order."""
+    _check_stage(stage)
+    seen: set[str] = set()
+    todo = list(DEPENDENCIES[stage])
+    while todo:
+        d = todo.pop()
+        if d not in seen:
+            seen.add(d)
+            todo.extend(DEPENDENCIES[d])
+    return [s for s in STAGES if s in seen]
+
+
+def stage_hashes(cfg: PipelineConfig) -> dict[str, str]:
+    """Input hash of every stage: own section (+ run seed for training stages) + dependencies'."""
+    out: dict[str, str] = {}
+    for s in STAGES:  # STAGES is topologically ordered
+        payload: dict[str, Any] = {"stage": s, "section": getattr(cfg, s).model_dump(mode="json"),
+                                   "deps": {d: out[d] for d in DEPENDENCIES[s]}}
+        if s != "data":  # the data section has its own seed
+            payload["seed"] = cfg.seed
+        out[s] = config_hash(payload)
+    return out
+
+
+def _check_stage(stage: str) -> None:
+    if stage not in STAGES:
+        raise RunnerError(f"unknown stage '{stage}' (stages: {', '.join(STAGES)})")
+
+
+def read_marker(path: Path) -> Optional[dict]:
+    """A marker's content, or None when absent or unreadable (an unreadable one counts as absent)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _has_output(stage_dir: Path) -> bool:
+    if not stage_dir.is_dir():
+        return False
+    return any(p.name not in _BOOKKEEPING for p in stage_dir.iterdir())
+
+
+def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
+    """Status of every stage: 'done' | 'stale' | 'partial' | 'missing'.
+
+    * done: DONE.json with the current input hash, built on the current markers of its
+      dependencies, which are all done themselves.
+    * stale: DONE.json (or partial output) from other inputs, or a dependency that is not
+      done or was re-run since.
+    * partial: no DONE.json, but STARTED.json with the current inputs and output beside it
+      (a checkpoint, shards): running it resumes.
+    * missing: nothing usable.
+    """
+    run_dir = Path(run_dir)
+    hashes = stage_hashes(cfg)
+    status: dict[str, str] = {}
+    markers: dict[str, Optional[dict]] = {}
+    for s in STAGES:
+        d = run_dir / s
+        done = read_marker(d / DONE)
+        markers[s] = done
+
+        def upstream_ok(m: dict) -> bool:
+            ups = m.get("upstream") or {}
+            return all(status[dep] == "done" and markers[dep] is not None
+                       and ups.get(dep) == markers[dep].get("run_id") for dep in DEPENDENCIES[s])
+
+        if done is not None:
+            status[s] = "done" if done.get("hash") == hashes[s] and upstream_ok(done) else "stale"
+            continue
+        started = read_marker(d / STARTED)
+        if not _has_output(d):
+            status[s] = "missing"
+        elif started is not None and started.get("hash") == hashes[s] and upstream_ok(started):
+            status[s] = "partial"
+        else:
+            status[s] = "stale"
+    return status
+
+
+# --------------------------------------------------------------------------- running
+def write_run_config(cfg: PipelineConfig, run_dir: str | Path) -> Path:
+    """Write ``run_dir/config.yaml`` (resolved, atomic); rewritten only when it changed."""
+    path = Path(run_dir) / "config.yaml"
+    text = "# resolved drpose pipeline config (written by the runner)\n" + yaml.safe_dump(
+        cfg.model_dump(mode="json"), sort_keys=False)
+    try:
+        if path.read_text() == text:
+            return path
+    except OSError:
+        pass
+    write_text_atomic(path, text)
+    return path
+
+
+def _move_aside(stage_dir: Path) -> Optional[Path]:
+    """Keep the previous output of a stage being re-run as ``<stage>.prev`` (one generation)."""
+    if not stage_dir.exists():
+        return None
+    prev = stage_dir.with_name(stage_dir.name + ".prev")
+    if prev.exists():
+        shutil.rmtree(prev)
+    stage_dir.rename(prev)
+    return prev
+
+
+def _device_for(cfg: PipelineConfig) -> torch.device:
+    import os
+
+    dev = resolve_device(cfg.device)
+    if dev.type == "cuda" and "LOCAL_RANK" in os.environ:
+        return torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+    return dev
+
+
+def run_stages(
+    cfg: PipelineConfig,
+    run_dir: str | Path,
+    stages: Iterable[str],
+    force: Iterable[str] = (),
+    registry: Optional[Mapping[str, StageFn]] = None,
+    *,
+    device: Optional[torch.device] = None,
+    echo: Optional[Callable[[str], None]] = None,
+) -> dict[str, str]:
+    """Run ``stages`` (in pipeline order) in ``run_dir``; returns stage -> 'skipped' | 'ran'.
+
+    Done stages are skipped; missing, partial (resumed) and stale ones run; ``force`` re-runs
+    from scratch. A stale or forced stage's old folder is kept as ``<stage>.prev``. The DONE
+    marker is written only when the body returns. A dependency outside ``stages`` must be done.
+    Under torch.distributed every rank runs the bodies (they shard their work by rank), only
+    rank 0 writes files here, and all ranks meet at a barrier around each stage.
+    """
+    run_dir = Path(run_dir)
+    registry = dict(registry or {})
+    wanted = set(stages)
+    for s in wanted:
+        _check_stage(s)
+    force = set(force)
+    for s in force:
+        _check_stage(s)
+    if not force <= wanted:
+        raise RunnerError(f"--force {sorted(force - wanted)}: not among the stages being run {sorted(wanted)}")
+    order = [s for s in STAGES if s in wanted]
+    rank, _ = _dist()
+    main = rank == 0
+    device = device if device is not None else _device_for(cfg)
+
+    status0 = stage_status(run_dir, cfg)
+    unregistered = [s for s in order if s not in registry and (s in force or status0[s] != "done")]
+    if unregistered:
+        raise RunnerError(f"no implementation registered for stage(s) {unregistered}")
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_run_config(cfg, run_dir)
+    _barrier()
+
+    hashes = stage_hashes(cfg)
+    result: dict[str, str] = {}
+    for s in order:
+        _barrier()  # every rank decides on the same state of the markers
+        status = stage_status(run_dir, cfg)
+        if status[s] == "done" and s not in force:
+            result[s] = "skipped"
+            if echo:
+                echo(f"[{s}] done (inputs unchanged), skipped")
+            continue
+        if s not in registry:
+            raise RunnerError(f"no implementation registered for stage '{s}'")
+        for dep in DEPENDENCIES[s]:
+            if status[dep] != "done":
+                raise RunnerError(f"stage '{s}' needs '{dep}', which is {status[dep]}: "
+                                  f"run '{dep}' first (or run all stages)")
+        stage_dir = run_dir / s
+        fresh = s in force or status[s] == "stale"
+        if status[s] == "missing":
+            started = read_marker(stage_dir / STARTED)
+            fresh = started is not None and started.get("hash") != hashes[s]
+        resume = status[s] == "partial" and not fresh
+        markers = {d: read_marker(run_dir / d / DONE) or {} for d in DEPENDENCIES[s]}
+        upstream = {d: m.get("run_id") for d, m in markers.items()}
+        started_at = _now()
+        if main:
+            if fresh:
+                _move_aside(stage_dir)
+            stage_dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(stage_dir / STARTED, {"stage": s, "hash": hashes[s], "started_at": started_at,
+                                                    "upstream": upstream,
+                                                    "section": getattr(cfg, s).model_dump(mode="json")})
+        _barrier()
+        log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None)
+        ctx = StageContext(stage=s, run_dir=run_dir, stage_dir=stage_dir, cfg=cfg, device=device, log=log,
+                           inputs={u: run_dir / u for u in upstream_of(s)}, resume=resume, rank=rank)
+        log("start", hash=hashes[s], resume=resume, fresh=fresh)
+        t0 = time.perf_counter()
+        try:
+            summary = registry[s](ctx)
+        except BaseException as e:
+            log("failed", error=f"{type(e).__name__}: {e}", seconds=time.perf_counter() - t0)
+            raise
+        seconds = time.perf_counter() - t0
+        if summary is not None and not isinstance(summary, Mapping):
+            raise RunnerError(f"stage '{s}' returned {type(summary).__name__}; expected a dict summary or None")
+        summary = json.loads(json.dumps(dict(summary or {}), default=_jsonable))
+        _barrier()
+        if main:
+            write_json_atomic(stage_dir / DONE, {
+                "stage": s, "hash": hashes[s], "run_id": uuid.uuid4().hex, "started_at": started_at,
+                "finished_at": _now(), "seconds": round(seconds, 3), "summary": summary, "upstream": upstream,
+            })
+        log("done", seconds=seconds)
+        result[s] = "ran"
+    _barrier()
+    return result

@@ -1,0 +1,300 @@
+"""drpose.data.shards: sample geometry, resampling, determinism, augmentation, lazy handles, errors.
+
+Most tests use the exact ray-cast fixture (tests/shardfixture.py); one module-scoped dataset
+is rendered by datagen itself to check the real writer's shards read the same way.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+sys.path.insert(0, str(Path(__file__).parent))
+
+import shardfixture  # noqa: E402
+from drpose.data import FrameDataset, InstanceDataset, ShardFormatError, collate_instances  # noqa: E402
+from drpose.data import shards as shards_mod  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def fixture_ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fixture") / "train"
+    info = shardfixture.make_dataset(root, num_frames=6, frames_per_shard=2, seed=4)
+    return root, info
+
+
+@pytest.fixture(scope="module")
+def rendered_ds(tmp_path_factory):
+    """Four frames rendered by datagen from folder meshes (one category 'spray')."""
+    import trimesh
+
+    from datagen.config import DataConfig
+    from datagen.generate import render_split
+
+    base = tmp_path_factory.mktemp("rendered")
+    meshdir = base / "meshes"
+    meshdir.mkdir()
+    trimesh.creation.cylinder(radius=0.3, height=1.0, sections=24).export(meshdir / "a.obj")
+    trimesh.creation.box(extents=(0.5, 0.4, 1.0)).export(meshdir / "b.obj")
+    trimesh.creation.cylinder(radius=0.4, height=0.7, sections=24).export(meshdir / "c.obj")
+    cfg = DataConfig.model_validate({
+        "seed": 1, "frames": {"train": 4}, "frames_per_shard": 2,
+        "camera": {"width": 160, "height": 120, "fx": 144.4, "fy": 144.4, "cx": 79.5, "cy": 59.5},
+        "categories": [{"name": "spray", "source": "folder", "folder": str(meshdir), "up": "+z",
+                        "scale": [0.15, 0.25]}],
+        "meshes": {"val_fraction": 0.0},
+    })
+    render_split(cfg, base / "train", "train", progress=False, log=lambda *a: None)
+    return base / "train"
+
+
+def gt_points(sample: dict, which: str = "nocs") -> torch.Tensor:
+    """s R x_nocs + t for the sample's NOCS (N,3)."""
+    x = sample[which].double()
+    return sample["s"].double() * x @ sample["R"].double().T + sample["t"].double()
+
+
+def check_sample_geometry(s: dict, tol: float = 2e-3) -> None:
+    P = s["points"].double()
+    assert P.shape == (1024, 3) and s["nocs"].shape == (1024, 3)
+    assert (gt_points(s) - P).norm(dim=1).max() < tol  # back-projection lands on the posed NOCS
+    F = s["full_points"].double()
+    assert F.shape[0] <= 6000 and s["full_nocs"].shape == F.shape
+    assert (gt_points(s, "full_nocs") - F).norm(dim=1).max() < tol
+    # the resampled set is drawn from the full set (same coordinates)
+    d = torch.cdist(P, F).min(dim=1).values
+    assert d.max() < 1e-9
+    assert s["model_points"].shape == (1024, 3) and s["model_points"].abs().max() <= 0.5 + 1e-6
+    c, D = s["norm_center"].double(), s["norm_scale"].double()
+    assert torch.allclose(c, P.mean(0), atol=1e-6)
+    assert ((P - c) / D).norm(dim=1).max() == pytest.approx(0.5, abs=1e-5)
+    posed = s["s"].double() * s["model_points"].double() @ s["R"].double().T + s["t"].double()
+    assert torch.allclose(s["complete_points"].double(), (posed - c) / D, atol=1e-5)
+    sRT = s["sRT"].double()
+    assert torch.allclose(sRT[:3, :3], s["s"].double() * s["R"].double(), atol=1e-6)
+    assert torch.allclose(sRT[:3, 3], s["t"].double()) and sRT[3].tolist() == [0, 0, 0, 1]
+
+
+def test_samples_backproject_to_the_posed_nocs(fixture_ds):
+    root, info = fixture_ds
+    ds = InstanceDataset([root])
+    assert ds.categories == ["can", "camera", "mug"]
+    expect = [i for i in info.instances if i["category"] > 0 and i["visible_pixels"] >= 32]
+    assert len(ds) == len(expect) > 5
+    for i in range(len(ds)):
+        s = ds[i]
+        check_sample_geometry(s)
+        desc = ds.describe(i)
+        row = next(e for e in expect if e["shard"] == Path(desc["shard"]).name and e["index"] == desc["instance"]
+                   and e["frame"] == ds.shards[int(s["shard"])].first_frame + int(s["frame"]))
+        assert ds.categories[int(s["category"])] == shardfixture.CATEGORIES[row["category"] - 1]["name"]
+        assert bool(s["handle_visible"]) == row["handle_visible"]
+        assert s["full_points"].shape[0] == min(row["visible_pixels"], 6000)
+        name = ds.categories[int(s["category"])]
+        assert bool(s["symmetric"]) == (name == "can" or (name == "mug" and not row["handle_visible"]))
+
+
+def test_category_selection_and_min_points(fixture_ds):
+    root, info = fixture_ds
+    mugs = InstanceDataset([root], categories=["mug"])
+    assert mugs.categories == ["mug"] and len(mugs) == sum(
+        1 for i in info.instances if i["category"] == 3 and i["visible_pixels"] >= 32)
+    assert all(int(mugs[i]["category"]) == 0 for i in range(len(mugs)))
+    two = InstanceDataset([root, root], categories=["mug", "can"])  # roots concatenate
+    assert len(two) == 2 * len(InstanceDataset([root], categories=["mug", "can"]))
+    strict = InstanceDataset([root], min_points=10**6)
+    assert len(strict) == 0
+    with pytest.raises(ValueError, match=r"categories \['bottle'\] are in none of the datasets"):
+        InstanceDataset([root], categories=["bottle", "mug"])
+
+
+def test_resampling_wrap_padding_and_full_cap(fixture_ds):
+    root, _ = fixture_ds
+    small = min(range(len(InstanceDataset([root]))), key=lambda i: InstanceDataset([root])[i]["full_points"].shape[0])
+    ds = InstanceDataset([root], n_points=8000)
+    s = ds[small]
+    L = s["full_points"].shape[0]
+    assert L < 8000
+    reps = s["points"].reshape(-1, 3)
+    assert torch.equal(reps[:L], s["full_points"])  # all pixels in order, then cyclic repetition
+    assert torch.equal(reps[L:2 * L], s["full_points"][: min(L, 8000 - L)])
+    capped = InstanceDataset([root], n_full_points=50, n_points=20)
+    c = capped[small]
+    assert c["full_points"].shape == (50, 3) and c["points"].shape == (20, 3)
+    assert torch.cdist(c["points"].double(), c["full_points"].double()).min(1).values.max() < 1e-9
+    i = shards_mod.resample_indices(10, 4, np.random.default_rng(0))
+    assert len(set(i.tolist())) == 4 and list(i) == sorted(i)
+    assert shards_mod.resample_indices(3, 7, np.random.default_rng(0)).tolist() == [0, 1, 2, 0, 1, 2, 0]
+
+
+def test_determinism_and_epochs(fixture_ds):
+    root, _ = fixture_ds
+    a, b = InstanceDataset([root], seed=3, n_points=256), InstanceDataset([root], seed=3, n_points=256)
+    for i in (0, len(a) - 1):
+        for k in ("points", "full_points", "model_points", "complete_points"):
+            assert torch.equal(a[i][k], b[i][k])
+    big = max(range(len(a)), key=lambda i: a[i]["full_points"].shape[0])
+    assert a[big]["full_points"].shape[0] > 256  # so `points` is a random subset
+    e0 = a[big]["points"]
+    a.set_epoch(1)
+    assert not torch.equal(a[big]["points"], e0)  # a new random subset each epoch
+    assert not torch.equal(a[0]["model_points"], b[0]["model_points"])
+    a.set_epoch(0)
+    assert torch.equal(a[big]["points"], e0)
+    assert not torch.equal(InstanceDataset([root], seed=4, n_points=256)[big]["points"], e0)
+
+
+def test_augmentation(fixture_ds):
+    root, _ = fixture_ds
+    plain, aug = InstanceDataset([root]), InstanceDataset([root], augment=True)
+    for i in range(len(plain)):
+        p, q = plain[i], aug[i]
+        shift = q["t"].double() - p["t"].double()
+        assert shift.abs().max() <= 0.01 and shift.abs().min() > 0
+        assert torch.equal(p["R"], q["R"]) and torch.equal(p["nocs"], q["nocs"])  # same pixels, same GT
+        # observation = posed NOCS (with the shifted t) + jitter (<= 5 mm per axis) + depth rounding
+        err = (gt_points(q) - q["points"].double()).abs().max()
+        assert err < 0.005 + 2e-3
+        jit = q["points"].double() - p["points"].double() - shift
+        assert jit.abs().max() <= 0.005 + 1e-6 and jit.std() > 2e-4
+        assert torch.allclose(q["sRT"][:3, 3], q["t"])
+
+
+def test_collate_pads_full_points(fixture_ds):
+    root, _ = fixture_ds
+    ds = InstanceDataset([root])
+    items = [ds[i] for i in range(4)]
+    b = collate_instances(items)
+    lens = [it["full_points"].shape[0] for it in items]
+    assert b["points"].shape == (4, 1024, 3) and b["category"].shape == (4,)
+    assert b["full_points"].shape == (4, max(lens), 3) and b["full_lengths"].tolist() == lens
+    for j, L in enumerate(lens):
+        assert torch.equal(b["full_points"][j, :L], items[j]["full_points"])
+        assert b["full_mask"][j].sum() == L and b["full_points"][j, L:].abs().sum() == 0
+
+
+def test_handles_are_lazy_per_process(fixture_ds, monkeypatch):
+    root, _ = fixture_ds
+    ds = InstanceDataset([root])
+    assert ds._files.open_count == 0  # construction reads the tables and closes every file
+    first = ds[0]
+    assert ds._files.open_count == 1
+    h = ds._files.get(int(first["shard"]))
+    real_pid = os.getpid()
+    monkeypatch.setattr(os, "getpid", lambda: real_pid + 1)  # as seen from a forked worker
+    assert ds._files.open_count == 0
+    assert torch.equal(ds[0]["points"], first["points"])
+    assert ds._files.get(int(first["shard"])) is not h  # reopened, the parent's handle untouched
+    monkeypatch.undo()
+    assert h.id.valid  # the parent's handle was not closed by the "child"
+    state = pickle.loads(pickle.dumps(ds))  # spawn workers receive paths only
+    assert state._files.open_count == 0 and torch.equal(state[0]["points"], first["points"])
+
+
+def test_dataloader_workers_match_single_process(fixture_ds):
+    root, _ = fixture_ds
+    ds = InstanceDataset([root], augment=True, seed=2)
+    ds.set_epoch(3)
+    ds[0]  # the parent holds an open handle when the workers fork
+    kw = dict(batch_size=3, shuffle=False, collate_fn=collate_instances)
+    one = list(torch.utils.data.DataLoader(ds, num_workers=0, **kw))
+    two = list(torch.utils.data.DataLoader(ds, num_workers=2, **kw))
+    assert len(one) == len(two)
+    for x, y in zip(one, two):
+        assert x.keys() == y.keys()
+        for k in x:
+            assert torch.equal(x[k], y[k]), k
+
+
+def test_corrupt_and_incomplete_shards_are_named(fixture_ds, tmp_path):
+    src, _ = fixture_ds
+
+    def copy(name):
+        dst = tmp_path / name
+        shutil.copytree(src, dst)
+        return dst
+
+    empty = copy("empty")
+    (empty / "shard-00001.h5").write_bytes(b"")
+    with pytest.raises(ShardFormatError, match=r"empty/shard-00001.h5: not a valid shard: empty file"):
+        InstanceDataset([empty])
+    trunc = copy("trunc")
+    data = (trunc / "shard-00000.h5").read_bytes()
+    (trunc / "shard-00000.h5").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ShardFormatError, match=r"trunc/shard-00000.h5: not a valid shard: cannot open as HDF5"):
+        InstanceDataset([trunc])
+    garbage = copy("garbage")
+    (garbage / "shard-00002.h5").write_bytes(b"\x00garbage" * 100)
+    with pytest.raises(ShardFormatError, match=r"garbage/shard-00002.h5: not a valid shard"):
+        FrameDataset(garbage)
+    nokey = copy("nokey")
+    with shardfixture.edit_shard(nokey, "shard-00001.h5") as h:
+        del h["instances/R"]
+    with pytest.raises(ShardFormatError, match=r"shard-00001.h5: not a valid shard: missing dataset 'instances/R'"):
+        InstanceDataset([nokey])
+    nomodel = copy("nomodel")
+    with shardfixture.edit_shard(nomodel, "shard-00000.h5") as h:
+        key = h["instances/model"].asstr()[0]
+        del h[f"models/{key}"]
+    with pytest.raises(ShardFormatError, match=rf"shard-00000.h5: not a valid shard: instance model '{key}'"):
+        InstanceDataset([nomodel])
+    noattr = copy("noattr")
+    with shardfixture.edit_shard(noattr, "shard-00000.h5") as h:
+        del h.attrs["K"]
+    with pytest.raises(ShardFormatError, match=r"shard-00000.h5: not a valid shard: missing attribute 'K'"):
+        InstanceDataset([noattr])
+    badcat = copy("badcat")
+    with shardfixture.edit_shard(badcat, "shard-00001.h5") as h:
+        h["instances/category"][0] = 9
+    with pytest.raises(ShardFormatError, match=r"shard-00001.h5: not a valid shard: 'instances/category' has ids \[9\]"):
+        InstanceDataset([badcat])
+    gone = copy("gone")
+    (gone / "shard-00002.h5").unlink()
+    with pytest.raises(ShardFormatError, match=r"gone/shard-00002.h5: shard listed in dataset.json is missing"):
+        InstanceDataset([gone])
+    with pytest.raises(ShardFormatError, match=r"dataset.json: no dataset.json"):
+        InstanceDataset([tmp_path / "nowhere"])
+
+
+def test_frame_dataset(fixture_ds):
+    root, info = fixture_ds
+    fd = FrameDataset(root)
+    assert len(fd) == info.num_frames
+    n_inst = 0
+    for i in range(len(fd)):
+        fr = fd[i]
+        assert fr["frame_index"] == i and fr["depth"].dtype == torch.float32
+        with h5py.File(root / fr["shard"], "r") as h:
+            raw = h["depth"][fr["shard_frame"]]
+        assert torch.allclose(fr["depth"], torch.from_numpy(raw.astype(np.float32) / 1000))
+        inst = fr["instances"]
+        expect = [r for r in info.instances if r["frame"] == i and r["category"] > 0]
+        assert inst["index"].tolist() == [r["index"] for r in expect]
+        assert inst["model"] == [r["model"] for r in expect] and (inst["category"] > 0).all()
+        assert inst["sRT"].shape == (len(expect), 4, 4)
+        n_inst += len(expect)
+    assert n_inst > 0
+    all_rows = FrameDataset(root, include_distractors=True, load_color=True, load_nocs=True)
+    assert sum(len(all_rows[i]["instances"]["index"]) for i in range(len(fd))) == sum(
+        1 for r in info.instances if r["frame"] < info.num_frames)
+    assert all_rows[0]["color"].shape == (info.height, info.width, 3)
+
+
+def test_rendered_dataset_reads_the_same_way(rendered_ds):
+    ds = InstanceDataset([rendered_ds])
+    assert ds.categories == ["spray"] and len(ds) > 0
+    for i in range(len(ds)):
+        check_sample_geometry(ds[i])
+    fd = FrameDataset(rendered_ds)
+    assert len(fd) == 4
+    fr = fd[1]
+    k = int(fr["instances"]["index"][0])
+    assert ((fr["mask"] == k) & (fr["depth"] > 0)).sum() == fr["instances"]["visible_pixels"][0]

@@ -1,0 +1,281 @@
+"""RegistrationNet: config presets, shapes, gradients, GT through subsampling, losses, overfit."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+import torch
+
+from drpose.geometry import grid_subsample, random_rotation
+from drpose.models.registration import (
+    RegistrationConfig,
+    RegistrationLossConfig,
+    RegistrationNet,
+    assignment_entropy,
+    coarse_nocs_targets,
+    correspondence_loss,
+    prepare_registration_batch,
+    registration_loss,
+)
+from drpose.models.transformer import sinusoidal_encoding
+from drpose.utils.config import ConfigError
+
+
+def _shape(n: int, seed: int) -> torch.Tensor:
+    """Ellipsoid surface in NOCS units (diagonal about 1)."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.randn(n, 3, generator=g)
+    return v / v.norm(dim=1, keepdim=True) * torch.tensor([0.3, 0.4, 0.2])
+
+
+def _observe(nocs: torch.Tensor, seed: int, s: float = 0.2):
+    """Partial view of a NOCS shape placed in the camera: returns (points, nocs, R, t)."""
+    g = torch.Generator().manual_seed(seed)
+    part = nocs[nocs[:, 0] > -0.1]
+    R = random_rotation(1, g)[0]
+    t = torch.tensor([0.1, -0.05, 0.7]) + 0.05 * torch.randn(3, generator=g)
+    return part @ R.T * s + t, part, R, t
+
+
+@pytest.fixture(scope="module")
+def small_net() -> RegistrationNet:
+    torch.manual_seed(0)
+    return RegistrationNet(RegistrationConfig.preset("small"))
+
+
+# ---------------------------------------------------------------- config
+
+
+def test_presets_and_strict_config():
+    paper = RegistrationConfig.preset("paper")
+    assert (paper.num_kernel_points, paper.base_radius, paper.max_neighbors) == (15, 0.0125, 30)
+    assert paper.grids == [0.01, 0.02, 0.04] and paper.num_layers == 4 and paper.coarse_layer == 2
+    assert (paper.d_model, paper.num_heads, paper.leaky_slope, paper.pe_voxel) == (528, 4, 0.1, 0.01)
+    small = RegistrationConfig.preset("small", d_model=32)
+    assert small.d_model == 32 and small.num_layers == 3
+    with pytest.raises(ConfigError, match="unknown key"):
+        RegistrationConfig.preset("small", d_modle=32)
+    with pytest.raises(ConfigError, match="coarse_layer"):
+        RegistrationConfig.preset("small", coarse_layer=3)
+    with pytest.raises(ConfigError, match="base_radius"):
+        RegistrationConfig.preset("small", base_radius=0.02)
+    with pytest.raises(ValueError, match="unknown registration preset"):
+        RegistrationConfig.preset("huge")
+
+
+def test_sinusoidal_encoding_layout():
+    xyz = torch.tensor([[0.3, -0.2, 0.1]])
+    code = sinusoidal_encoding(xyz, 528)
+    assert code.shape == (1, 528)
+    v = (xyz[0] - torch.tensor([-1.7, -1.8, 0.25])) / 0.01
+    w = torch.exp(-(2.0 * torch.arange(88)) * math.log(10000.0) / 176)
+    assert torch.allclose(code[0, :88], torch.sin(v[0] * w), atol=1e-4)
+    assert torch.allclose(code[0, 88:176], torch.cos(v[0] * w), atol=1e-4)
+    assert torch.allclose(code[0, 352:440], torch.sin(v[2] * w), atol=1e-4)
+    odd = sinusoidal_encoding(xyz, 64)  # 2 * (64 // 6) = 20 per axis, 4 zero channels
+    assert odd.shape == (1, 64) and torch.equal(odd[0, 60:], torch.zeros(4))
+
+
+# ---------------------------------------------------------------- forward
+
+
+def _check_output(out, sources, targets):
+    b = len(sources)
+    assert out.num_instances == b
+    for i in range(b):
+        inst = out.instance(i)
+        n, m = inst["nocs"].shape[0], inst["target_points"].shape[0]
+        assert n >= 1 and inst["assignment"].shape == (n, m) and inst["gamma"].shape == (n,)
+        assert torch.allclose(inst["assignment"].sum(1), torch.ones(n), atol=1e-5)
+        assert torch.allclose(inst["nocs"], inst["gamma"][:, None] * (inst["assignment"] @ inst["target_points"]), atol=1e-5)
+        assert ((inst["gamma"] >= 0.6 - 1e-6) & (inst["gamma"] <= 1.4 + 1e-6)).all()
+        # Matched points are raw input points; coarse points stay inside the raw bbox (metres).
+        assert torch.equal(inst["matched_points"], sources[i][inst["matched_index"]])
+        lo, hi = sources[i].min(0).values, sources[i].max(0).values
+        assert ((inst["source_points"] >= lo - 1e-5) & (inst["source_points"] <= hi + 1e-5)).all()
+        assert (inst["matched_points"] - inst["source_points"]).norm(dim=1).max() < 0.1 * (hi - lo).norm()
+        lo, hi = targets[i].min(0).values, targets[i].max(0).values
+        assert ((inst["target_points"] >= lo - 1e-5) & (inst["target_points"] <= hi + 1e-5)).all()
+    assert not out.source_mask[0, out.source_mask[0].sum() :].any()
+    for name in ("nocs", "assignment", "gamma", "log_assignment"):
+        assert not torch.isnan(getattr(out, name)).any(), name
+
+
+def test_forward_shapes_single_odd_instance(small_net):
+    src, _, _, _ = _observe(_shape(120, 0), 1)
+    src = src[:33]
+    tgt = _shape(101, 2)
+    with torch.no_grad():
+        out = small_net([src], [tgt])
+    _check_output(out, [src], [tgt])
+    # The same single instance given as plain (N, 3) tensors.
+    with torch.no_grad():
+        out2 = small_net(src, tgt)
+    assert torch.allclose(out2.nocs, out.nocs, atol=1e-6)
+
+
+def test_forward_mixed_sizes_and_batch_independence(small_net):
+    sources = [_observe(_shape(n, s), s + 10)[0] for n, s in ((90, 0), (400, 1), (250, 2))]
+    targets = [_shape(m, s + 20) for m, s in ((300, 0), (64, 1), (211, 2))]
+    with torch.no_grad():
+        out = small_net(sources, targets)
+        alone = small_net(sources[1:2], targets[1:2])
+    _check_output(out, sources, targets)
+    # Per-cloud instance norm: an instance's result does not depend on its batch-mates.
+    a, b = out.instance(1), alone.instance(0)
+    for k in ("nocs", "assignment", "gamma", "source_points"):
+        assert torch.allclose(a[k], b[k], atol=1e-4), k
+    # Stacked points with lengths and a prepared batch give the same result.
+    stacked = torch.cat(sources)
+    lengths = torch.tensor([s.shape[0] for s in sources])
+    batch = prepare_registration_batch(stacked, targets, small_net.config, source_lengths=lengths)
+    with torch.no_grad():
+        out3 = small_net(batch.to("cpu"))
+    assert torch.allclose(out3.nocs, out.nocs, atol=1e-6)
+
+
+def test_forward_rejects_bad_input(small_net):
+    tgt = _shape(64, 0)
+    with pytest.raises(ValueError, match="fewer than 32"):
+        small_net([torch.rand(31, 3)], [tgt])
+    with pytest.raises(ValueError, match="NaN"):
+        small_net([torch.full((40, 3), float("nan"))], [tgt])
+    with pytest.raises(ValueError, match="target clouds"):
+        small_net([torch.rand(40, 3), torch.rand(40, 3)], [tgt])
+    with pytest.raises(ValueError, match="degenerate"):
+        small_net([torch.ones(40, 3)], [tgt])
+    with pytest.raises(ValueError, match="last dim 3"):
+        small_net([torch.rand(40, 2)], [tgt])
+
+
+def test_paper_preset_forward_tiny_batch():
+    torch.manual_seed(0)
+    net = RegistrationNet(RegistrationConfig.preset("paper"))
+    src, _, _, _ = _observe(_shape(150, 3), 4)
+    sources = [src[:40], src[40:100]]
+    targets = [_shape(64, 5), _shape(48, 6)]
+    with torch.no_grad():
+        out = net(sources, targets)
+    _check_output(out, sources, targets)
+    assert out.assignment.shape[2] == max(int(m) for m in out.target_mask.sum(1))
+
+
+# ---------------------------------------------------------------- gradients / training
+
+
+def test_gradients_reach_every_parameter(small_net):
+    obs = [_observe(_shape(300, s), s + 30) for s in (0, 1)]
+    targets = [_shape(200, 40), _shape(256, 41)]
+    out = small_net([o[0] for o in obs], targets)
+    gt = coarse_nocs_targets(out, [o[1] for o in obs])
+    small_net.zero_grad()
+    registration_loss(out, gt)["total"].backward()
+    for name, p in small_net.named_parameters():
+        assert p.grad is not None, name
+        assert p.grad.abs().sum() > 0, name
+        assert torch.isfinite(p.grad).all(), name
+    small_net.zero_grad()
+
+
+def test_overfits_one_small_batch():
+    torch.manual_seed(0)
+    net = RegistrationNet(RegistrationConfig.preset("small"))
+    targets = [_shape(300, 50), _shape(250, 51)]
+    obs = [_observe(t, 60 + i) for i, t in enumerate(targets)]
+    batch = net.prepare([o[0] for o in obs], targets)
+    gt = coarse_nocs_targets(batch, [o[1] for o in obs])
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    start, first, last, steps = time.time(), None, None, 0
+    while steps < 300:
+        loss = registration_loss(net(batch), gt)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        steps += 1
+        first = loss.item() if first is None else first
+        last = loss.item()
+        if last <= 0.1 * first:
+            break
+    assert last <= 0.1 * first, (first, last, steps)
+    assert time.time() - start < 45
+
+
+# ---------------------------------------------------------------- ground truth and losses
+
+
+def test_coarse_gt_equals_hand_barycentres(small_net):
+    cfg = small_net.config
+    g = torch.Generator().manual_seed(7)
+    sources = [torch.rand(150, 3, generator=g) * 0.3, torch.rand(80, 3, generator=g) * 0.2 + 1.0]
+    nocs = [torch.randn(150, 3, generator=g), torch.randn(80, 3, generator=g)]
+    targets = [_shape(64, 8), _shape(64, 9)]
+    batch = prepare_registration_batch(sources, targets, cfg)
+    gt = coarse_nocs_targets(batch, nocs)
+    assert cfg.coarse_layer == 1  # one voxel level between raw points and coarse points
+    for i in range(2):
+        # By hand: normalise like the network, group by voxel, average NOCS.
+        x = (sources[i] - batch.source_center[i]) / batch.source_scale[i]
+        origin = torch.floor(x.min(0).values / cfg.base_grid) * cfg.base_grid
+        keys = torch.floor((x - origin) / cfg.base_grid).long()
+        uniq, inv = torch.unique(keys, dim=0, return_inverse=True)
+        cnt = torch.bincount(inv).float()[:, None]
+        bary_x = torch.zeros(len(uniq), 3).index_add_(0, inv, x) / cnt
+        bary_n = torch.zeros(len(uniq), 3).index_add_(0, inv, nocs[i]) / cnt
+        sub, _ = grid_subsample(x, torch.tensor([x.shape[0]]), cfg.base_grid)
+        match = torch.cdist(sub, bary_x).argmin(1)
+        assert torch.allclose(sub, bary_x[match], atol=1e-6)
+        n = sub.shape[0]
+        assert int(batch.pyramid.lengths[1][i]) == n
+        assert torch.allclose(gt[i, :n], bary_n[match], atol=1e-5)
+        assert torch.equal(gt[i, n:], torch.zeros_like(gt[i, n:]))
+    with pytest.raises(ValueError, match="lengths"):
+        coarse_nocs_targets(batch, [nocs[0], nocs[1][:-1]])
+
+
+def test_coarse_gt_consistent_with_known_similarity(small_net):
+    """source = s R target + t with NOCS = target: coarse GT = R^T (coarse - t) / s."""
+    target = _shape(400, 11)
+    R = random_rotation(1, torch.Generator().manual_seed(12))[0]
+    s, t = 0.25, torch.tensor([0.05, 0.1, 0.8])
+    source = target @ R.T * s + t
+    with torch.no_grad():
+        out = small_net([source], [target])
+    gt = coarse_nocs_targets(out, [target])[0, : int(out.source_mask[0].sum())]
+    coarse = out.instance(0)["source_points"]
+    assert torch.allclose(gt, (coarse - t) @ R / s, atol=1e-4)
+    # Coarse targets are the subsampled prior, in NOCS units: same geometry as the GT.
+    assert torch.cdist(gt, out.instance(0)["target_points"]).min(1).values.max() < 0.1
+
+
+def test_correspondence_loss_piecewise_and_entropy():
+    pred = torch.zeros(1, 2, 3)
+    gt = torch.tensor([[[0.05, 0.0, 0.0], [0.3, 0.0, -0.1]]])
+    mask = torch.tensor([[True, True]])
+    # Point 0: 5 * 0.05^2; point 1: (0.3 - 0.05) + 5 * 0.1^2; mean over the two points.
+    expect = (5 * 0.05**2 + (0.25 + 0.05)) / 2
+    assert correspondence_loss(pred, gt, mask).item() == pytest.approx(expect, rel=1e-6)
+    assert correspondence_loss(pred, gt, torch.tensor([[True, False]])).item() == pytest.approx(5 * 0.05**2)
+    # Uniform rows over 4 real targets (a fifth is padding): entropy log 4.
+    log_a = torch.full((1, 2, 5), math.log(0.25))
+    log_a[..., 4] = -math.inf
+    assert assignment_entropy(log_a, mask).item() == pytest.approx(math.log(4), rel=1e-6)
+
+
+def test_registration_loss_components(small_net):
+    obs = _observe(_shape(200, 13), 14)
+    out = small_net([obs[0]], [_shape(128, 15)])
+    gt = coarse_nocs_targets(out, [obs[1]])
+    cfg = RegistrationLossConfig()
+    loss = registration_loss(out, gt, cfg)
+    assert set(loss) == {"corr0", "corr1", "corr", "entropy", "total"}
+    m = out.source_mask
+    assert loss["corr0"].item() == pytest.approx(correspondence_loss(out.nocs_unscaled, gt, m).item(), rel=1e-6)
+    assert loss["corr1"].item() == pytest.approx(correspondence_loss(out.nocs, gt, m).item(), rel=1e-6)
+    assert loss["corr"].item() == pytest.approx(0.6 * loss["corr0"].item() + 0.4 * loss["corr1"].item(), rel=1e-6)
+    assert loss["total"].item() == pytest.approx(loss["corr"].item() + 1e-4 * loss["entropy"].item(), rel=1e-6)
+    # Before training A is spread out: entropy close to log(number of coarse targets).
+    assert 0 < loss["entropy"].item() <= math.log(int(out.target_mask.sum())) + 1e-4
+    with pytest.raises(ValueError, match="coarse_gt"):
+        registration_loss(out, gt[:, :-1])

@@ -1,0 +1,199 @@
+"""pipelines.runner (skip / stale / force / partial / status) with dummy stages, and the config."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from drpose.utils.config import ConfigError
+from pipelines.config import PipelineConfig, ScheduleConfig, load_pipeline_config, lr_factor
+from pipelines.runner import (
+    DEPENDENCIES,
+    STAGES,
+    RunnerError,
+    read_marker,
+    run_stages,
+    stage_hashes,
+    stage_status,
+    upstream_of,
+)
+
+
+class Recorder:
+    """Dummy stage bodies: record calls and contexts, write an output file."""
+
+    def __init__(self, fail: set[str] | None = None, checkpoint: set[str] | None = None):
+        self.calls: list[str] = []
+        self.ctx: dict = {}
+        self.fail = fail or set()
+        self.checkpoint = checkpoint or set()
+
+    def registry(self):
+        return {s: (lambda ctx, s=s: self.body(s, ctx)) for s in STAGES}
+
+    def body(self, stage, ctx):
+        self.calls.append(stage)
+        self.ctx[stage] = ctx
+        assert ctx.stage == stage and ctx.stage_dir.is_dir()
+        if stage in self.checkpoint:
+            (ctx.stage_dir / "last.pt").write_bytes(b"ckpt")
+        if stage in self.fail:
+            raise RuntimeError(f"{stage} exploded")
+        (ctx.stage_dir / "out.txt").write_text(stage)
+        ctx.log("work", value=1.5)
+        return {"stage": stage, "metric": torch.tensor(0.25)}
+
+
+def config(**over) -> PipelineConfig:
+    base = {"name": "unit", "seed": 1, "device": "cpu"}
+    base.update(over)
+    return PipelineConfig.model_validate(base)
+
+
+def test_first_run_then_everything_skipped(tmp_path):
+    cfg, rec = config(), Recorder()
+    run_dir = tmp_path / "runs" / "unit"
+    assert set(stage_status(run_dir, cfg).values()) == {"missing"}
+    res = run_stages(cfg, run_dir, STAGES, registry=rec.registry())
+    assert res == {s: "ran" for s in STAGES} and rec.calls == STAGES
+    assert stage_status(run_dir, cfg) == {s: "done" for s in STAGES}
+    hashes = stage_hashes(cfg)
+    for s in STAGES:
+        m = read_marker(run_dir / s / "DONE.json")
+        assert m["hash"] == hashes[s] and m["summary"] == {"stage": s, "metric": 0.25} and m["seconds"] >= 0
+        assert set(m["upstream"]) == set(DEPENDENCIES[s])
+        events = [json.loads(x)["event"] for x in (run_dir / s / "log.jsonl").read_text().splitlines()]
+        assert events == ["start", "work", "done"]
+    # the resolved config round-trips through the loader
+    again = load_pipeline_config(run_dir / "config.yaml")
+    assert again == cfg
+    # context: transitive upstream folders, device
+    ctx = rec.ctx["evaluate"]
+    assert set(ctx.inputs) == {"data", "prior", "completion", "deformation", "registration"}
+    assert ctx.inputs["prior"] == run_dir / "prior" and ctx.device == torch.device("cpu")
+    assert ctx.section == cfg.evaluate and not ctx.resume
+
+    rec2 = Recorder()
+    assert run_stages(cfg, run_dir, STAGES, registry=rec2.registry()) == {s: "skipped" for s in STAGES}
+    assert rec2.calls == []
+
+
+def test_upstream_change_makes_downstream_stale(tmp_path):
+    cfg, rec = config(), Recorder()
+    run_stages(cfg, tmp_path, STAGES, registry=rec.registry())
+    changed = config(prior={"train": {"lr": 3e-4}})
+    st = stage_status(tmp_path, changed)
+    assert st == {"data": "done", "prior": "stale", "completion": "done", "deformation": "stale",
+                  "registration": "stale", "evaluate": "stale"}
+    rec2 = Recorder()
+    res = run_stages(changed, tmp_path, STAGES, registry=rec2.registry())
+    assert rec2.calls == ["prior", "deformation", "registration", "evaluate"]
+    assert res["data"] == res["completion"] == "skipped"
+    assert (tmp_path / "prior.prev" / "out.txt").exists()  # the old output is kept, one generation
+    assert stage_status(tmp_path, changed) == {s: "done" for s in STAGES}
+    # seed affects training stages, not data; device affects nothing
+    assert stage_status(tmp_path, changed.model_copy(update={"device": "auto"})) == {s: "done" for s in STAGES}
+    st = stage_status(tmp_path, config(prior={"train": {"lr": 3e-4}}, seed=2))
+    assert st["data"] == "done" and all(st[s] == "stale" for s in STAGES[1:])
+
+
+def test_force_reruns_stage_and_its_dependants(tmp_path):
+    cfg = config()
+    run_stages(cfg, tmp_path, STAGES, registry=Recorder().registry())
+    rec = Recorder()
+    res = run_stages(cfg, tmp_path, STAGES, force={"completion"}, registry=rec.registry())
+    # same config, but a re-run upstream result invalidates what was built on it
+    assert rec.calls == ["completion", "deformation", "registration", "evaluate"]
+    assert res["prior"] == "skipped"
+    rec = Recorder()
+    run_stages(cfg, tmp_path, ["prior"], force={"prior"}, registry=rec.registry())
+    assert rec.calls == ["prior"]
+    st = stage_status(tmp_path, cfg)
+    assert st["prior"] == "done" and st["deformation"] == st["registration"] == st["evaluate"] == "stale"
+
+
+def test_failed_stage_is_partial_and_resumes(tmp_path):
+    cfg = config()
+    rec = Recorder(fail={"prior"}, checkpoint={"prior"})
+    with pytest.raises(RuntimeError, match="prior exploded"):
+        run_stages(cfg, tmp_path, STAGES, registry=rec.registry())
+    assert rec.calls == ["data", "prior"]
+    assert not (tmp_path / "prior" / "DONE.json").exists()
+    st = stage_status(tmp_path, cfg)
+    assert st["data"] == "done" and st["prior"] == "partial" and st["deformation"] == "missing"
+    log = [json.loads(x) for x in (tmp_path / "prior" / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["event"] == "failed" and "exploded" in log[-1]["error"]
+
+    rec = Recorder()
+    run_stages(cfg, tmp_path, STAGES, registry=rec.registry())
+    assert rec.calls == STAGES[1:]
+    assert rec.ctx["prior"].resume and (tmp_path / "prior" / "last.pt").exists()  # kept for resuming
+    assert not rec.ctx["completion"].resume
+
+
+def test_partial_with_changed_config_starts_fresh(tmp_path):
+    cfg = config()
+    with pytest.raises(RuntimeError):
+        run_stages(cfg, tmp_path, ["data", "prior"], registry=Recorder(fail={"prior"}, checkpoint={"prior"}).registry())
+    changed = config(prior={"points": 512})
+    assert stage_status(tmp_path, changed)["prior"] == "stale"
+    rec = Recorder()
+    run_stages(changed, tmp_path, ["data", "prior"], registry=rec.registry())
+    assert rec.calls == ["prior"] and not rec.ctx["prior"].resume
+    assert not (tmp_path / "prior" / "last.pt").exists() and (tmp_path / "prior.prev" / "last.pt").exists()
+
+
+def test_errors(tmp_path):
+    cfg = config()
+    with pytest.raises(RunnerError, match="stage 'deformation' needs 'data', which is missing"):
+        run_stages(cfg, tmp_path, ["deformation"], registry=Recorder().registry())
+    with pytest.raises(RunnerError, match="unknown stage 'trian'"):
+        run_stages(cfg, tmp_path, ["trian"], registry=Recorder().registry())
+    with pytest.raises(RunnerError, match="not among the stages being run"):
+        run_stages(cfg, tmp_path, ["data"], force={"prior"}, registry=Recorder().registry())
+    rec = Recorder()
+    with pytest.raises(RunnerError, match=r"no implementation registered for stage\(s\) \['evaluate'\]"):
+        run_stages(cfg, tmp_path, STAGES, registry={k: v for k, v in rec.registry().items() if k != "evaluate"})
+    assert rec.calls == []  # nothing ran before the check
+    bad = {s: (lambda ctx: 42) for s in STAGES}
+    with pytest.raises(RunnerError, match="returned int"):
+        run_stages(cfg, tmp_path, ["data"], registry=bad)
+    assert stage_status(tmp_path, cfg)["data"] != "done"
+
+
+def test_dependency_graph():
+    assert upstream_of("evaluate") == ["data", "prior", "completion", "deformation", "registration"]
+    assert upstream_of("completion") == ["data"]
+    for s, deps in DEPENDENCIES.items():
+        assert all(STAGES.index(d) < STAGES.index(s) for d in deps)
+
+
+# ---------------------------------------------------------------------------- config
+def test_config_file_errors_and_defaults(tmp_path):
+    p = tmp_path / "exp1.yaml"
+    p.write_text("seed: 3\nprior:\n  train:\n    lrr: 0.1\n")
+    with pytest.raises(ConfigError, match=r"exp1.yaml: prior.train.lrr: unknown key"):
+        load_pipeline_config(p)
+    p.write_text("seed: 3\ndeformation: {train: {steps: 10, schedule: {kind: step, milestones: [0.5], factors: []}}}\n")
+    with pytest.raises(ConfigError, match=r"exp1.yaml: deformation.train.schedule"):
+        load_pipeline_config(p)
+    p.write_text("seed: 3\ndata: {frames: {train: 4}}\nregistration: {scaling_factors: false}\n")
+    cfg = load_pipeline_config(p)
+    assert cfg.name == "exp1" and cfg.data.frames == {"train": 4} and not cfg.registration.scaling_factors
+    # reference optimisers (spec §7)
+    assert cfg.deformation.train.optimizer == "adam" and cfg.deformation.train.batch_size == 24
+    assert cfg.completion.train.optimizer == "adamw" and cfg.completion.train.lr == 5e-4
+    assert cfg.registration.train.optimizer == "sgd" and cfg.registration.train.momentum == 0.93
+    assert cfg.deformation.completion_categories == ["bottle", "bowl", "camera", "can"]
+    assert cfg.evaluate.masks == "gt"
+
+
+def test_lr_factor_kinds():
+    step = ScheduleConfig(kind="step", milestones=[0.0, 1 / 3, 2 / 3], factors=[1.0, 0.6, 0.3])
+    assert [lr_factor(k, step, 90) for k in (0, 29, 30, 59, 60, 89)] == [1.0, 1.0, 0.6, 0.6, 0.3, 0.3]
+    lam = ScheduleConfig(kind="lambda", gamma=0.5, every=0.1, min_factor=0.2)
+    assert [lr_factor(k, lam, 100) for k in (0, 9, 10, 25, 99)] == [1.0, 1.0, 0.5, 0.25, 0.2]
+    exp = ScheduleConfig(kind="exp", gamma=0.5, every=0.5)
+    assert lr_factor(25, exp, 100) == pytest.approx(0.5**0.5)
+    assert lr_factor(7, ScheduleConfig(), 10) == 1.0
