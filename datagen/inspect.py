@@ -202,7 +202,8 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
                             (int(tab["index"][j]), float(tab["s"][j]), tab["R"][j], tab["t"][j], tab["size"][j])
                             for j in rows
                         ]
-                        img = frame_montage(h["color"][i], h["depth"][i], h["mask"][i], h["nocs"][i].astype(np.float32), K, poses)
+                        nocs = h["nocs"][i].astype(np.float32)
+                        img = frame_montage(h["color"][i], h["depth"][i], h["mask"][i], nocs, K, poses)
                         path = out / f"frame-{g:06d}.png"
                         with atomic_path(path, suffix=".png") as tmp:
                             Image.fromarray(img).save(tmp, format="PNG")

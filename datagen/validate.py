@@ -33,7 +33,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -50,6 +50,7 @@ __all__ = [
     "ValidationReport",
     "check_frame",
     "check_manifest",
+    "fit_uncertainty",
     "load_manifest",
     "parse_frames",
     "sha256_file",
@@ -66,14 +67,20 @@ class DatasetError(ValueError):
 class Tolerances:
     """Thresholds of the content checks (metres, degrees, fractions).
 
-    The pose tolerances are ~10x what uint16-millimetre depth rounding costs an Umeyama
-    fit on >= 50 pixels (rounding noise 0.29 mm rms), and half the smallest error the
-    checks must catch (1 deg, 2 mm, 1 %).
+    Pose: the stored s, R, t must match the Umeyama fit within ``rotation_deg``,
+    ``translation_m``, ``scale_rel`` -- half the smallest error the check must catch
+    (1 deg, 2 mm, 1 %), and several times what uint16-millimetre depth rounding (0.29 mm
+    rms) costs a fit on a few hundred pixels. Where the fit itself is less certain than
+    that (few pixels, a thin or flat visible patch, depth noise) each tolerance widens to
+    ``pose_sigmas`` standard deviations of the fit, estimated from its residual (see
+    :func:`fit_uncertainty`), so a correct dataset never fails on noise.
     """
 
     rotation_deg: float = 0.5
     translation_m: float = 0.001
     scale_rel: float = 0.005
+    pose_sigmas: float = 6.0
+    max_residual_m: float = 0.001  # fit residual rms without depth noise (rounding alone: 0.29 mm)
     min_pose_pixels: int = 50  # below this a fit is too noisy to judge the pose
     nocs_slack: float = 1e-3  # float16 rounding near 0.5 is 2.4e-4-4.9e-4 (1-2 ulp)
     surface_factor: float = 3.0  # x mean model point spacing, see surface_threshold
@@ -85,7 +92,7 @@ class Tolerances:
     projection_dilate_px: int = 1
     rotation_orthonormal_tol: float = 1e-6
     size_diag_tol: float = 0.01  # NOCS size is the tight bbox: its diagonal is 1
-    size_points_slack: float = 1e-3  # model points may not stick out of ``size``
+    size_points_slack: float = 1e-3  # model points may not stick out of the box ``size``
 
 
 @dataclass
@@ -250,16 +257,24 @@ def _manifest_problems(meta: dict[str, Any]) -> tuple[list[str], bool]:
         files.add(f)
         if not (_is_int(sh["frames"]) and 1 <= sh["frames"] <= meta["frames_per_shard"]):
             p.append(f"{where} ({f}): frames {sh['frames']!r} not in 1..frames_per_shard={meta['frames_per_shard']}")
-        if sh["first_frame"] != expect_first:
-            p.append(f"{where} ({f}): first_frame {sh['first_frame']!r}, expected {expect_first} (shards are contiguous)")
+        ff = sh["first_frame"]
+        if meta["complete"] and ff != expect_first:
+            p.append(f"{where} ({f}): first_frame {ff!r}, expected {expect_first} (shards are contiguous)")
+        elif not meta["complete"] and not (_is_int(ff) and ff >= expect_first and ff % meta["frames_per_shard"] == 0):
+            p.append(f"{where} ({f}): first_frame {ff!r} is not an ascending multiple of frames_per_shard")
         if _is_int(sh["frames"]):
-            expect_first = (sh["first_frame"] if _is_int(sh["first_frame"]) else expect_first) + sh["frames"]
+            expect_first = (ff if _is_int(ff) else expect_first) + sh["frames"]
+            if not meta["complete"] and _is_int(ff) and sh["frames"] != min(meta["frames_per_shard"], meta["num_frames"] - ff):
+                p.append(f"{where} ({f}): frames {sh['frames']} does not fit first_frame {ff} and num_frames")
         if not (isinstance(sh["sha256"], str) and re.fullmatch(r"[0-9a-f]{64}", sh["sha256"])):
             p.append(f"{where} ({f}): sha256 is not 64 lowercase hex digits")
     if meta["complete"] and expect_first != meta["num_frames"]:
         p.append(f"{dj}: shards hold {expect_first} frames but num_frames is {meta['num_frames']}")
     if not meta["complete"]:
-        p.append(f"{dj}: complete is false (generation did not finish; rerun drpose-data generate to resume)")
+        p.append(
+            f"{dj}: complete is false ({len(meta['shards'])} shards listed; other partitions pending or rendering "
+            "interrupted: rerun drpose-data render to finish)"
+        )
     for key, m in meta["models"].items():
         if not isinstance(m, dict) or not {"category", "source", "split"} <= set(m):
             p.append(f"{dj}: models[{key!r}] must have category, source, split")
@@ -334,8 +349,38 @@ def surface_threshold(points: np.ndarray, factor: float = 3.0, floor: float = 1e
     return max(factor * float(d[:, 1].mean()), floor)
 
 
+def fit_uncertainty(dst: np.ndarray, residual_rms: float, lever: float) -> tuple[float, float, float]:
+    """First-order standard deviations of an Umeyama fit's rotation, translation, scale.
+
+    With per-point noise sigma on N target points of covariance C (eigenvalues
+    l1 <= l2 <= l3), the rotation's information about its worst axis is N (l1 + l2) /
+    sigma^2, the scale's (relative) N (l1 + l2 + l3) / sigma^2, and the translation is the
+    centroid's error sigma / sqrt(N) plus the rotation's and scale's errors times the lever
+    arm from the centroid to the NOCS origin. sigma is taken as the residual's full rms norm
+    (conservative: depth rounding and sensor noise lie mostly along the viewing ray, so
+    the per-axis noise can be as large as that).
+
+    Args:
+        dst: (N, 3) target points (metres). residual_rms: rms residual norm of the fit.
+        lever: |s R mean(src)|, metres.
+
+    Returns:
+        (rotation std in radians, translation std in metres, relative scale std).
+        A collinear patch gives an infinite rotation std (unresolvable, not a failure).
+    """
+    n = len(dst)
+    c = dst - dst.mean(0)
+    lam = np.clip(np.linalg.eigvalsh(c.T @ c / n), 0.0, None)
+    sigma = float(residual_rms)
+    rot = sigma / math.sqrt(n * (lam[0] + lam[1])) if lam[0] + lam[1] > 0 else math.inf
+    scale = sigma / math.sqrt(n * lam.sum()) if lam.sum() > 0 else math.inf
+    return rot, sigma / math.sqrt(n) + (rot + scale) * lever, scale
+
+
 @dataclass
 class ModelRecord:
+    """A shard's model: complete NOCS points, a KD-tree over them, the surface threshold."""
+
     points: np.ndarray  # (P, 3) float64
     category: str
     tree: Any = None
@@ -344,6 +389,8 @@ class ModelRecord:
 
 @dataclass
 class InstanceRecord:
+    """One row of a shard's instance table (``row`` = its position in the table)."""
+
     row: int
     index: int
     category: int
@@ -354,7 +401,12 @@ class InstanceRecord:
     visible_pixels: int
 
     def label(self, categories: list[str]) -> str:
-        name = categories[self.category - 1] if 1 <= self.category <= len(categories) else "distractor"
+        if self.category == 0:
+            name = "distractor"
+        elif 1 <= self.category <= len(categories):
+            name = categories[self.category - 1]
+        else:
+            name = f"category {self.category}?"
         return f"instance {self.index} (row {self.row}, {name}, model {self.model})"
 
 
@@ -386,6 +438,7 @@ def check_frame(
     categories: list[str],
     tol: Tolerances,
     count: Callable[[str], None] = lambda key: None,
+    depth_noise: bool = False,
 ) -> list[str]:
     """All content checks of one frame; returns failure messages (without shard prefix).
 
@@ -395,6 +448,9 @@ def check_frame(
         instances: the frame's rows of the instance table.
         K: (3, 3). models: key -> model (points, KD-tree, surface threshold).
         count: called with a counter name for every check run (statistics).
+        depth_noise: the dataset has sensor noise on depth (config noise.enabled): mask
+            pixels may then lack depth (dropout, holes) and the fit residual is not
+            bounded by rounding alone.
     """
     import torch
 
@@ -405,7 +461,9 @@ def check_frame(
     has_depth = depth_m > 0
     fg = mask > 0
     bad = fg & ~has_depth
-    if bad.any():
+    if depth_noise:
+        count("mask_depth_skipped_noise")
+    elif bad.any():
         out.append(f"{int(bad.sum())} mask pixels (mask > 0) have no depth, {_first_pixel(bad)}")
     finite = np.all(np.isfinite(nocs), axis=-1)
     if not finite.all():
@@ -447,15 +505,24 @@ def check_frame(
                 dt = float(np.linalg.norm(t_fit.numpy() - inst.t))
                 ds = abs(float(s_fit) / inst.s - 1.0)
                 resid = float((s_fit * src @ R_fit.T + t_fit - pts).norm(dim=-1).square().mean().sqrt())
+                lever = float((s_fit * R_fit @ src.mean(0)).norm())
+                sd_rot, sd_t, sd_s = fit_uncertainty(pts.numpy(), resid, lever)
+                z = tol.pose_sigmas
+                tol_rot = max(tol.rotation_deg, z * math.degrees(sd_rot))
+                tol_t = max(tol.translation_m, z * sd_t)
+                tol_s = max(tol.scale_rel, z * sd_s)
                 fit = f"(Umeyama fit of NOCS to depth on {n} pixels, residual {resid * 1e3:.2f} mm)"
-                if rot > tol.rotation_deg:
-                    out.append(f"{lab}: rotation differs from depth+NOCS by {rot:.3f} deg > {tol.rotation_deg} {fit}")
-                if dt > tol.translation_m:
+                if rot > tol_rot:
+                    out.append(f"{lab}: rotation differs from depth+NOCS by {rot:.3f} deg > {tol_rot:.3f} deg {fit}")
+                if dt > tol_t:
+                    out.append(f"{lab}: translation differs from depth+NOCS by {dt * 1e3:.3f} mm > {tol_t * 1e3:.3f} mm {fit}")
+                if ds > tol_s:
+                    out.append(f"{lab}: scale differs from depth+NOCS by {ds * 100:.3f} % > {tol_s * 100:.3f} % {fit}")
+                if not depth_noise and resid > tol.max_residual_m:
                     out.append(
-                        f"{lab}: translation differs from depth+NOCS by {dt * 1e3:.3f} mm > {tol.translation_m * 1e3:g} mm {fit}"
+                        f"{lab}: NOCS and depth are not related by one similarity: fit residual {resid * 1e3:.2f} mm "
+                        f"> {tol.max_residual_m * 1e3:g} mm without depth noise"
                     )
-                if ds > tol.scale_rel:
-                    out.append(f"{lab}: scale differs from depth+NOCS by {ds * 100:.3f} % > {tol.scale_rel * 100:g} % {fit}")
         else:
             count("pose_skipped_small")
         if model is None:
@@ -557,9 +624,11 @@ def _rigid_problems(R: np.ndarray, tol: float) -> np.ndarray:
 def _check_structure(h, name: str, entry: dict, meta: dict, rep: ValidationReport, tol: Tolerances):
     """Attributes, keys/shapes/dtypes and instance tables of one open shard.
 
-    Returns (instances by frame, models) if content checks can run, else None.
+    Returns (instances by frame index, models by key, K, depth_unit) if the content checks
+    can run, else None (the reasons are already in ``rep``).
     """
     import h5py
+    from scipy.spatial import cKDTree
 
     W, H = meta["image_size"]
     N = entry["frames"]
@@ -574,7 +643,8 @@ def _check_structure(h, name: str, entry: dict, meta: dict, rep: ValidationRepor
             continue
         got = attrs[key]
         if not _attr_equal(got, want):
-            rep.fail(f"{name}: attribute {key} = {got!r}, expected {want!r} (from dataset.json)")
+            shown = got.tolist() if isinstance(got, np.generic | np.ndarray) else got
+            rep.fail(f"{name}: attribute {key} = {shown!r}, expected {want!r} (from dataset.json)")
     K = None
     try:
         K = np.asarray(attrs["K"], np.float64)
@@ -620,11 +690,9 @@ def _check_structure(h, name: str, entry: dict, meta: dict, rep: ValidationRepor
     if rep.failures_total > fails_before:
         return None  # shapes are wrong: value checks would only repeat the same news
 
-    if "frame_index" in h:
-        fi = h["frame_index"][()]
-        exp = np.arange(entry["first_frame"], entry["first_frame"] + N)
-        if not np.array_equal(fi, exp):
-            rep.fail(f"{name}: frame_index is not {entry['first_frame']}..{entry['first_frame'] + N - 1}")
+    fi = h["frame_index"][()]
+    if not np.array_equal(fi, np.arange(entry["first_frame"], entry["first_frame"] + N)):
+        rep.fail(f"{name}: frame_index is not {entry['first_frame']}..{entry['first_frame'] + N - 1}")
     cp = h["camera_pose"][()]
     bad = _rigid_problems(cp[:, :3, :3], 1e-6) | ~np.all(np.isclose(cp[:, 3], [0, 0, 0, 1]), axis=1)
     for i in np.nonzero(bad)[0]:
@@ -668,9 +736,8 @@ def _check_structure(h, name: str, entry: dict, meta: dict, rep: ValidationRepor
                 rep.fail(f"{where}: missing attribute '{req}'")
         if key not in meta["models"]:
             rep.fail(f"{where}: not listed in dataset.json models")
-        from scipy.spatial import cKDTree
-
-        models[key] = ModelRecord(pts, str(a.get("category", "")), cKDTree(pts), surface_threshold(pts, tol.surface_factor, tol.surface_floor))
+        thr = surface_threshold(pts, tol.surface_factor, tol.surface_floor)
+        models[key] = ModelRecord(pts, str(a.get("category", "")), cKDTree(pts), thr)
 
     seen: set[tuple[int, int]] = set()
     bad_R = _rigid_problems(R, tol.rotation_orthonormal_tol)
@@ -702,9 +769,9 @@ def _check_structure(h, name: str, entry: dict, meta: dict, rep: ValidationRepor
         elif abs(np.linalg.norm(sz) - 1.0) > tol.size_diag_tol:
             problems.append(f"size {np.round(sz, 4).tolist()} has diagonal {np.linalg.norm(sz):.4f}, expected 1")
         elif inst.model in models:
-            ext = np.ptp(models[inst.model].points, axis=0)
+            ext = 2.0 * np.abs(models[inst.model].points).max(axis=0)  # size is the origin-centred box
             if np.any(ext > sz + tol.size_points_slack):
-                problems.append(f"model points span {np.round(ext, 4).tolist()}, more than size {np.round(sz, 4).tolist()}")
+                problems.append(f"model points reach 2 max|x| = {np.round(ext, 4).tolist()}, beyond size {np.round(sz, 4).tolist()}")
         if 1 <= cat[j] <= len(cats) and cats[cat[j] - 1] != "mug" and not handle[j]:
             problems.append("handle_visible is false for a category without a handle")
         if vis[j] < 0:
@@ -757,9 +824,18 @@ def validate_dataset(
         rep.fail(p)
     if fatal:
         return rep
-    shards = [s for s in meta["shards"] if isinstance(s, dict) and isinstance(s.get("file"), str) and SHARD_RE.match(s["file"])]
+    shards = [
+        s for s in meta["shards"] if isinstance(s, dict) and isinstance(s.get("file"), str) and SHARD_RE.match(s["file"])
+    ]
     selected = parse_frames(frames, int(meta["num_frames"]))
     cats = [c["name"] for c in meta["categories"]]
+    noise_cfg = meta["config"].get("noise") if isinstance(meta["config"], dict) else None
+    depth_noise = bool(isinstance(noise_cfg, dict) and noise_cfg.get("enabled", False))
+    if depth_noise:
+        rep.warnings.append(
+            "depth noise is enabled (config noise.enabled): mask pixels without depth are allowed and pose "
+            "tolerances widen with the fit residual"
+        )
 
     listed = {s["file"] for s in shards}
     for p in sorted(root.glob("shard-*.h5")):
@@ -786,16 +862,32 @@ def validate_dataset(
             except OSError as e:
                 rep.fail(f"{name}: cannot read: {e}")
                 continue
+            side = path.with_name(path.name + ".sha256")  # the writer's cache of the digest
+            if side.is_file():
+                try:
+                    side_digest = side.read_text().strip()
+                except OSError:
+                    side_digest = ""
+                if side_digest != entry["sha256"]:
+                    rep.fail(f"{name}: sidecar {side.name} disagrees with dataset.json's sha256")
             if digest != entry["sha256"]:
-                rep.fail(f"{name}: sha256 {digest[:12]}... does not match dataset.json {entry['sha256'][:12]}... (file changed or corrupt)")
+                # Not opened: the HDF5 library can hang or crash on arbitrary corruption.
+                rep.fail(
+                    f"{name}: sha256 {digest[:12]}... does not match dataset.json {entry['sha256'][:12]}... "
+                    "(file changed or corrupt; not opened, regenerate it)"
+                )
+                bar.update(int(np.sum((selected >= entry["first_frame"]) & (selected < entry["first_frame"] + entry["frames"]))))
+                continue
             picks = selected[(selected >= entry["first_frame"]) & (selected < entry["first_frame"] + entry["frames"])]
-            _validate_shard(path, name, entry, meta, cats, picks, rep, tol, bar, h5py)
+            _validate_shard(path, name, entry, meta, cats, picks, rep, tol, bar, depth_noise)
     finally:
         bar.close()
     return rep
 
 
-def _validate_shard(path, name, entry, meta, cats, picks, rep, tol, bar, h5py) -> None:
+def _validate_shard(path, name, entry, meta, cats, picks, rep, tol, bar, depth_noise: bool) -> None:
+    import h5py
+
     try:
         h = h5py.File(path, "r")
     except Exception as e:  # any h5py/HDF5 failure means the file is not a readable shard
@@ -828,7 +920,9 @@ def _validate_shard(path, name, entry, meta, cats, picks, rep, tol, bar, h5py) -
                 continue
             rep.count("frames")
             try:
-                msgs = check_frame(depth, mask, nocs, by_frame.get(i, []), K, models, cats, tol, count=rep.count)
+                msgs = check_frame(
+                    depth, mask, nocs, by_frame.get(i, []), K, models, cats, tol, count=rep.count, depth_noise=depth_noise
+                )
             except Exception as e:  # values so broken that a check itself failed: still one line
                 msgs = [f"checks could not run ({type(e).__name__}: {e})"]
             for m in msgs:

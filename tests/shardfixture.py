@@ -56,8 +56,10 @@ class Shape:
         return lo, hi
 
     def size(self) -> np.ndarray:
+        """NOCS size: extents of the origin-centred box, 2 max|x| per axis (SPD's
+        convention; the tight extents for shapes whose bbox is centred at the origin)."""
         lo, hi = self.bbox()
-        return hi - lo
+        return 2.0 * np.maximum(np.abs(lo), np.abs(hi))
 
 
 def can_shape(key: str, q: float) -> Shape:
@@ -72,11 +74,11 @@ def camera_shape(key: str, ext: tuple[float, float, float]) -> Shape:
 
 
 def mug_shape(key: str, q: float, p: float) -> Shape:
-    """Body cylinder on the y axis plus a box handle toward +x of width p r.
+    """Body cylinder on the y axis (the origin) plus a box handle toward +x of width p r.
 
-    bbox x in [-r, r + p r]; diag^2 = r^2 ((2 + p)^2 + 4 q^2 + 4) = 1.
+    bbox x in [-r, r + p r]; the origin-centred box has diag^2 = r^2 (4 (1 + p)^2 + 4 q^2 + 4) = 1.
     """
-    r = 1.0 / math.sqrt((2.0 + p) ** 2 + 4.0 * q * q + 4.0)
+    r = 1.0 / math.sqrt(4.0 * (1.0 + p) ** 2 + 4.0 * q * q + 4.0)
     h = q * r
     body = Prim("cyl", (0.0, 0.0, 0.0), (r, h, r))
     # The handle starts 0.1 r inside the body so the union is one closed solid.
@@ -396,8 +398,16 @@ def make_dataset(
     points_per_model: int = 2048,
     nocs_dtype=np.float16,
     split: str = "train",
+    depth_noise: float = 0.0,
+    dropout: float = 0.0,
 ) -> FixtureInfo:
-    """Write a complete fixture dataset into ``root`` (created) and describe it."""
+    """Write a complete fixture dataset into ``root`` (created) and describe it.
+
+    depth_noise > 0 mimics the generator's sensor noise: Gaussian noise of std
+    ``depth_noise`` (1 + 1.9 z^2 scaled, metres) on the stored depth and a fraction
+    ``dropout`` of object pixels with depth removed; NOCS stays exact, visible_pixels
+    counts pixels with mask and depth, and dataset.json says noise is enabled.
+    """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -409,6 +419,9 @@ def make_dataset(
     for si, first in enumerate(range(0, num_frames, frames_per_shard)):
         n = min(frames_per_shard, num_frames - first)
         frames = [render_frame(*sample_scene(rng, shapes), K=K, width=width, height=height) for _ in range(n)]
+        if depth_noise > 0:
+            for fr in frames:
+                _add_noise(fr, rng, depth_noise, dropout)
         name = f"shard-{si:05d}.h5"
         _write_shard(root / name, frames, first, K, width, height, split, shapes, points, nocs_dtype)
         shards.append({"file": name, "first_frame": first, "frames": n, "sha256": sha256_file(root / name)})
@@ -427,7 +440,7 @@ def make_dataset(
         "generator": "drpose-data test-fixture",
         "split": split,
         "seed": seed,
-        "config": {"fixture": True, "noise": {"enabled": False}},
+        "config": {"fixture": True, "noise": {"enabled": depth_noise > 0}},
         "categories": CATEGORIES,
         "intrinsics": K.tolist(),
         "image_size": [width, height],
@@ -440,6 +453,16 @@ def make_dataset(
     }
     (root / "dataset.json").write_text(json.dumps(meta, indent=2))
     return FixtureInfo(root, num_frames, width, height, K, all_inst)
+
+
+def _add_noise(fr: Frame, rng: np.random.Generator, sigma: float, dropout: float) -> None:
+    z = fr.depth.astype(np.float64) / 1000.0
+    valid = z > 0
+    z[valid] += rng.normal(size=int(valid.sum())) * sigma * (1.0 + 1.9 * z[valid] ** 2)
+    z[(fr.mask > 0) & (rng.uniform(size=z.shape) < dropout)] = 0.0
+    fr.depth = np.round(np.clip(z, 0, None) * 1000.0).astype(np.uint16)
+    for inst in fr.instances:
+        inst["visible_pixels"] = int(np.sum((fr.mask == inst["index"]) & (fr.depth > 0)))
 
 
 def _write_shard(path, frames, first, K, width, height, split, shapes, points, nocs_dtype) -> None:

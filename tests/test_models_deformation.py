@@ -19,7 +19,14 @@ from drpose.models import (
 from drpose.models.pointnet2 import sample_farthest
 from drpose.utils.config import ConfigError
 
-torch.set_num_threads(1)
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Tiny tensors: extra intra-op threads only add contention on a shared 2-core machine.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def box_surface(n: int, ext, g: torch.Generator) -> torch.Tensor:

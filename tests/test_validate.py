@@ -6,7 +6,6 @@ import math
 import shutil
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 
@@ -72,7 +71,7 @@ def test_flipped_byte_fails_checksum(ds):
     sf.flip_byte(ds / "shard-00001.h5")
     rep = _validate(ds)  # must not raise, whatever the byte hit
     assert not rep.ok
-    assert _lines(rep, "shard-00001.h5", "sha256")
+    assert _lines(rep, "shard-00001.h5", "sha256", "not opened")
     assert not _lines(rep, "shard-00000.h5")
 
 
@@ -244,12 +243,45 @@ def test_mask_value_without_instance_row(ds):
 
 def test_manifest_problems(ds):
     meta = json.loads((ds / "dataset.json").read_text())
-    meta["complete"] = False
     meta["shards"][1]["first_frame"] = 3
     (ds / "dataset.json").write_text(json.dumps(meta))
     rep = _validate(ds)
-    assert _lines(rep, "dataset.json", "complete is false")
-    assert _lines(rep, "dataset.json", "shard-00001.h5", "first_frame 3, expected 2")
+    assert _lines(rep, "dataset.json", "shard-00001.h5", "first_frame 3, expected 2"), rep.summary()
+    # the shard's own attribute disagrees with the index too
+    assert _lines(rep, "shard-00001.h5: attribute first_frame = 2, expected 3"), rep.summary()
+
+
+def test_incomplete_dataset(ds):
+    """A partition of a job array: only some shards listed, complete false."""
+    meta = json.loads((ds / "dataset.json").read_text())
+    meta["complete"] = False
+    del meta["shards"][0]
+    (ds / "dataset.json").write_text(json.dumps(meta))
+    (ds / "shard-00000.h5").unlink()
+    rep = _validate(ds)
+    assert rep.failures == [_lines(rep, "dataset.json", "complete is false")[0]], rep.summary()
+    assert rep.checked["frames"] == 2  # the shard present is still checked
+
+
+def test_sidecar_checksum_disagreement(ds):
+    (ds / "shard-00000.h5.sha256").write_text("0" * 64 + "\n")
+    rep = _validate(ds)
+    assert rep.failures == ["shard-00000.h5: sidecar shard-00000.h5.sha256 disagrees with dataset.json's sha256"]
+
+
+def test_noisy_depth_dataset(tmp_path):
+    """With config noise.enabled, dropped depth under the mask is legal and noisy fits pass."""
+    info = sf.make_dataset(tmp_path / "ds", num_frames=2, frames_per_shard=2, seed=3, depth_noise=0.001, dropout=0.05)
+    rep = _validate(info.root)
+    assert rep.ok, rep.summary()
+    assert rep.checked["pose_checks"] == len(info.instances)
+    assert any("depth noise is enabled" in w for w in rep.warnings)
+    # the same arrays claimed noise-free: mask pixels without depth are now errors
+    meta = json.loads((info.root / "dataset.json").read_text())
+    meta["config"]["noise"]["enabled"] = False
+    (info.root / "dataset.json").write_text(json.dumps(meta))
+    rep = _validate(info.root)
+    assert _lines(rep, "have no depth") and _lines(rep, "not related by one similarity"), rep.summary()
 
 
 def test_unsupported_version_and_missing_manifest(ds, tmp_path):

@@ -30,11 +30,22 @@ from .points import (
     resample_points,
 )
 from .prior import PriorOutput, ShapePriorAE, ShapePriorConfig, category_prior, prior_loss
+from .registration import (
+    RegistrationConfig,
+    RegistrationNet,
+    RegistrationOutput,
+    coarse_nocs_targets,
+    prepare_registration_batch,
+    registration_loss,
+)
 
-MODEL_REGISTRY: dict[str, type] = {
+# kind -> network class (built as cls(config), config type in cls.config_class) or
+# (config class, factory).
+MODEL_REGISTRY: dict[str, object] = {
     "prior": ShapePriorAE,
     "completion": CompletionNet,
     "deformation": DeformationNet,
+    "registration": (RegistrationConfig, RegistrationNet),
 }
 
 __all__ = [
@@ -51,6 +62,9 @@ __all__ = [
     "PointNet2MSG",
     "PresetConfig",
     "PriorOutput",
+    "RegistrationConfig",
+    "RegistrationNet",
+    "RegistrationOutput",
     "ShapePriorAE",
     "ShapePriorConfig",
     "apply_normalization",
@@ -63,6 +77,9 @@ __all__ = [
     "load_checkpoint",
     "normalize_points",
     "prior_loss",
+    "prepare_registration_batch",
+    "coarse_nocs_targets",
+    "registration_loss",
     "resample_indices",
     "resample_points",
     "save_checkpoint",

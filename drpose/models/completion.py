@@ -8,7 +8,6 @@ FoldingNet around each centre -> fine points, centre-major.
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch

@@ -147,12 +147,14 @@ class KPConv(nn.Module):
         ns = s_points.shape[0]
         if x.shape != (ns, self.in_dim):
             raise ValueError(f"x must be ({ns}, {self.in_dim}), got {tuple(x.shape)}")
+        nq, h = neighbors.shape
         valid = neighbors < ns  # (Nq, H)
-        idx = neighbors.clamp(max=max(ns - 1, 0))
-        rel = s_points[idx] - q_points[:, None, :]  # (Nq, H, 3)
+        idx = neighbors.clamp(max=max(ns - 1, 0)).reshape(-1)
+        rel = s_points.index_select(0, idx).view(nq, h, 3) - q_points[:, None, :]  # (Nq, H, 3)
         dist = (rel[:, :, None, :] - self.kernel_points.to(rel.dtype)).norm(dim=-1)  # (Nq, H, K)
         infl = (1.0 - dist / self.extent).clamp(min=0.0) * valid[..., None].to(rel.dtype)
-        feats = x[idx]  # (Nq, H, Cin)
+        # index_select: its backward (index_add) is much cheaper than advanced indexing's.
+        feats = x.index_select(0, idx).view(nq, h, self.in_dim)  # (Nq, H, Cin)
         weighted = infl.transpose(1, 2) @ feats  # (Nq, K, Cin)
         out = weighted.reshape(weighted.shape[0], -1) @ self.weights.reshape(-1, self.out_dim)
         count = valid.sum(1, keepdim=True).clamp(min=1).to(out.dtype)
@@ -175,7 +177,8 @@ class UnaryBlock(nn.Module):
 def _max_pool(x: Tensor, neighbors: Tensor) -> Tensor:
     """(Ns, C) features, (Nq, H) indices (shadow = Ns, feature 0) -> (Nq, C) max."""
     padded = torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
-    return padded[neighbors].max(dim=1).values
+    nq, h = neighbors.shape
+    return padded.index_select(0, neighbors.reshape(-1)).view(nq, h, -1).max(dim=1).values
 
 
 class SimpleBlock(nn.Module):
