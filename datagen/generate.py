@@ -132,8 +132,13 @@ class FrameRenderer:
     """Renders frames of one split; one per process (it owns a GL context)."""
 
     def __init__(self, cfg: DataConfig, split: str, models: list[Model]):
+        import torch
+
         from datagen.render import SceneRenderer
 
+        # torch's OpenMP workers spin after each op and starve llvmpipe's raster threads;
+        # the per-frame tensor work here is small, so one thread is faster overall.
+        torch.set_num_threads(1)
         self.cfg, self.split = cfg, split
         self.K = intrinsics(cfg)
         self.models = {m.key: m for m in models}
@@ -261,7 +266,6 @@ _WORKER: dict = {}
 
 def _worker_init(cfg_json: str, split: str, models: list[Model], queue) -> None:
     cfg = DataConfig.model_validate_json(cfg_json)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     _WORKER["renderer"] = FrameRenderer(cfg, split, models)
     _WORKER["queue"] = queue
 

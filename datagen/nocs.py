@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from drpose.geometry import backproject_image
+from drpose.geometry import backproject
 
 
 def nocs_map(depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
@@ -19,15 +19,21 @@ def nocs_map(depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
     poses: list of (s, R (3,3), t (3,)) with x_cam = s R x_nocs + t.
     Returns (H,W,3) float32, 0 outside instances (and where depth is 0).
     """
-    xyz = backproject_image(torch.from_numpy(depth.astype(np.float64)), torch.from_numpy(K.astype(np.float64)))
-    xyz = xyz.numpy()
-    out = np.zeros(depth.shape + (3,), np.float64)
-    valid = depth > 0
-    for k, (s, R, t) in enumerate(poses, start=1):
-        sel = (mask == k) & valid
-        if sel.any():
-            out[sel] = (xyz[sel] - t) @ R / s  # R^T applied to row vectors
-    return out.astype(np.float32)
+    out = np.zeros(depth.shape + (3,), np.float32)
+    sel = (mask > 0) & (mask <= len(poses)) & (depth > 0)
+    if not poses or not sel.any():
+        return out
+    pts, pix = backproject(torch.from_numpy(depth.astype(np.float64)), torch.from_numpy(K.astype(np.float64)),
+                           torch.from_numpy(sel))
+    pts, pix = pts.numpy(), pix.numpy()
+    k = mask[pix[:, 0], pix[:, 1]].astype(np.int64) - 1
+    s = np.array([p[0] for p in poses], np.float64)
+    R = np.stack([p[1] for p in poses]).astype(np.float64)
+    t = np.stack([p[2] for p in poses]).astype(np.float64)
+    # x_nocs = R^T (x - t) / s, per pixel with its own instance's pose.
+    local = np.einsum("nji,nj->ni", R[k], pts - t[k]) / s[k, None]
+    out[pix[:, 0], pix[:, 1]] = local
+    return out
 
 
 def visible_pixels(mask: np.ndarray, depth: np.ndarray, n: int) -> np.ndarray:

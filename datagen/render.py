@@ -70,14 +70,20 @@ def smooth_noise(rng: np.random.Generator, size: int, cells: int = 8) -> np.ndar
 
 
 def procedural_background(seed: int, width: int, height: int) -> np.ndarray:
-    """Background (H,W,3) uint8: a vertical gradient 'room' with soft blotches."""
+    """Background (H,W,3) uint8: a vertical gradient 'room' with soft blotches.
+
+    Drawn at quarter resolution and upsampled: it is smooth, and full-size noise costs ~15 ms.
+    """
+    from PIL import Image
+
     rng = np.random.default_rng(seed)
+    w, h = max(2, width // 4), max(2, height // 4)
     c0, c1 = rng.uniform(0.1, 0.9, size=3), rng.uniform(0.1, 0.9, size=3)
-    t = np.linspace(0, 1, height)[:, None, None]
+    t = np.linspace(0, 1, h)[:, None, None]
     grad = c0 * (1 - t) + c1 * t
-    n = smooth_noise(rng, max(width, height), cells=int(rng.integers(3, 10)))[:height, :width]
-    img = grad * (0.75 + 0.5 * n[..., None])
-    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+    n = smooth_noise(rng, max(w, h), cells=int(rng.integers(3, 10)))[:h, :w]
+    img = (np.clip(grad * (0.75 + 0.5 * n[..., None]), 0, 1) * 255).astype(np.uint8)
+    return np.asarray(Image.fromarray(img).resize((width, height), Image.BILINEAR))
 
 
 class SceneRenderer:
@@ -97,12 +103,22 @@ class SceneRenderer:
         )
         self.renderer = pyrender.OffscreenRenderer(width, height)
 
+        resident: set = set()
+        self._resident = resident
+
         class OrderedScene(pyrender.Scene):
             # pyrender keeps lights in a set, so their summation order (and the last bit of the
             # colour) would follow memory addresses; a fixed order makes renders reproducible.
             @property
             def light_nodes(self):
                 return sorted(super().light_nodes, key=lambda n: n.name)
+
+            # pyrender deletes the GL buffers of every mesh absent from the frame being drawn and
+            # re-uploads them when it returns (~40 ms a frame); reporting every mesh created so far
+            # keeps them resident. Only mesh *nodes* are drawn, so this changes no pixel.
+            @property
+            def meshes(self):
+                return super().meshes | resident
 
         self._scene_cls = OrderedScene
         self._geometry: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -127,20 +143,26 @@ class SceneRenderer:
             mat = self._pr.MetallicRoughnessMaterial(baseColorFactor=[0.5, 0.5, 0.5, 1.0])
             prim = self._pr.Primitive(positions=pos, normals=nor, indices=idx, material=mat)
             self._meshes[key] = self._pr.Mesh([prim])
+            self._resident.add(self._meshes[key])
         return self._meshes[key]
 
-    def _table_mesh(self, size: float, texture: np.ndarray):
+    def _table_mesh(self, texture: np.ndarray):
+        """The unit table quad (scaled by its node), with this frame's texture."""
         pr = self._pr
-        h = size / 2
-        pos = np.array([[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h]], np.float32)
-        uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
-        idx = np.array([[0, 2, 1], [0, 3, 2]], np.uint32)  # facing +y
-        nor = np.tile(np.array([[0, 1, 0]], np.float32), (4, 1))
         mat = pr.MetallicRoughnessMaterial(
             baseColorTexture=pr.Texture(source=texture, source_channels="RGB"),
             metallicFactor=0.0, roughnessFactor=0.8,
         )
-        return pr.Mesh([pr.Primitive(positions=pos, normals=nor, texcoord_0=uv, indices=idx, material=mat)])
+        if self._table is None:
+            pos = np.array([[-0.5, 0, -0.5], [0.5, 0, -0.5], [0.5, 0, 0.5], [-0.5, 0, 0.5]], np.float32)
+            uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+            idx = np.array([[0, 2, 1], [0, 3, 2]], np.uint32)  # facing +y
+            nor = np.tile(np.array([[0, 1, 0]], np.float32), (4, 1))
+            self._table = pr.Mesh([pr.Primitive(positions=pos, normals=nor, texcoord_0=uv, indices=idx,
+                                                material=mat)])
+        else:
+            self._table.primitives[0].material = mat
+        return self._table
 
     def render(self, spec: SceneSpec, background: np.ndarray | None = None) -> RenderResult:
         pr = self._pr
@@ -158,7 +180,7 @@ class SceneRenderer:
             node = scene.add(mesh, pose=pose)
             seg_map[node] = (k, k, k)
         tex = procedural_texture(spec.texture_seed, spec.table_color, spec.table_pattern)
-        table_node = scene.add(self._table_mesh(spec.table_size, tex), pose=np.eye(4))
+        table_node = scene.add(self._table_mesh(tex), pose=np.diag([spec.table_size, 1.0, spec.table_size, 1.0]))
         seg_map[table_node] = (TABLE_SEG,) * 3
         scene.add(self.camera, pose=spec.camera_pose @ GL_FROM_CV)
         for i, light in enumerate(spec.lights):
@@ -172,14 +194,15 @@ class SceneRenderer:
         t2 = time.perf_counter()
         rgba, _ = self.renderer.render(scene, flags=pr.RenderFlags.RGBA)
         t3 = time.perf_counter()
-        rgb = rgba[..., :3].astype(np.float32)
+        color = np.ascontiguousarray(rgba[..., :3])
         if background is not None:
             if rgba.shape[-1] == 4:
-                alpha = rgba[..., 3:4].astype(np.float32) / 255.0
+                alpha = rgba[..., 3:4].astype(np.uint16)
             else:  # OSMesa ignores RGBA (and has no multisampling): coverage is the SEG silhouette
-                alpha = (seg[..., :1] > 0).astype(np.float32)
-            rgb = rgb + background.astype(np.float32) * (1.0 - alpha)  # pyrender's output is premultiplied
-        color = np.clip(rgb, 0, 255).astype(np.uint8)
+                alpha = np.where(seg[..., :1] > 0, 255, 0).astype(np.uint16)
+            # pyrender's output is premultiplied by coverage: out = rgb + bg * (1 - a), in integers.
+            rgb = color.astype(np.uint16) + (background.astype(np.uint16) * (255 - alpha) + 127) // 255
+            color = np.minimum(rgb, 255).astype(np.uint8)
         timings = {"scene_build": t1 - t0, "seg_pass": t2 - t1, "lit_pass": t3 - t2,
                    "composite": time.perf_counter() - t3}
         return RenderResult(color=color, depth=depth.astype(np.float32), instance=inst, timings=timings)
