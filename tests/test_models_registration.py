@@ -61,8 +61,9 @@ def test_presets_and_strict_config():
         RegistrationConfig.preset("small", coarse_layer=3)
     with pytest.raises(ConfigError, match="base_radius"):
         RegistrationConfig.preset("small", base_radius=0.02)
-    with pytest.raises(ValueError, match="unknown registration preset"):
+    with pytest.raises(ConfigError, match="unknown preset"):
         RegistrationConfig.preset("huge")
+    assert RegistrationConfig() == paper
 
 
 def test_sinusoidal_encoding_layout():
@@ -171,7 +172,7 @@ def test_gradients_reach_every_parameter(small_net):
     out = small_net([o[0] for o in obs], targets)
     gt = coarse_nocs_targets(out, [o[1] for o in obs])
     small_net.zero_grad()
-    registration_loss(out, gt)["total"].backward()
+    registration_loss(out, gt)["loss"].backward()
     for name, p in small_net.named_parameters():
         assert p.grad is not None, name
         assert p.grad.abs().sum() > 0, name
@@ -189,7 +190,7 @@ def test_overfits_one_small_batch():
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     start, first, last, steps = time.time(), None, None, 0
     while steps < 300:
-        loss = registration_loss(net(batch), gt)["total"]
+        loss = registration_loss(net(batch), gt)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -269,13 +270,25 @@ def test_registration_loss_components(small_net):
     gt = coarse_nocs_targets(out, [obs[1]])
     cfg = RegistrationLossConfig()
     loss = registration_loss(out, gt, cfg)
-    assert set(loss) == {"corr0", "corr1", "corr", "entropy", "total"}
+    assert set(loss) == {"loss", "corr0", "corr1", "corr", "entropy"}
     m = out.source_mask
     assert loss["corr0"].item() == pytest.approx(correspondence_loss(out.nocs_unscaled, gt, m).item(), rel=1e-6)
     assert loss["corr1"].item() == pytest.approx(correspondence_loss(out.nocs, gt, m).item(), rel=1e-6)
     assert loss["corr"].item() == pytest.approx(0.6 * loss["corr0"].item() + 0.4 * loss["corr1"].item(), rel=1e-6)
-    assert loss["total"].item() == pytest.approx(loss["corr"].item() + 1e-4 * loss["entropy"].item(), rel=1e-6)
+    assert loss["loss"].item() == pytest.approx(loss["corr"].item() + 1e-4 * loss["entropy"].item(), rel=1e-6)
     # Before training A is spread out: entropy close to log(number of coarse targets).
     assert 0 < loss["entropy"].item() <= math.log(int(out.target_mask.sum())) + 1e-4
     with pytest.raises(ValueError, match="coarse_gt"):
         registration_loss(out, gt[:, :-1])
+
+
+def test_checkpoint_roundtrip(tmp_path):
+    from drpose.models import MODEL_REGISTRY, build_from_checkpoint, save_checkpoint
+
+    net = RegistrationNet(RegistrationConfig.preset("small", d_model=48))
+    save_checkpoint(tmp_path / "reg.pt", net, net.config, "registration")
+    loaded, _ = build_from_checkpoint(tmp_path / "reg.pt", MODEL_REGISTRY, kind="registration")
+    assert loaded.config == net.config
+    state, other = net.state_dict(), loaded.state_dict()
+    assert state.keys() == other.keys() and all(torch.equal(state[k], other[k]) for k in state)
+    assert "backbone.encoder_blocks.0.KPConv.kernel_points" in state  # the kernel is saved

@@ -181,12 +181,8 @@ def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
 
     Layer L+1 points are barycentres of the layer-L points in each voxel; this returns,
     for every layer-``layer`` point, the same nested average of ``values`` (e.g. the GT
-    NOCS of the raw points becomes the GT NOCS of the coarse points).
-
-    For a fixed voxel partition ``grid_subsample`` is a linear map M of the coordinates
-    (voxel means), so M @ values is read off its Jacobian with two vector-Jacobian
-    products; this reuses the partition of :func:`drpose.geometry.grid_subsample` instead
-    of re-deriving voxel keys.
+    NOCS of the raw points becomes the GT NOCS of the coarse points). The voxel partition
+    comes from :func:`drpose.geometry.grid_subsample` itself (``return_index``).
 
     Args:
         pyramid: the pyramid the points went through.
@@ -211,23 +207,11 @@ def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
 
 
 def _voxel_mean(points: Tensor, lengths: Tensor, voxel: float, values: Tensor) -> Tensor:
-    """(N, 3), (C,), voxel, (N, K) -> (N', K): M @ values for sub = M @ points."""
-    with torch.enable_grad():
-        p = points.detach().requires_grad_(True)
-        sub, _ = grid_subsample(p, lengths, voxel)
-        if not sub.requires_grad:
-            raise RuntimeError("grid_subsample is not differentiable in the points; cannot carry values")
-        u = torch.zeros_like(sub, requires_grad=True)
-        (mtu,) = torch.autograd.grad(sub, p, grad_outputs=u, create_graph=True)  # M^T u, linear in u
-        k = values.shape[1]
-        chunks = []
-        for c in range(0, k, 3):  # the Jacobian acts on (N, 3) blocks
-            v = values[:, c : c + 3]
-            if v.shape[1] < 3:
-                v = torch.cat([v, v.new_zeros(v.shape[0], 3 - v.shape[1])], 1)
-            (mv,) = torch.autograd.grad(mtu, u, grad_outputs=v, retain_graph=c + 3 < k)
-            chunks.append(mv)
-    return torch.cat(chunks, 1)[:, :k].detach()
+    """(N, 3), (B,), voxel, (N, K) -> (N', K): per-voxel means of ``values``."""
+    sub, _, index = grid_subsample(points.detach(), lengths, voxel, return_index=True)
+    sums = values.new_zeros(sub.shape[0], values.shape[1]).index_add_(0, index, values)
+    counts = values.new_zeros(sub.shape[0]).index_add_(0, index, values.new_ones(index.shape[0]))
+    return sums / counts.clamp_min(1)[:, None]
 
 
 def nearest_raw_index(pyramid: Pyramid, layer: int) -> Tensor:

@@ -25,15 +25,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from pydantic import Field, model_validator
 from torch import Tensor, nn
 
-from drpose.utils.config import StrictModel, validate_config
+from drpose.utils.config import StrictModel
 
+from .common import PresetConfig
 from .kpconv import KPFCN
 from .neighborhood import (
     MIN_RADIUS_TO_GRID,
@@ -62,8 +63,31 @@ __all__ = [
 ]
 
 
-class RegistrationConfig(StrictModel):
-    """Sizes of the registration network. ``preset('paper')`` = the reference network."""
+REGISTRATION_PRESETS: dict[str, dict[str, Any]] = {
+    # Reference sizes: 15 kernel points, r 0.0125 doubling, grids 0.01/0.02/0.04, 30
+    # neighbours, 4 layers, coarse layer 2, d 528, 4 heads, LeakyReLU 0.1.
+    "paper": {},
+    # Trains on 2 CPU cores; bigger radii because its clouds are sparser.
+    "small": dict(
+        num_layers=3,
+        coarse_layer=1,
+        first_feats_dim=32,
+        max_neighbors=16,
+        base_radius=0.05,
+        base_grid=0.04,
+        d_model=64,
+        num_heads=4,
+        global_dim=128,
+        scale_hidden=[64, 32],
+    ),
+}
+
+
+class RegistrationConfig(PresetConfig):
+    """Sizes of the registration network; the defaults are the ``paper`` preset (the
+    reference network), ``preset('small')`` trains on a 2-core CPU."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = REGISTRATION_PRESETS
 
     # KPFCN backbone
     num_kernel_points: int = Field(15, ge=1)
@@ -108,14 +132,6 @@ class RegistrationConfig(StrictModel):
             raise ValueError("scale_hidden sizes must be >= 1")
         return self
 
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> RegistrationConfig:
-        """``'paper'`` (reference sizes) or ``'small'`` (CPU-trainable), with overrides."""
-        if name not in REGISTRATION_PRESETS:
-            raise ValueError(f"unknown registration preset {name!r}; choose from {sorted(REGISTRATION_PRESETS)}")
-        data = {**REGISTRATION_PRESETS[name], **overrides}
-        return validate_config(cls, data, source=f"RegistrationConfig.preset({name!r})")
-
     @property
     def radii(self) -> list[float]:
         return layer_radii(self.base_radius, self.num_layers)
@@ -123,26 +139,6 @@ class RegistrationConfig(StrictModel):
     @property
     def grids(self) -> list[float]:
         return layer_grids(self.base_grid, self.num_layers)
-
-
-REGISTRATION_PRESETS: dict[str, dict[str, Any]] = {
-    # Reference sizes: 15 kernel points, r 0.0125 doubling, grids 0.01/0.02/0.04, 30
-    # neighbours, 4 layers, coarse layer 2, d 528, 4 heads, LeakyReLU 0.1.
-    "paper": {},
-    # Trains on 2 CPU cores; bigger radii because its clouds are sparser.
-    "small": dict(
-        num_layers=3,
-        coarse_layer=1,
-        first_feats_dim=32,
-        max_neighbors=16,
-        base_radius=0.05,
-        base_grid=0.04,
-        d_model=64,
-        num_heads=4,
-        global_dim=128,
-        scale_hidden=[64, 32],
-    ),
-}
 
 
 class RegistrationLossConfig(StrictModel):
@@ -193,8 +189,7 @@ class RegistrationBatch:
         )
 
 
-@dataclass(frozen=True)
-class RegistrationOutput:
+class RegistrationOutput(NamedTuple):
     """Batched network output, padded to the largest instance (masks mark real rows).
 
     Attributes:
@@ -384,8 +379,10 @@ class RegistrationNet(nn.Module):
         net = RegistrationNet(RegistrationConfig.preset("small"))
         out = net([obs0, obs1], [prior0, prior1])     # (Ni, 3) metres, (1024, 3) NOCS
         gt = coarse_nocs_targets(out, [nocs0, nocs1])  # per-raw-point GT NOCS
-        losses = registration_loss(out, gt)
+        losses = registration_loss(out, gt)          # losses["loss"] is the total
     """
+
+    config_class = RegistrationConfig
 
     def __init__(self, config: RegistrationConfig | None = None) -> None:
         super().__init__()
@@ -476,7 +473,8 @@ class RegistrationNet(nn.Module):
         g_inst = _masked_mean(self.inst_global(src_f), src_mask)  # (B, G)
         g_cat = _masked_mean(self.category_global(tgt_f), tgt_mask)
         n = src_f.shape[1]
-        z = self.scale_net(torch.cat([src_f, g_inst[:, None].expand(-1, n, -1), g_cat[:, None].expand(-1, n, -1)], -1))
+        per_point = [src_f, g_inst[:, None].expand(-1, n, -1), g_cat[:, None].expand(-1, n, -1)]
+        z = self.scale_net(torch.cat(per_point, -1))  # (B, N, 1)
         sigma = torch.sigmoid(z.squeeze(-1)) - 0.5
         gamma = 1.0 + sigma.clamp(-cfg.scale_clamp, cfg.scale_clamp)
 
@@ -594,7 +592,7 @@ def registration_loss(
             (:func:`coarse_nocs_targets`).
 
     Returns:
-        dict with ``corr0``, ``corr1``, ``corr``, ``entropy`` and ``total`` (scalars).
+        dict with ``loss`` (the total), ``corr0``, ``corr1``, ``corr`` and ``entropy`` (scalars).
     """
     cfg = config if config is not None else RegistrationLossConfig()
     mask = output.source_mask
@@ -606,4 +604,4 @@ def registration_loss(
     corr = cfg.corr0_weight * corr0 + cfg.corr1_weight * corr1
     entropy = assignment_entropy(output.log_assignment, mask)
     total = cfg.corr_weight * corr + cfg.entropy_weight * entropy
-    return {"corr0": corr0, "corr1": corr1, "corr": corr, "entropy": entropy, "total": total}
+    return {"loss": total, "corr0": corr0, "corr1": corr1, "corr": corr, "entropy": entropy}

@@ -1,0 +1,580 @@
+"""End-to-end DR-Pose inference on one RGB-D frame (reference spec section 1).
+
+Per frame and detected instance:
+
+1. **Points** (spec 1.2): pixels with mask and depth > 0; at most ``n_full_points``
+   (6000) of them, drawn at random without replacement, back-projected to metres in the
+   camera frame ("full points", the registration source); resampled to exactly
+   ``n_points`` (1024; random subset, or cyclic ``wrap`` padding) for completion and
+   deformation. Fewer than ``min_points`` (32) pixels: status ``too_few_points``.
+2. **Completion** (spec 1.3), only for ``completion_categories``: centre at the centroid,
+   divide by D = 2 max radius, run the completion net, map back to metres. The
+   deformation net gets ``fine`` = [1152 predicted, 1024 input] points
+   (``completion_output='fine'``, the CAMERA25 rule) or only the predicted ones
+   (``'pred'``, the REAL275 rule); other categories get the raw 1024 points.
+3. **Deformation** (spec 1.4): metric instance points + category prior (NOCS) ->
+   deformed prior S (1024, 3); ``size`` = 2 max |S| per axis (spec 1.6).
+4. **Registration** (spec 1.5): sources = full points, targets = S; per coarse source
+   point a predicted NOCS coordinate (scaled by the network's factor gamma unless the
+   checkpoint was trained without it) and its matched raw observed point.
+5. **Pose** (spec 1.6, section 5): NOCS RANSAC-Umeyama from predicted NOCS to matched
+   points (128 hypotheses of 5, threshold 10 % of the NOCS diameter, fail below 10 %
+   inliers): x_cam = s R x_nocs + t. A failed fit is status ``ransac_failed``.
+
+Flagged instances (``too_few_points``, ``ransac_failed``) get NaN-filled ``sRT``/``R``/
+``t``/``scale`` -- never a stand-in identity pose. ``drpose.eval`` keeps such predictions
+as detections that match nothing (IoU 0, infinite pose error), i.e. they count as false
+positives/misses, the honest counterpart of the reference's identity pose.
+
+Every stage runs once per frame for all valid instances (the deformation net once per
+distinct input size: completed and raw instances have different point counts, and
+grouping keeps each instance's result exactly what it would be alone). The networks
+run in ``eval()`` under ``torch.inference_mode`` on the estimator's device; RANSAC runs in
+float64 on the CPU (a few hundred correspondences). Randomness (point subsets, RANSAC
+samples) comes from ``np.random.default_rng`` seeded by the estimator's ``seed`` and the
+per-call ``seed``: the same inputs give the same poses.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from drpose.data.shards import resample_indices
+from drpose.geometry import backproject, ransac_umeyama, similarity_matrix
+from drpose.models import (
+    MODEL_REGISTRY,
+    CompletionNet,
+    DeformationNet,
+    RegistrationNet,
+    build_from_checkpoint,
+)
+from drpose.models.points import denormalize_points, normalize_points
+
+__all__ = [
+    "InstanceResult",
+    "PoseEstimator",
+    "EstimatorInputError",
+    "STATUSES",
+    "extract_instance_points",
+    "prior_size",
+    "resolve_device",
+]
+
+STATUSES = ("ok", "too_few_points", "ransac_failed")
+# Observed clouds whose bounding-box diagonal is below this (metres) are degenerate
+# (e.g. every pixel back-projects to one point) and treated like too few points.
+_MIN_EXTENT = 1e-6
+
+
+class EstimatorInputError(ValueError):
+    """Bad input to :class:`PoseEstimator` (shapes, dtypes, ids, files); names what is wrong."""
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """'auto' -> CUDA when available, else CPU; anything else -> ``torch.device(device)``."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise EstimatorInputError(f"device {device!r} requested but torch.cuda.is_available() is False")
+    return dev
+
+
+@dataclass
+class InstanceResult:
+    """One detection's estimate.
+
+    Attributes:
+        category_id: 1-based into the estimator's categories.
+        category: its name.
+        score: detector score (passed through).
+        status: 'ok' | 'too_few_points' | 'ransac_failed'.
+        sRT: (4, 4) float64 [[s R, t], [0, 1]], x_cam = s R x_nocs + t (metres); NaN
+            unless status is 'ok'.
+        scale: s (metres per NOCS unit; NaN unless ok). R: (3, 3), t: (3,) (NaN unless ok).
+        size: (3,) NOCS box extents, 2 max |deformed prior| per axis (spec 1.6); for
+            ``too_few_points`` the undeformed prior's extents (spec 1.2.4). Metric size = s * size.
+        num_points: valid pixels (mask and depth > 0) before the 6000 cap.
+        deformed_prior: (Np, 3) float32 NOCS, or None when the networks did not run.
+        nocs: (Nc, 3) predicted NOCS of the coarse source points, or None.
+        matched_points: (Nc, 3) their matched observed points (metres), or None.
+        inlier_ratio: RANSAC's best inlier ratio (0 when it did not run).
+    """
+
+    category_id: int
+    category: str
+    score: float
+    status: str
+    sRT: np.ndarray
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+    size: np.ndarray
+    num_points: int
+    deformed_prior: np.ndarray | None = None
+    nocs: np.ndarray | None = None
+    matched_points: np.ndarray | None = None
+    inlier_ratio: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON-safe dict (NaN -> None) without the point arrays."""
+
+        def clean(a: Any) -> Any:
+            if isinstance(a, np.ndarray):
+                return clean(a.tolist())
+            if isinstance(a, list):
+                return [clean(x) for x in a]
+            if isinstance(a, float) and not math.isfinite(a):
+                return None
+            return a
+
+        metric = self.scale * self.size if self.ok else np.full(3, np.nan)
+        return {
+            "category_id": int(self.category_id),
+            "category": self.category,
+            "score": float(self.score),
+            "status": self.status,
+            "sRT": clean(self.sRT),
+            "scale": clean(float(self.scale)),
+            "R": clean(self.R),
+            "t": clean(self.t),
+            "size": clean(self.size),
+            "metric_size": clean(metric),
+            "num_points": int(self.num_points),
+            "inlier_ratio": float(self.inlier_ratio),
+        }
+
+
+def prior_size(prior: Tensor | np.ndarray) -> np.ndarray:
+    """NOCS extents of a point set (P, 3): 2 max |p| per axis (the reference's size rule)."""
+    p = np.asarray(prior.detach().cpu() if isinstance(prior, Tensor) else prior, np.float64)
+    return 2.0 * np.abs(p).max(axis=0)
+
+
+def extract_instance_points(
+    depth: Tensor, mask: Tensor, K: Tensor, rng: np.random.Generator, *, n_full_points: int = 6000,
+    n_points: int | None = 1024,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Observed points of one instance (spec 1.2), as :class:`drpose.data.InstanceDataset` does.
+
+    Args:
+        depth: (H, W) float64 metres (<= 0 or non-finite = no depth).
+        mask: (H, W) bool.
+        K: (3, 3) intrinsics.
+        rng: draws the <= ``n_full_points`` subset and the ``n_points`` resampling.
+
+    Returns:
+        full: (L, 3) float64 camera-frame points, L = min(valid pixels, n_full_points),
+            row-major pixel order of the kept pixels (L may be 0).
+        pix: (L, 2) long [row, column] of each full point.
+        pick: (n_points,) long indices into ``full`` (empty when L = 0 or n_points is None;
+            None also leaves the generator untouched after the subset draw).
+    """
+    full, pix = backproject(depth, K, mask)
+    n = full.shape[0]
+    if n > n_full_points:
+        keep = torch.from_numpy(np.sort(rng.choice(n, size=n_full_points, replace=False)))
+        full, pix = full[keep], pix[keep]
+        n = n_full_points
+    if n == 0 or n_points is None:
+        return full, pix, torch.zeros(0, dtype=torch.long)
+    pick = torch.from_numpy(resample_indices(n, n_points, rng))
+    return full, pix, pick
+
+
+def _nan_pose() -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    return np.full((4, 4), np.nan), math.nan, np.full((3, 3), np.nan), np.full(3, np.nan)
+
+
+class PoseEstimator:
+    """DR-Pose inference: completion -> deformation -> registration -> RANSAC-Umeyama.
+
+    Args:
+        priors: (C, Np, 3) category priors in NOCS units, row k-1 = category id k.
+        categories: C names (category id k = categories[k-1]).
+        completion: completion network, or None when no category uses completion.
+        deformation: deformation network (``num_categories`` 1 or >= C; 0-based heads).
+        registration: registration network.
+        completion_categories: names that go through completion (names not in
+            ``categories`` are ignored, so a config default listing all NOCS categories works).
+        device: 'auto' (CUDA when available), 'cpu', 'cuda', or a torch.device.
+        n_points: points for completion/deformation (1024).
+        n_full_points: cap on the registration source (6000).
+        min_points: fewer valid pixels -> 'too_few_points' (32; raised to the
+            registration net's ``min_source_points`` if that is larger).
+        completion_output: 'fine' (predicted + input copy, spec's CAMERA25 rule) or 'pred'
+            (predicted only, the REAL275 rule).
+        use_scaling_factors: fit on gamma-scaled NOCS (True) or the unscaled A @ P.
+        ransac_iters, ransac_threshold, ransac_confidence, ransac_min_inlier_ratio,
+        ransac_sample_size: :func:`drpose.geometry.ransac_umeyama` settings (NOCS values).
+        seed: base seed of the point sampling and RANSAC.
+        keep_correspondences: store ``nocs``/``matched_points`` in the results.
+    """
+
+    def __init__(
+        self,
+        priors: Tensor | np.ndarray,
+        categories: Sequence[str],
+        completion: CompletionNet | None,
+        deformation: DeformationNet,
+        registration: RegistrationNet,
+        *,
+        completion_categories: Sequence[str] = (),
+        device: str | torch.device = "auto",
+        n_points: int = 1024,
+        n_full_points: int = 6000,
+        min_points: int = 32,
+        completion_output: Literal["fine", "pred"] = "fine",
+        use_scaling_factors: bool = True,
+        ransac_iters: int = 128,
+        ransac_threshold: float = 0.1,
+        ransac_confidence: float = 0.99,
+        ransac_min_inlier_ratio: float = 0.1,
+        ransac_sample_size: int = 5,
+        seed: int = 0,
+        keep_correspondences: bool = True,
+    ) -> None:
+        self.device = resolve_device(device)
+        pri = torch.as_tensor(priors).detach()
+        if pri.dim() != 3 or pri.shape[-1] != 3 or pri.shape[1] < 3 or not pri.is_floating_point():
+            raise EstimatorInputError(f"priors must be a float (C, Np, 3) tensor, got {pri.dtype} {tuple(pri.shape)}")
+        if not bool(torch.isfinite(pri).all()):
+            raise EstimatorInputError("priors contain NaN or inf")
+        self.categories = [str(c) for c in categories]
+        if len(self.categories) != pri.shape[0]:
+            raise EstimatorInputError(f"{len(self.categories)} categories but {pri.shape[0]} priors")
+        if len(set(self.categories)) != len(self.categories):
+            raise EstimatorInputError(f"duplicate category names: {self.categories}")
+        self.priors = pri.to(self.device, torch.float32)
+        for name, v in (("n_points", n_points), ("n_full_points", n_full_points), ("min_points", min_points),
+                        ("ransac_iters", ransac_iters), ("ransac_sample_size", ransac_sample_size)):
+            if int(v) < 1:
+                raise EstimatorInputError(f"{name} must be >= 1, got {v}")
+        if completion_output not in ("fine", "pred"):
+            raise EstimatorInputError(f"completion_output must be 'fine' or 'pred', got {completion_output!r}")
+        if not isinstance(deformation, nn.Module) or not isinstance(registration, nn.Module):
+            raise EstimatorInputError("deformation and registration networks are required")
+        k = int(deformation.config.num_categories)
+        if k != 1 and k < len(self.categories):
+            raise EstimatorInputError(
+                f"the deformation net has {k} category heads for {len(self.categories)} categories")
+        self.completion_categories = [c for c in self.categories if c in set(completion_categories)]
+        if self.completion_categories and completion is None:
+            raise EstimatorInputError(
+                f"categories {self.completion_categories} use completion but no completion network was given")
+        self.completion = completion.to(self.device).eval() if completion is not None else None
+        self.deformation = deformation.to(self.device).eval()
+        self.registration = registration.to(self.device).eval()
+        self.n_points, self.n_full_points = int(n_points), int(n_full_points)
+        reg_min = int(getattr(registration.config, "min_source_points", 1))
+        self.min_points = max(int(min_points), reg_min)
+        self.completion_output = completion_output
+        self.use_scaling_factors = bool(use_scaling_factors)
+        self.ransac = dict(max_iters=int(ransac_iters), threshold_ratio=float(ransac_threshold),
+                           confidence=float(ransac_confidence), min_inlier_ratio=float(ransac_min_inlier_ratio),
+                           sample_size=int(ransac_sample_size))
+        self.seed = int(seed)
+        self.keep_correspondences = bool(keep_correspondences)
+        self._uses_completion = torch.tensor([c in self.completion_categories for c in self.categories])
+        self.last_timings: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_run(cls, run_dir: str | Path, device: str | torch.device = "auto", **kwargs: Any) -> PoseEstimator:
+        """Load a trained run directory (``runs/<name>/``).
+
+        Reads ``prior/priors.pt`` ({'categories', 'priors' (C, Np, 3)}),
+        ``completion/model.pt`` (optional), ``deformation/model.pt`` (extra
+        ``completion_categories``) and ``registration/model.pt`` (extra ``scaling_factors``),
+        all with ``weights_only=True``. ``kwargs`` go to the constructor and override what
+        the checkpoints say (e.g. ``completion_output='pred'``, ``seed=1``).
+
+        Raises:
+            FileNotFoundError / drpose.models.CheckpointError / EstimatorInputError, naming the file.
+        """
+        run = Path(run_dir)
+        dev = resolve_device(device)
+        priors, categories = _load_priors(run / "prior" / "priors.pt")
+        deformation, dckpt = build_from_checkpoint(run / "deformation" / "model.pt", MODEL_REGISTRY, dev,
+                                                   kind="deformation")
+        registration, rckpt = build_from_checkpoint(run / "registration" / "model.pt", MODEL_REGISTRY, dev,
+                                                    kind="registration")
+        comp_cats = [c for c in dckpt["extra"].get("completion_categories", []) if c in categories]
+        comp_path = run / "completion" / "model.pt"
+        completion = None
+        if comp_path.exists():
+            completion, _ = build_from_checkpoint(comp_path, MODEL_REGISTRY, dev, kind="completion")
+        elif comp_cats and "completion_categories" not in kwargs:
+            raise FileNotFoundError(
+                f"{comp_path}: missing, but {run / 'deformation' / 'model.pt'} lists completion categories {comp_cats}")
+        opts: dict[str, Any] = {
+            "completion_categories": comp_cats,
+            "use_scaling_factors": bool(rckpt["extra"].get("scaling_factors", True)),
+        }
+        opts.update(kwargs)
+        return cls(priors, categories, completion, deformation, registration, device=dev, **opts)
+
+    # ------------------------------------------------------------------ inputs
+    def _check_frame(
+        self, depth: Any, masks: Any, category_ids: Any, scores: Any, K: Any
+    ) -> tuple[Tensor, Tensor, np.ndarray, np.ndarray, Tensor]:
+        d = torch.as_tensor(np.asarray(depth) if not isinstance(depth, Tensor) else depth).detach().cpu()
+        if d.dim() != 2:
+            raise EstimatorInputError(f"depth must be (H, W), got shape {tuple(d.shape)}")
+        if not d.is_floating_point():
+            raise EstimatorInputError(f"depth must be float metres, got {d.dtype} (multiply raw depth by its unit)")
+        d = d.to(torch.float64)
+        ids = np.asarray(category_ids)
+        if ids.ndim != 1 or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
+            raise EstimatorInputError(f"category_ids must be a (N,) integer array, got {ids.dtype} {ids.shape}")
+        ids = ids.astype(np.int64)
+        n = ids.size
+        if n and (ids.min() < 1 or ids.max() > len(self.categories)):
+            raise EstimatorInputError(
+                f"category_ids must be 1-based in 1..{len(self.categories)} ({self.categories}), got {ids.tolist()}")
+        sc = np.ones(n) if scores is None else np.asarray(scores, np.float64).reshape(-1)
+        if sc.shape != (n,) or not np.isfinite(sc).all():
+            raise EstimatorInputError(f"scores must be (N={n},) finite numbers, got shape {sc.shape}")
+        m = torch.as_tensor(np.asarray(masks) if not isinstance(masks, Tensor) else masks).detach().cpu()
+        if m.dim() == 2:
+            if m.is_floating_point() or m.dtype == torch.bool:
+                raise EstimatorInputError(f"a (H, W) mask must be an integer instance map, got {m.dtype}")
+            if m.shape != d.shape:
+                raise EstimatorInputError(f"mask shape {tuple(m.shape)} != depth shape {tuple(d.shape)}")
+            m = m.long()
+            lo, hi = (int(m.min()), int(m.max())) if m.numel() else (0, 0)
+            if lo < 0 or hi > n:
+                raise EstimatorInputError(
+                    f"instance map values must be 0 (background) or 1..{n} (one per category id), got {lo}..{hi}")
+            m = m[None] == torch.arange(1, n + 1)[:, None, None]
+        elif m.dim() == 3:
+            if m.shape[0] != n or m.shape[1:] != d.shape:
+                raise EstimatorInputError(
+                    f"masks must be (N={n}, H, W) = ({n}, {d.shape[0]}, {d.shape[1]}), got {tuple(m.shape)}")
+            if m.dtype != torch.bool:
+                if m.is_floating_point() or not bool(((m == 0) | (m == 1)).all()):
+                    raise EstimatorInputError(f"(N, H, W) masks must be bool (or 0/1 integers), got {m.dtype}")
+                m = m.bool()
+        else:
+            raise EstimatorInputError(f"masks must be (H, W) instance ids or (N, H, W) bool, got {tuple(m.shape)}")
+        k = torch.as_tensor(np.asarray(K) if not isinstance(K, Tensor) else K).detach().cpu().to(torch.float64)
+        if k.shape != (3, 3) or not bool(torch.isfinite(k).all()) or not (k[0, 0] > 0 and k[1, 1] > 0):
+            raise EstimatorInputError(f"K must be a finite (3, 3) intrinsics matrix, got {k.tolist()}")
+        return d, m, ids, sc, k
+
+    # ------------------------------------------------------------------ public API
+    def estimate(
+        self,
+        depth: Tensor | np.ndarray,
+        masks: Tensor | np.ndarray,
+        category_ids: Sequence[int] | np.ndarray,
+        scores: Sequence[float] | np.ndarray | None,
+        K: Tensor | np.ndarray,
+        *,
+        seed: int | None = None,
+    ) -> list[InstanceResult]:
+        """Pose and size of every detection in one frame.
+
+        Args:
+            depth: (H, W) float depth in metres (0 = no depth), numpy or torch.
+            masks: (H, W) integer instance map (0 background, k = detection k, 1..N) or
+                (N, H, W) bool.
+            category_ids: (N,) 1-based into :attr:`categories`.
+            scores: (N,) detector scores (None: all 1).
+            K: (3, 3) intrinsics.
+            seed: per-call seed mixed with the estimator's (e.g. the frame index).
+
+        Returns:
+            N :class:`InstanceResult`, in detection order.
+        """
+        d, m, ids, sc, k = self._check_frame(depth, masks, category_ids, scores, K)
+        rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
+        t0 = time.perf_counter()
+        n = len(ids)
+        full: list[Tensor] = []
+        sub: list[Tensor] = []
+        counts: list[int] = []
+        valid: list[int] = []
+        for i in range(n):
+            f, _, pick = extract_instance_points(d, m[i], k, rng, n_full_points=self.n_full_points,
+                                                 n_points=self.n_points)
+            counts.append(int((m[i] & (d > 0) & torch.isfinite(d)).sum()))
+            full.append(f)
+            sub.append(f[pick] if f.shape[0] else f)
+            if f.shape[0] >= self.min_points and float((f.amax(0) - f.amin(0)).norm()) > _MIN_EXTENT:
+                valid.append(i)
+        timings = {"points": time.perf_counter() - t0}
+        results: list[InstanceResult | None] = [None] * n
+        for i in range(n):
+            if i not in valid:
+                results[i] = self._flagged(ids[i], sc[i], "too_few_points", counts[i])
+        if valid:
+            seeds = rng.integers(0, 2**62, size=len(valid))
+            out = self._run_networks([sub[i] for i in valid], [full[i] for i in valid], ids[valid], timings)
+            t1 = time.perf_counter()
+            for j, i in enumerate(valid):
+                deformed, nocs, matched = out[j]
+                results[i] = self._fit(ids[i], sc[i], counts[i], nocs, matched, deformed, int(seeds[j]))
+            timings["ransac"] = time.perf_counter() - t1
+        timings["total"] = time.perf_counter() - t0
+        self.last_timings = timings
+        return results  # type: ignore[return-value]
+
+    def estimate_from_nocs(
+        self,
+        depth: Tensor | np.ndarray,
+        masks: Tensor | np.ndarray,
+        nocs: Tensor | np.ndarray,
+        category_ids: Sequence[int] | np.ndarray,
+        scores: Sequence[float] | np.ndarray | None,
+        K: Tensor | np.ndarray,
+        *,
+        sizes: Sequence[Sequence[float]] | np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> list[InstanceResult]:
+        """Oracle: fit each pose from per-pixel ground-truth NOCS, skipping the networks.
+
+        Same point extraction (<= ``n_full_points`` random pixels) and the same RANSAC as
+        :meth:`estimate`, with source = the pixels' NOCS and target = their back-projected
+        points; it recovers the pose exactly when the NOCS are exact.
+
+        Args:
+            nocs: (H, W, 3) NOCS coordinates per pixel (values outside the masks unused).
+            sizes: (N, 3) NOCS extents to report (e.g. the GT sizes); default the category
+                prior's extents.
+            Other arguments as :meth:`estimate`.
+        """
+        d, m, ids, sc, k = self._check_frame(depth, masks, category_ids, scores, K)
+        nc = torch.as_tensor(np.asarray(nocs) if not isinstance(nocs, Tensor) else nocs).detach().cpu()
+        if nc.shape != (*d.shape, 3) or not nc.is_floating_point():
+            raise EstimatorInputError(f"nocs must be a float (H, W, 3) = {(*d.shape, 3)} map, got {tuple(nc.shape)}")
+        nc = nc.to(torch.float64)
+        n = len(ids)
+        if sizes is not None:
+            sizes = np.asarray(sizes, np.float64)
+            if sizes.shape != (n, 3) or not np.isfinite(sizes).all():
+                raise EstimatorInputError(f"sizes must be finite (N={n}, 3), got {sizes.shape}")
+        rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
+        results = []
+        for i in range(n):
+            f, pix, _ = extract_instance_points(d, m[i], k, rng, n_full_points=self.n_full_points, n_points=None)
+            rs = int(rng.integers(0, 2**62))
+            src = nc[pix[:, 0], pix[:, 1]]
+            size = sizes[i] if sizes is not None else None
+            count = int((m[i] & (d > 0) & torch.isfinite(d)).sum())
+            if f.shape[0] < self.min_points or not bool(torch.isfinite(src).all()):
+                results.append(self._flagged(ids[i], sc[i], "too_few_points", count, size))
+                continue
+            results.append(self._fit(ids[i], sc[i], count, src, f, None, rs, size))
+        return results
+
+    # ------------------------------------------------------------------ stages
+    @torch.inference_mode()
+    def _run_networks(
+        self, points: list[Tensor], full: list[Tensor], ids: np.ndarray, timings: dict[str, float]
+    ) -> list[tuple[Tensor, Tensor, Tensor]]:
+        """(deformed prior (Np,3), predicted NOCS (Nc,3), matched points (Nc,3)) per instance."""
+        dev, b = self.device, len(points)
+        cat0 = torch.as_tensor(ids - 1, dtype=torch.long)
+        pts = torch.stack(points).to(dev, torch.float32)  # (B, n_points, 3)
+        t = time.perf_counter()
+        inst_in: list[Tensor] = list(pts)
+        use = self._uses_completion[cat0].nonzero().flatten().tolist()
+        if use and self.completion is not None:
+            p_hat, c, dd = normalize_points(pts[use])
+            out = self.completion(p_hat)
+            comp = denormalize_points(out.fine if self.completion_output == "fine" else out.pred, c, dd)
+            for j, i in enumerate(use):
+                inst_in[i] = comp[j]
+        timings["completion"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        deformed: list[Tensor | None] = [None] * b
+        heads = int(self.deformation.config.num_categories)
+        groups: dict[int, list[int]] = {}
+        for i, x in enumerate(inst_in):
+            groups.setdefault(x.shape[0], []).append(i)
+        for idx in groups.values():
+            cats = cat0[idx].to(dev)
+            prior = self.priors[cats]
+            out = self.deformation(torch.stack([inst_in[i] for i in idx]), prior, cats if heads > 1 else None)
+            for j, i in enumerate(idx):
+                deformed[i] = out.deformed[j]
+        timings["deformation"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        sources = [f.to(dev, torch.float32) for f in full]
+        targets = torch.stack(deformed)  # type: ignore[arg-type]
+        reg = self.registration(sources, targets)
+        res = []
+        for i in range(b):
+            inst = reg.instance(i)
+            nocs = inst["nocs"] if self.use_scaling_factors else inst["nocs_unscaled"]
+            res.append((targets[i], nocs, inst["matched_points"]))
+        timings["registration"] = time.perf_counter() - t
+        return res
+
+    def _flagged(self, cid: int, score: float, status: str, count: int,
+                 size: np.ndarray | None = None) -> InstanceResult:
+        sRT, s, R, t = _nan_pose()
+        if size is None:
+            size = prior_size(self.priors[int(cid) - 1])
+        return InstanceResult(int(cid), self.categories[int(cid) - 1], float(score), status, sRT, s, R, t,
+                              np.asarray(size, np.float64), int(count))
+
+    def _fit(self, cid: int, score: float, count: int, nocs: Tensor, matched: Tensor, deformed: Tensor | None,
+             ransac_seed: int, size: np.ndarray | None = None) -> InstanceResult:
+        src = nocs.detach().to("cpu", torch.float64)
+        dst = matched.detach().to("cpu", torch.float64)
+        deformed_np = deformed.detach().float().cpu().numpy() if deformed is not None else None
+        if size is None:
+            size = prior_size(deformed_np if deformed_np is not None else self.priors[int(cid) - 1])
+        keep = self.keep_correspondences and deformed is not None
+        extra = dict(deformed_prior=deformed_np, nocs=src.float().numpy() if keep else None,
+                     matched_points=dst.float().numpy() if keep else None)
+        ok_input = src.shape[0] >= 1 and bool(torch.isfinite(src).all()) and bool(torch.isfinite(dst).all())
+        res = None
+        if ok_input:
+            gen = torch.Generator().manual_seed(int(ransac_seed))
+            res = ransac_umeyama(src, dst, generator=gen, **self.ransac)
+        if res is None or not res.success:
+            sRT, s, R, t = _nan_pose()
+            return InstanceResult(int(cid), self.categories[int(cid) - 1], float(score), "ransac_failed", sRT, s, R,
+                                  t, np.asarray(size, np.float64), int(count),
+                                  inlier_ratio=float(res.inlier_ratio) if res is not None else 0.0, **extra)
+        sRT = similarity_matrix(res.scale, res.R, res.t).numpy()
+        return InstanceResult(int(cid), self.categories[int(cid) - 1], float(score), "ok", sRT, float(res.scale),
+                              res.R.numpy(), res.t.numpy(), np.asarray(size, np.float64), int(count),
+                              inlier_ratio=float(res.inlier_ratio), **extra)
+
+
+def _load_priors(path: Path) -> tuple[Tensor, list[str]]:
+    """``prior/priors.pt`` -> (priors (C, Np, 3) float32, category names)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: category priors not found (run the prior stage)")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise EstimatorInputError(f"{path}: cannot read priors ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict) or "priors" not in data or "categories" not in data:
+        raise EstimatorInputError(f"{path}: expected {{'categories': [...], 'priors': (C, Np, 3)}}")
+    pri, cats = data["priors"], data["categories"]
+    if not isinstance(pri, Tensor) or pri.dim() != 3 or pri.shape[-1] != 3:
+        raise EstimatorInputError(f"{path}: 'priors' must be a (C, Np, 3) tensor")
+    if not isinstance(cats, (list, tuple)) or len(cats) != pri.shape[0] or not all(isinstance(c, str) for c in cats):
+        raise EstimatorInputError(f"{path}: 'categories' must list {pri.shape[0]} names, got {cats!r}")
+    return pri.float(), list(cats)
+
