@@ -93,5 +93,48 @@ def validate(
         raise typer.Exit(1)
 
 
+@app.command("import-nocs")
+def import_nocs_cmd(
+    root: Path = typer.Option(..., "--root", help="NOCS dataset root (CAMERA/, Real/, obj_models/ ...)"),
+    split: str = typer.Option(..., "--split", help="camera_train | camera_val | real_train | real_test"),
+    out: Path = typer.Option(..., "--out", "-o", help="output dataset directory (our shards)"),
+    trust_pickles: bool = typer.Option(False, "--trust-pickles",
+                                       help="allow reading NOCS/SPD pickles (pickle can execute code)"),
+    gt_dir: Optional[Path] = typer.Option(None, "--gt-dir", help="folder of NOCS GT pickles (needs --trust-pickles)"),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="convert at most this many frames"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing output dataset"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+):
+    """Convert a NOCS CAMERA/REAL275 split into drpose shards (SPD-style ground truth)."""
+    from datagen.nocs_import import import_nocs
+
+    try:
+        summary = import_nocs(root, split, out, trust_pickles=trust_pickles, gt_dir=gt_dir, max_frames=max_frames,
+                              overwrite=overwrite, progress=not quiet, log=lambda m: typer.echo(m, err=True))
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        _fail(str(e))
+    typer.echo(summary.summary())
+    if summary.frames_converted == 0:
+        raise typer.Exit(1)
+
+
+@app.command("export-nocs")
+def export_nocs_cmd(
+    root: Path = typer.Argument(..., help="our dataset directory"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder in the NOCS layout"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace existing files"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+):
+    """Write a dataset in the NOCS CAMERA layout (readable by SPD/SGPA-style loaders)."""
+    from datagen.nocs_export import export_nocs
+
+    try:
+        summary = export_nocs(root, out, overwrite=overwrite, progress=not quiet,
+                              log=lambda m: typer.echo(m, err=True))
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        _fail(str(e))
+    typer.echo(summary.summary())
+
+
 if __name__ == "__main__":
     app()

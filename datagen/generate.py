@@ -264,8 +264,11 @@ def _load_background(path: Path, width: int, height: int, rng: np.random.Generat
 _WORKER: dict = {}
 
 
-def _worker_init(cfg_json: str, split: str, models: list[Model], queue) -> None:
+def _worker_init(cfg_json: str, split: str, models: list[Model], queue, raster_threads: int) -> None:
     cfg = DataConfig.model_validate_json(cfg_json)
+    if raster_threads > 0:
+        # Workers already fill the cores: llvmpipe's own raster threads would only contend.
+        os.environ.setdefault("LP_NUM_THREADS", str(raster_threads))
     _WORKER["renderer"] = FrameRenderer(cfg, split, models)
     _WORKER["queue"] = queue
 
@@ -327,7 +330,8 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
             ctx = mp.get_context("spawn")  # a fresh GL context per process; no forked GL state
             q = ctx.Queue()
             with ctx.Pool(max(1, min(workers, len(todo))), initializer=_worker_init,
-                          initargs=(cfg.model_dump_json(), split, models, q),
+                          initargs=(cfg.model_dump_json(), split, models, q,
+                                    max(1, (os.cpu_count() or 1) // max(1, workers)) if workers > 1 else 0),
                           maxtasksperchild=1 if osmesa else None) as pool:
                 pending = pool.imap_unordered(_worker_shard, [(i, str(out)) for i in todo])
                 done = 0

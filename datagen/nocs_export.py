@@ -131,10 +131,70 @@ def _rebuild_meshes(meta: dict, keys: set[str], points: dict[str, np.ndarray], s
     return out
 
 
-def _check_out(out: Path, split: str, overwrite: bool) -> None:
+def _prepare_out(out: Path, split: str, overwrite: bool) -> None:
+    """Refuse a non-empty ``CAMERA/<split>``; with ``overwrite`` remove that split's images,
+    list and models first, so no frame of an earlier export survives."""
+    import shutil
+
     d = out / "CAMERA" / split
-    if d.exists() and any(d.iterdir()) and not overwrite:
-        raise FileExistsError(f"{d} already exists and is not empty; pass overwrite=True to write into it")
+    if d.exists() and any(d.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{d} already exists and is not empty; pass overwrite=True to replace it")
+        shutil.rmtree(d)
+    if overwrite:
+        shutil.rmtree(out / "obj_models" / split, ignore_errors=True)
+        (out / "CAMERA" / f"{split}_list.txt").unlink(missing_ok=True)
+
+
+def _export_shard(path: Path, entry: dict, split: str, cam: Path, class_map: dict, models_pts: dict,
+                  model_cls: dict, listed: list, summary: ExportSummary, bar, log) -> None:
+    """Write every frame of the shard at ``path`` into ``cam`` (CAMERA/<split>); collects the
+    models' points and class ids and the list lines on the way."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        g = f["instances"]
+        fr = g["frame"][()]
+        tab = {
+            "index": g["index"][()], "category": g["category"][()], "model": list(g["model"].asstr()[()]),
+        }  # fmt: skip
+        for key in set(tab["model"]):
+            if key not in models_pts:
+                models_pts[key] = np.asarray(f["models"][key]["points"][()], np.float32)
+        for i in range(int(f.attrs["num_frames"])):
+            gi = int(entry["first_frame"]) + i
+            folder, img = frame_prefix(gi)
+            rows = np.flatnonzero(fr == i)
+            where = f"{entry['file']} frame {i} (global {gi})"
+            try:
+                mask = f["mask"][i]
+                lines = []
+                for j in rows:
+                    cid, synset = class_map.get(int(tab["category"][j]), (None, None))
+                    if cid is None:
+                        raise ValueError(f"instance row {j}: category {int(tab['category'][j])} unknown")
+                    lines.append(MetaLine(int(tab["index"][j]), cid, synset, tab["model"][j]))
+                files = {
+                    "color.png": encode_color(f["color"][i]),
+                    "depth.png": encode_depth_camera(f["depth"][i]),
+                    "mask.png": encode_mask(ours_to_nocs_ids(mask)),
+                    "coord.png": encode_coord(f["nocs"][i].astype(np.float32), mask),
+                }
+            except ValueError as e:
+                summary.frame_errors.append({"path": where, "reason": str(e)})
+                log(f"not exported: {where}: {e}")
+                continue
+            base = cam / folder
+            for suf, arr in files.items():
+                write_png(base / f"{img}_{suf}", arr)
+            write_bytes_replace(base / f"{img}_meta.txt", format_meta(lines).encode())
+            for ln in lines:
+                model_cls[ln.model] = ln.class_id
+            listed.append(f"{split}/{folder}/{img}")
+            summary.frames += 1
+            summary.instances += len(lines)
+            if bar is not None:
+                bar.update(1)
 
 
 def export_nocs(
@@ -155,7 +215,7 @@ def export_nocs(
         split: folder name under ``CAMERA/`` (default: the dataset's split, train | val | test).
         meshes: also write ``model.obj`` meshes, rebuilt from the dataset's data config when
             that reproduces the stored points exactly; otherwise only ``points.txt``.
-        overwrite: write into a non-empty ``CAMERA/<split>``.
+        overwrite: replace an existing export of this split (its images, list and models).
 
     Returns:
         ExportSummary. A frame that cannot be encoded (an instance value 255, depth 32001 mm)
@@ -164,8 +224,6 @@ def export_nocs(
     Raises:
         FileNotFoundError / ValueError: not a readable drpose-shards dataset; FileExistsError.
     """
-    import h5py
-
     from datagen.shards import read_dataset_index
     from datagen.validate import SUPPORTED_FORMAT_VERSIONS
 
@@ -179,7 +237,7 @@ def export_nocs(
     split = split or meta["split"]
     if not split or "/" in split or split.startswith("."):
         raise ValueError(f"split {split!r}: must be a plain folder name")
-    _check_out(out, split, overwrite)
+    _prepare_out(out, split, overwrite)
     if not meta.get("complete", False):
         log(f"{dataset_dir}: dataset is incomplete; exporting the shards present")
     class_map = nocs_class_ids(meta["categories"])
@@ -202,49 +260,10 @@ def export_nocs(
     try:
         for entry in sorted(meta["shards"], key=lambda e: e["first_frame"]):
             path = dataset_dir / entry["file"]
-            with h5py.File(path, "r") as f:
-                g = f["instances"]
-                fr = g["frame"][()]
-                tab = {
-                    "index": g["index"][()], "category": g["category"][()], "model": list(g["model"].asstr()[()]),
-                }  # fmt: skip
-                for key in set(tab["model"]):
-                    if key not in models_pts:
-                        models_pts[key] = np.asarray(f["models"][key]["points"][()], np.float32)
-                for i in range(int(f.attrs["num_frames"])):
-                    gi = int(entry["first_frame"]) + i
-                    folder, img = frame_prefix(gi)
-                    rows = np.flatnonzero(fr == i)
-                    where = f"{entry['file']} frame {i} (global {gi})"
-                    try:
-                        mask = f["mask"][i]
-                        lines = []
-                        for j in rows:
-                            cid, synset = class_map.get(int(tab["category"][j]), (None, None))
-                            if cid is None:
-                                raise ValueError(f"instance row {j}: category {int(tab['category'][j])} unknown")
-                            lines.append(MetaLine(int(tab["index"][j]), cid, synset, tab["model"][j]))
-                        files = {
-                            "color.png": encode_color(f["color"][i]),
-                            "depth.png": encode_depth_camera(f["depth"][i]),
-                            "mask.png": encode_mask(ours_to_nocs_ids(mask)),
-                            "coord.png": encode_coord(f["nocs"][i].astype(np.float32), mask),
-                        }
-                    except ValueError as e:
-                        summary.frame_errors.append({"path": where, "reason": str(e)})
-                        log(f"not exported: {where}: {e}")
-                        continue
-                    base = cam / folder
-                    for suf, arr in files.items():
-                        write_png(base / f"{img}_{suf}", arr)
-                    write_bytes_replace(base / f"{img}_meta.txt", format_meta(lines).encode())
-                    for ln in lines:
-                        model_cls[ln.model] = ln.class_id
-                    listed.append(f"{split}/{folder}/{img}")
-                    summary.frames += 1
-                    summary.instances += len(lines)
-                    if bar is not None:
-                        bar.update(1)
+            try:
+                _export_shard(path, entry, split, cam, class_map, models_pts, model_cls, listed, summary, bar, log)
+            except (OSError, KeyError, ValueError) as e:  # unreadable shard: report it, export the rest
+                summary.frame_errors.append({"path": str(path), "reason": f"shard unreadable ({type(e).__name__}: {e})"})
     finally:
         if bar is not None:
             bar.close()

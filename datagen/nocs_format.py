@@ -28,7 +28,9 @@ from typing import Optional
 
 import numpy as np
 
-NOCS_CLASSES = ("bottle", "bowl", "camera", "can", "laptop", "mug")  # class_id 1..6
+from datagen.config import NOCS_CATEGORIES
+
+NOCS_CLASSES = NOCS_CATEGORIES  # class_id 1..6: bottle, bowl, camera, can, laptop, mug
 NOCS_SYMMETRIC = ("bottle", "bowl", "can")
 CAMERA_INTRINSICS = np.array([[577.5, 0.0, 319.5], [0.0, 577.5, 239.5], [0.0, 0.0, 1.0]])
 REAL_INTRINSICS = np.array([[591.0125, 0.0, 322.525], [0.0, 590.16775, 244.11084], [0.0, 0.0, 1.0]])

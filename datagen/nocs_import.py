@@ -67,7 +67,8 @@ from datagen.nocs_format import (
     relabel_pose,
 )
 
-__all__ = ["ImportSummary", "NocsModel", "import_nocs", "load_nocs_model", "parse_nocs_split", "list_nocs_frames"]
+__all__ = ["ImportSummary", "NocsModel", "default_gt_dirs", "import_nocs", "list_nocs_frames", "load_nocs_model",
+           "parse_nocs_split"]
 
 NOCS_SPLITS = ("camera_train", "camera_val", "real_train", "real_test")
 _KIND_DIR = {"camera": "CAMERA", "real": "Real"}
@@ -190,29 +191,24 @@ def load_nocs_model(
             raise NocsFormatError(path, e.reason) from None
         if not len(faces):
             raise NocsFormatError(path, "mesh has no faces")
-        used = np.unique(faces)
-        if not np.all(np.isfinite(v[used])):
+        if not np.all(np.isfinite(v[np.unique(faces)])):
             raise NocsFormatError(path, "non-finite vertex coordinates")
+    used = slice(None) if faces is None else np.unique(faces)  # unreferenced vertices do not count
     if kind == "camera":
         v, faces = mirror_z(v, faces)
-    elif kind == "nocs":
-        pass  # already in the dataset's NOCS frame (SPD's point pickles)
     elif kind == "real":
-        ref = v if faces is None else v[np.unique(faces)]
-        dims = np.asarray(bbox_dims, np.float64) if bbox_dims is not None else ref.max(0) - ref.min(0)
+        dims = np.asarray(bbox_dims, np.float64) if bbox_dims is not None else np.ptp(v[used], axis=0)
         norm = float(np.linalg.norm(dims))
         if not norm > 0:
             raise NocsFormatError(path, "zero bbox diagonal")
         v = v / norm
-    else:
+    elif kind != "nocs":  # 'nocs': already in the dataset's NOCS frame (SPD's point pickles)
         raise ValueError(f"kind must be 'camera', 'real' or 'nocs', got {kind!r}")
-    ref = v if faces is None else v[np.unique(faces)]
-    ext = ref.max(0) - ref.min(0)
+    ext = np.ptp(v[used], axis=0)
     if np.any(ext <= 1e-9 * ext.max()):
         raise NocsFormatError(path, f"zero extent along {'xyz'[int(np.argmin(ext))]}")
-    T0, s0 = canonical_normalization(ref, mug=category == "mug")
+    T0, s0 = canonical_normalization(v[used], mug=category == "mug")
     q = s0 * (v + T0)
-    qref = q if faces is None else q[np.unique(faces)]
     if faces is None:
         pts = q.astype(np.float32)
     else:
@@ -221,8 +217,8 @@ def load_nocs_model(
         except ValueError as e:
             raise NocsFormatError(path, str(e)) from None
     return NocsModel(
-        key=key, category=category, points=pts, size=canonical_extents(qref).astype(np.float64), T0=T0, s0=s0,
-        body_radius=mug_body_radius(qref) if category == "mug" else 0.0, source=f"nocs-{kind}", path=str(path),
+        key=key, category=category, points=pts, size=canonical_extents(q[used]).astype(np.float64), T0=T0, s0=s0,
+        body_radius=mug_body_radius(q[used]) if category == "mug" else 0.0, source=f"nocs-{kind}", path=str(path),
     )
 
 
@@ -317,6 +313,12 @@ def _gt_index(gt_dir: Path) -> dict[tuple[str, str], Path]:
     return idx
 
 
+def default_gt_dirs(root: Path, kind: str, sub: str) -> list[Path]:
+    """Where the NOCS release (``gts/``) and SPD (``results/nocs_results/``) keep a test split's GT pickles."""
+    name = "val" if kind == "camera" else f"real_{sub}"
+    return [Path(root) / "gts" / name, Path(root) / "results" / "nocs_results" / name]
+
+
 def _read_gt(path: Path) -> dict:
     """NOCS GT/result pickle -> {class_ids (n,), bboxes (n,4) y1x1y2x2, RTs (n,4,4), handle (n,) or None}."""
     d = load_trusted_pickle(path, trust_pickles=True)
@@ -393,12 +395,26 @@ class _Filtered(Exception):
     """SPD's image filter dropped the frame (not an error of the files)."""
 
 
+@dataclass
+class _Frame:
+    """One converted image: shard arrays, table rows and what was dropped on the way."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    nocs: np.ndarray
+    rows: list[dict] = field(default_factory=list)
+    prov: list[dict] = field(default_factory=list)
+    dropped: list[dict] = field(default_factory=list)
+    distractors_dropped: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
 def _convert_frame(files: dict[str, Path], rel: str, opts: _Options, models: _ModelStore,
-                   gt: Optional[dict], summary: ImportSummary):
+                   gt: Optional[dict]) -> _Frame:
     """Decode one image and build its shard record parts.
 
-    Returns (color, depth, mask, nocs, rows, provenance instances). Raises NocsFormatError
-    (bad or missing file) or _Filtered.
+    Raises NocsFormatError (bad or missing file) or _Filtered (SPD's image filter).
     """
     import torch
 
@@ -441,11 +457,11 @@ def _convert_frame(files: dict[str, Path], rel: str, opts: _Options, models: _Mo
     depth_t = torch.from_numpy(depth.astype(np.float64) / 1000.0)
     mask_out = np.zeros((H, W), np.uint8)
     nocs_out = np.zeros((H, W, 3), np.float32)
-    rows, prov = [], []
+    res_f = _Frame(color, depth, mask_out, nocs_out)
     gt_used: set[int] = set()
 
     def drop(i: int, reason: str):
-        summary.instances_dropped.append({"path": str(files["mask"]), "inst_id": i, "reason": reason})
+        res_f.dropped.append({"path": str(files["mask"]), "inst_id": i, "reason": reason})
 
     for i in ids:
         m = meta[i]
@@ -460,13 +476,13 @@ def _convert_frame(files: dict[str, Path], rel: str, opts: _Options, models: _Mo
             if m.class_id > 0:
                 drop(i, f"{n} valid-depth pixels < {opts.min_depth_pixels}")
             else:
-                summary.distractors_dropped += 1
+                res_f.distractors_dropped += 1
             continue
         try:
             model = models.get(m, category)
         except NocsFormatError as e:
             if m.class_id == 0:
-                summary.distractors_dropped += 1
+                res_f.distractors_dropped += 1
             else:
                 drop(i, f"no usable model: {e}")
             continue
@@ -485,7 +501,7 @@ def _convert_frame(files: dict[str, Path], rel: str, opts: _Options, models: _Mo
                     try:
                         s_g, R_g, t_g = decompose_srt(gt["RTs"][j])
                     except ValueError as e:
-                        summary.warnings.append(f"{gt['path']}: entry {j}: {e}; RANSAC used for instance {i}")
+                        res_f.warnings.append(f"{gt['path']}: entry {j}: {e}; RANSAC used for instance {i}")
                     else:
                         gt_used.add(j)
                         s_n, t_n = relabel_pose(s_g, R_g, t_g, model.T0, model.s0)
@@ -509,12 +525,11 @@ def _convert_frame(files: dict[str, Path], rel: str, opts: _Options, models: _Mo
         elif hv is None:
             hv = handle_pixels(nocs_out, valid, model.body_radius) >= opts.handle_min_pixels
         mask_out[sel] = i
-        rows.append({"index": i, "category": m.class_id, "model": model.key, "R": np.asarray(R, np.float64),
+        res_f.rows.append({"index": i, "category": m.class_id, "model": model.key, "R": np.asarray(R, np.float64),
                      "t": np.asarray(t, np.float64), "s": float(s), "size": model.size, "handle_visible": bool(hv),
                      "visible_pixels": n})
-        prov.append({"index": i, "inst_id": i, "class_id": m.class_id, "model": model.key, "pose": source})
-        summary.pose_sources[source] = summary.pose_sources.get(source, 0) + 1
-    return color, depth, mask_out, nocs_out, rows, prov
+        res_f.prov.append({"index": i, "inst_id": i, "class_id": m.class_id, "model": model.key, "pose": source})
+    return res_f
 
 
 # ----------------------------------------------------------------------------- driver
@@ -579,8 +594,10 @@ def import_nocs(
         trust_pickles: allow reading pickles: NOCS GT pickles in ``gt_dir`` and SPD's
             ``obj_models/<split>.pkl`` model points (fallback for a missing mesh). Without it
             a pickle is never opened; a given ``gt_dir`` is refused.
-        gt_dir: folder of NOCS GT/result pickles (``*_<folder>_<img>.pkl``, e.g. ``gts/real_test``);
-            their poses and handle visibility replace the RANSAC fit of matched instances.
+        gt_dir: folder of NOCS GT/result pickles (``*_<folder>_<img>.pkl``); their poses and
+            handle visibility replace the RANSAC fit of matched instances. Default with
+            ``trust_pickles`` on a val/test split: ``root/gts/<val|real_test>`` or
+            ``root/results/nocs_results/<val|real_test>``, whichever exists.
         intrinsics: 3x3 K; default: ``root/drpose_export.json`` (our exports), else the NOCS
             CAMERA / REAL275 intrinsics.
         frames_per_shard, n_points: shard size and surface points sampled per mesh model.
@@ -615,6 +632,10 @@ def import_nocs(
     if not models.available():
         raise FileNotFoundError(f"{root / 'obj_models'}: no model folder for {split} (expected obj_models/"
                                 + (f"{sub}/<synset>/<model_id>/model.obj)" if kind == "camera" else f"real_{sub}/<name>.obj)"))
+    if gt_dir is None and trust_pickles and sub != "train":
+        gt_dir = next((d for d in default_gt_dirs(root, kind, sub) if d.is_dir()), None)
+        if gt_dir is not None:
+            log(f"{split}: using NOCS GT pickles in {gt_dir}")
     gt_index = {}
     if gt_dir is not None:
         gt_dir = Path(gt_dir)
@@ -668,8 +689,8 @@ def import_nocs(
                 except NocsFormatError as e:
                     summary.warnings.append(f"{e}; RANSAC poses used for {rel}")
             try:
-                color, depth, mask, nocs, rows, prov = _convert_frame(files, rel, opts, models, gt, summary)
-                h, w = mask.shape
+                fr = _convert_frame(files, rel, opts, models, gt)
+                h, w = fr.mask.shape
                 if image_size is None:
                     if K_size is not None and (w, h) != tuple(K_size):
                         raise ValueError(f"{rel}: images are {w}x{h} but the intrinsics ({K_from}) belong to "
@@ -683,12 +704,17 @@ def import_nocs(
             except _Filtered as e:
                 summary.frames_filtered.append({"path": rel, "reason": str(e)})
             else:
-                for r in rows:
+                for r in fr.rows:
                     used[r["model"]] = all_models.setdefault(r["model"], models.cache[r["model"]])
-                buffer.append(FrameRecord(frame_index=n_done, color=color, depth_mm=depth, mask=mask, nocs=nocs,
-                                          camera_pose=np.eye(4), instances=rows))
-                prov_f.write(json.dumps({"frame": n_done, "image": rel, "instances": prov}) + "\n")
-                summary.instances += len(rows)
+                for p in fr.prov:
+                    summary.pose_sources[p["pose"]] = summary.pose_sources.get(p["pose"], 0) + 1
+                summary.instances_dropped += fr.dropped
+                summary.distractors_dropped += fr.distractors_dropped
+                summary.warnings += fr.warnings
+                buffer.append(FrameRecord(frame_index=n_done, color=fr.color, depth_mm=fr.depth, mask=fr.mask,
+                                          nocs=fr.nocs, camera_pose=np.eye(4), instances=fr.rows))
+                prov_f.write(json.dumps({"frame": n_done, "image": rel, "instances": fr.prov}) + "\n")
+                summary.instances += len(fr.rows)
                 n_done += 1
                 if len(buffer) == frames_per_shard:
                     flush()

@@ -349,9 +349,12 @@ class PoseEstimator:
         if sc.shape != (n,) or not np.isfinite(sc).all():
             raise EstimatorInputError(f"scores must be (N={n},) finite numbers, got shape {sc.shape}")
         m = torch.as_tensor(np.asarray(masks) if not isinstance(masks, Tensor) else masks).detach().cpu()
+        if m.dim() == 2 and m.dtype == torch.bool and n == 1:
+            m = m[None]  # one detection given as a plain (H, W) bool mask
         if m.dim() == 2:
             if m.is_floating_point() or m.dtype == torch.bool:
-                raise EstimatorInputError(f"a (H, W) mask must be an integer instance map, got {m.dtype}")
+                raise EstimatorInputError(
+                    f"a (H, W) mask must be an integer instance map (or bool for one detection), got {m.dtype}")
             if m.shape != d.shape:
                 raise EstimatorInputError(f"mask shape {tuple(m.shape)} != depth shape {tuple(d.shape)}")
             m = m.long()
@@ -390,8 +393,8 @@ class PoseEstimator:
 
         Args:
             depth: (H, W) float depth in metres (0 = no depth), numpy or torch.
-            masks: (H, W) integer instance map (0 background, k = detection k, 1..N) or
-                (N, H, W) bool.
+            masks: (H, W) integer instance map (0 background, k = detection k, 1..N),
+                (N, H, W) bool (or 0/1 integers), or (H, W) bool when N = 1.
             category_ids: (N,) 1-based into :attr:`categories`.
             scores: (N,) detector scores (None: all 1).
             K: (3, 3) intrinsics.

@@ -13,7 +13,7 @@ import torch
 from pydantic import Field, field_validator, model_validator
 
 from datagen.config import DataConfig
-from drpose.utils.config import StrictModel, read_yaml, validate_config
+from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
 
 __all__ = [
     "ScheduleConfig",
@@ -24,8 +24,11 @@ __all__ = [
     "DeformationStage",
     "RegistrationStage",
     "EvaluateStage",
+    "AblateConfig",
+    "ABLATION_VARIANTS",
     "PipelineConfig",
     "load_pipeline_config",
+    "resolve_config_paths",
     "resolve_device",
     "lr_factor",
 ]
@@ -109,6 +112,11 @@ def _train(**kw: Any) -> Any:
 class _TrainStage(StrictModel):
     split: str = "train"  # data split trained on
     val_split: Optional[str] = "val"  # data split validated on (None: no validation)
+    val_max: int = Field(512, ge=1)  # validation uses at most this many samples (evenly spaced)
+
+
+class _InstanceStage(_TrainStage):
+    augment: bool = True  # SGPA/SPD point augmentation (global shift, clipped jitter) in training
 
 
 class PriorStage(_TrainStage):
@@ -126,7 +134,7 @@ class PriorStage(_TrainStage):
 NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion (spec §1.3)
 
 
-class CompletionStage(_TrainStage):
+class CompletionStage(_InstanceStage):
     """PoinTr-style completion. Stock PoinTr (PCN): AdamW 5e-4, wd 5e-4, x0.9 every 21 of 300
     epochs down to 0.02, batch 48."""
 
@@ -135,10 +143,11 @@ class CompletionStage(_TrainStage):
         schedule={"kind": "lambda", "gamma": 0.9, "every": 21 / 300, "min_factor": 0.02},
     )
     model: ModelSpec = Field(default_factory=ModelSpec)
+    points: int = Field(1024, ge=16)  # observed points per sample (input) and complete GT points
     enabled_categories: list[str] = Field(default_factory=lambda: list(NOCS_COMPLETION))
 
 
-class DeformationStage(_TrainStage):
+class DeformationStage(_InstanceStage):
     """Prior deformation. SGPA: Adam 1e-4, batch 24, 15 x 8000 iterations, factors 1 / 0.6 / 0.3
     per third."""
 
@@ -147,10 +156,11 @@ class DeformationStage(_TrainStage):
         schedule={"kind": "step", "milestones": [0.0, 1 / 3, 2 / 3], "factors": [1.0, 0.6, 0.3]},
     )
     model: ModelSpec = Field(default_factory=ModelSpec)
+    points: int = Field(1024, ge=16)  # observed points per instance (spec 1.2), completion input too
     completion_categories: list[str] = Field(default_factory=lambda: list(NOCS_COMPLETION))
 
 
-class RegistrationStage(_TrainStage):
+class RegistrationStage(_InstanceStage):
     """KPConv/transformer registration. Lepard: SGD 0.015, momentum 0.93, wd 1e-6, x0.95 per
     epoch, batch 8 (the epoch length, 1/30 of the run, is ours)."""
 
@@ -159,6 +169,7 @@ class RegistrationStage(_TrainStage):
         schedule={"kind": "lambda", "gamma": 0.95, "every": 1 / 30},
     )
     model: ModelSpec = Field(default_factory=ModelSpec)
+    full_points: int = Field(6000, ge=32)  # cap on the observed points of the registration source (spec 1.2)
     scaling_factors: bool = True
 
 
@@ -166,6 +177,19 @@ class EvaluateStage(StrictModel):
     split: str = "val"  # data split evaluated
     masks: Union[Literal["gt"], Path] = "gt"  # 'gt' masks or a folder of detections
     symmetric: Optional[list[str]] = None  # None: categories with symmetry 'y' in the data config
+
+
+ABLATION_VARIANTS = ("no_completion", "completion_all", "no_scaling", "joint")
+
+
+class AblateConfig(StrictModel):
+    """``drpose-pipeline ablate``: variants of the run trained on the same data (not part of any
+    stage hash). ``joint_train``: the single-stage baseline's training recipe (default: the
+    deformation stage's ``train``, SGPA-style one optimiser for both networks)."""
+
+    variants: list[Literal["no_completion", "completion_all", "no_scaling", "joint"]] = Field(
+        default_factory=lambda: list(ABLATION_VARIANTS))
+    joint_train: Optional[TrainConfig] = None
 
 
 class PipelineConfig(StrictModel):
@@ -178,6 +202,7 @@ class PipelineConfig(StrictModel):
     deformation: DeformationStage = Field(default_factory=DeformationStage)
     registration: RegistrationStage = Field(default_factory=RegistrationStage)
     evaluate: EvaluateStage = Field(default_factory=EvaluateStage)
+    ablate: AblateConfig = Field(default_factory=AblateConfig)
 
     @field_validator("name")
     @classmethod
@@ -188,10 +213,40 @@ class PipelineConfig(StrictModel):
 
 
 def load_pipeline_config(path: str | Path) -> PipelineConfig:
-    """Load a pipeline YAML; ``name`` defaults to the file's stem. Errors name file and dotted key."""
+    """Load a pipeline YAML; ``name`` defaults to the file's stem. Errors name file and dotted key.
+
+    Relative paths (mesh folders, ``data.meshes.shapenet_root``, ``data.scene.background``,
+    an ``evaluate.masks`` folder) are relative to the config file,
+    as in :func:`datagen.config.load_data_config`; the returned config holds them absolute.
+    """
     data = read_yaml(path)
     data.setdefault("name", Path(path).stem)
-    return validate_config(PipelineConfig, data, str(path))
+    cfg = validate_config(PipelineConfig, data, str(path))
+    resolve_config_paths(cfg, Path(path).resolve().parent, str(path))
+    return cfg
+
+
+def _absolute(p: Optional[Path], base: Path) -> Optional[Path]:
+    return p if p is None or p.is_absolute() else (base / p).resolve()
+
+
+def resolve_config_paths(cfg: PipelineConfig, base: Path, source: str = "<config>") -> PipelineConfig:
+    """Make the config's relative paths absolute against ``base`` (in place; returns ``cfg``).
+
+    Mirrors :func:`datagen.config.load_data_config`, including its check that a ShapeNet
+    category has a ``shapenet_root``.
+    """
+    d = cfg.data
+    for c in d.categories:
+        c.folder = _absolute(c.folder, base)
+    d.meshes.shapenet_root = _absolute(d.meshes.shapenet_root, base)
+    d.scene.background = _absolute(d.scene.background, base)
+    for c in d.categories:
+        if c.source == "shapenet" and d.meshes.shapenet_root is None:
+            raise ConfigError(f"{source}: data.categories[{c.name}]: source 'shapenet' needs data.meshes.shapenet_root")
+    if cfg.evaluate.masks != "gt":
+        cfg.evaluate.masks = _absolute(Path(cfg.evaluate.masks), base)
+    return cfg
 
 
 def resolve_device(spec: str) -> torch.device:

@@ -40,6 +40,7 @@ from datagen.nocs_format import (  # noqa: E402
 )
 from datagen.nocs_import import import_nocs, parse_nocs_split  # noqa: E402
 from datagen.validate import validate_dataset  # noqa: E402
+from drpose.data.shards import InstanceDataset  # noqa: E402
 from drpose.geometry import rotation_angle_deg  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,6 +139,11 @@ def test_imported_dataset_passes_validation(bridge):
     prov = [json.loads(x) for x in (bridge["base"] / "imported" / "nocs_frames.jsonl").read_text().splitlines()]
     assert [p["image"] for p in prov] == [f"CAMERA/train/00000/{i:04d}" for i in range(4)]
     assert all(i["inst_id"] == i["index"] and i["pose"] == "ransac" for p in prov for i in p["instances"])
+    # Downstream reads it unchanged.
+    ds = InstanceDataset([bridge["base"] / "imported"])
+    assert len(ds) == sum(r["category"] > 0 for r in bridge["back"]["rows"]) > 0
+    sample = ds[0]
+    assert torch.isfinite(sample["points"]).all() and torch.isfinite(sample["sRT"]).all()
 
 
 def test_export_layout_and_encodings(bridge):
@@ -346,13 +352,15 @@ def test_gt_pickles_need_trust_and_give_the_pose(tmp_path):
     srt[:3, :3], srt[:3, 3] = s * R, t
     gt = {"gt_class_ids": np.array([6]), "gt_bboxes": np.array([mask_bbox(ids == 1)]),
           "gt_RTs": srt[None], "gt_handle_visibility": np.array([0])}
-    gdir = tmp_path / "gts"
-    gdir.mkdir()
+    gdir = tmp_path / "nocs" / "gts" / "real_test"  # where the NOCS release keeps them
+    gdir.mkdir(parents=True)
     (gdir / "results_real_test_scene_1_0000.pkl").write_bytes(pickle.dumps(gt))
     with pytest.raises(ValueError, match="trust_pickles"):
         import_nocs(tmp_path / "nocs", "real_test", tmp_path / "out", intrinsics=K_SYN, gt_dir=gdir)
-    imp = import_nocs(tmp_path / "nocs", "real_test", tmp_path / "out", intrinsics=K_SYN, gt_dir=gdir,
-                      trust_pickles=True)
+    imp = import_nocs(tmp_path / "nocs", "real_test", tmp_path / "out", intrinsics=K_SYN)
+    assert imp.pose_sources == {"ransac": 1}  # without the flag no pickle is opened
+    imp = import_nocs(tmp_path / "nocs", "real_test", tmp_path / "out", intrinsics=K_SYN, trust_pickles=True,
+                      overwrite=True)
     assert imp.pose_sources == {"gt_pickle": 1}
     (b,) = read_all(tmp_path / "out")["rows"]
     T0, s0 = canonical_normalization(nocs_mesh.vertices, mug=True)
@@ -394,3 +402,19 @@ def test_custom_example_config_is_a_data_section():
     cats = {c.name: c for c in cfg.categories}
     assert all(c.source == "folder" and c.folder is not None and c.scale is not None for c in cats.values())
     assert {c.symmetry for c in cats.values()} == {"none", "y"}
+
+
+def test_imported_dataset_exports_with_points_only_and_comes_back(bridge, tmp_path):
+    exp = export_nocs(bridge["base"] / "imported", tmp_path / "nocs")
+    assert exp.frames == 4 and exp.meshes == 0 and exp.models > 0
+    assert any("not a drpose data config" in n for n in exp.mesh_notes)
+    assert not list((tmp_path / "nocs").rglob("model.obj"))
+    imp = import_nocs(tmp_path / "nocs", "camera_train", tmp_path / "again")
+    assert imp.frames_converted == 4 and not imp.instances_dropped and not imp.skipped_models
+    first, again = bridge["back"], read_all(tmp_path / "again")
+    assert len(again["rows"]) == len(first["rows"])
+    for a, b in zip(first["rows"], again["rows"]):
+        assert (a["frame"], a["index"], a["model"]) == (b["frame"], b["index"], b["model"])
+        assert float(rotation_angle_deg(torch.from_numpy(a["R"]), torch.from_numpy(b["R"]))) < 1.0
+        assert np.linalg.norm(a["t"] - b["t"]) < 0.002 and abs(b["s"] / a["s"] - 1) < 0.01
+    assert validate_dataset(tmp_path / "again", progress=False).ok

@@ -1,0 +1,290 @@
+"""Stage ``evaluate``: run the trained estimator over a split and score it (NOCS protocol).
+
+Reads the run directory (``runs/<name>/``): ``prior/priors.pt``, the network checkpoints
+(:meth:`drpose.estimator.PoseEstimator.from_run`) and ``data/<evaluate.split>/``.
+Writes into the stage folder:
+
+* ``predictions.jsonl`` -- one line per frame (DESIGN.md format): ``gt_*`` from the shard,
+  ``pred_*`` from the estimator. Instances the estimator flags (too few points, RANSAC
+  failure) are written with NaN poses: drpose.eval keeps them as detections that match
+  nothing.
+* ``metrics.json``, ``report.md``, ``ap_curves_*.png`` (:func:`pipelines.evaluate.run_evaluate`).
+  ``metrics.json`` gains ``chamfer`` (the deformation table), ``oracle`` (the headline
+  means of the oracle variant) and ``estimator`` (status counts, stage timings).
+* ``chamfer.json`` -- Chamfer distance x 1e-3 per category between each deformed prior and
+  its instance's complete GT model points (SPD's squared-L2 CD,
+  :func:`drpose.geometry.chamfer_distance`, ``models/<key>/points`` of the shard).
+* ``predictions_oracle.jsonl`` and ``oracle/{metrics.json,report.md}`` -- the oracle:
+  ground-truth masks and per-pixel GT NOCS through the same point extraction and RANSAC-
+  Umeyama (:meth:`~drpose.estimator.PoseEstimator.estimate_from_nocs`) with the GT sizes.
+  It isolates the pose fitting: it should score ~100 everywhere; less means the fitting
+  or the data is wrong.
+
+Masks (``evaluate.masks``):
+
+* ``gt`` (default): one detection per annotated instance, its GT mask and class, score 1.
+* a folder of detections: per frame ``<folder>/<frame_index:06d>.npz`` (``frame_index`` =
+  the frame's id in the split, as in ``predictions.jsonl``) holding ``masks`` ((N, H, W)
+  bool, or an (H, W) integer map with 0 = background and k = detection k), ``class_ids``
+  ((N,) int, 1-based into the run's categories) and optionally ``scores`` ((N,) float,
+  default 1). A frame without detections needs a file with N = 0; a missing file is an
+  error naming it. The Chamfer table then pairs each detection with the same-class GT
+  instance of highest mask IoU (>= 0.5, greedy by score); unpaired detections are left out.
+
+Under torch.distributed only rank 0 evaluates (the other ranks return at once).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+
+from drpose.data import FrameDataset
+from drpose.estimator import STATUSES, InstanceResult, PoseEstimator
+from drpose.eval.predictions import write_predictions
+from drpose.eval.protocol import METRIC_KEYS
+from drpose.eval.report import chamfer_table
+from drpose.geometry import chamfer_distance
+from drpose.utils.io import write_json_atomic
+from pipelines.evaluate import run_evaluate
+from pipelines.runner import StageContext
+
+__all__ = ["evaluate_stage", "DetectionError", "load_detections", "evaluate_split"]
+
+MIN_MASK_IOU = 0.5
+
+
+class DetectionError(ValueError):
+    """A detections file is missing or malformed; the message names the file."""
+
+
+def load_detections(path: Path, shape: tuple[int, int], num_categories: int) -> tuple[np.ndarray, np.ndarray,
+                                                                                      np.ndarray]:
+    """Read one frame's detections ``.npz`` -> masks (N, H, W) bool, class_ids (N,), scores (N,)."""
+    if not path.is_file():
+        raise DetectionError(f"{path}: detections file missing (one .npz per frame is required)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise DetectionError(f"{path}: cannot read detections ({type(e).__name__}: {e})") from None
+    for key in ("masks", "class_ids"):
+        if key not in data:
+            raise DetectionError(f"{path}: missing array '{key}' (have {sorted(data)})")
+    ids = np.asarray(data["class_ids"]).reshape(-1)
+    n = ids.size
+    if n and (not np.issubdtype(ids.dtype, np.integer) or ids.min() < 1 or ids.max() > num_categories):
+        raise DetectionError(f"{path}: 'class_ids' must be integers in 1..{num_categories}, got {ids.tolist()}")
+    scores = np.asarray(data.get("scores", np.ones(n)), np.float64).reshape(-1)
+    if scores.shape != (n,) or not np.isfinite(scores).all():
+        raise DetectionError(f"{path}: 'scores' must be {n} finite numbers, got shape {scores.shape}")
+    m = np.asarray(data["masks"])
+    if m.ndim == 2 and np.issubdtype(m.dtype, np.integer):
+        if m.shape != shape or m.min(initial=0) < 0 or m.max(initial=0) > n:
+            raise DetectionError(f"{path}: instance map must be {shape} with values 0..{n}, "
+                                 f"got {m.shape} values {m.min(initial=0)}..{m.max(initial=0)}")
+        m = m[None] == np.arange(1, n + 1)[:, None, None]
+    elif m.ndim == 3 and m.shape == (n, *shape) and (m.dtype == bool or np.issubdtype(m.dtype, np.integer)):
+        m = m.astype(bool)
+    else:
+        raise DetectionError(f"{path}: 'masks' must be ({n}, {shape[0]}, {shape[1]}) bool or an {shape} "
+                             f"integer map, got {m.dtype} {m.shape}")
+    return m.reshape(n, *shape), ids.astype(np.int64), scores
+
+
+def _match_masks(det: np.ndarray, det_ids: np.ndarray, det_scores: np.ndarray, gt: np.ndarray,
+                 gt_ids: np.ndarray) -> dict[int, int]:
+    """Greedy (by score) same-class pairing at mask IoU >= 0.5: detection -> GT index."""
+    if not len(det) or not len(gt):
+        return {}
+    d = det.reshape(len(det), -1).astype(np.float32)
+    g = gt.reshape(len(gt), -1).astype(np.float32)
+    inter = d @ g.T
+    union = d.sum(1)[:, None] + g.sum(1)[None] - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    iou[det_ids[:, None] != gt_ids[None]] = 0.0
+    pairs, used = {}, set()
+    for i in np.argsort(-det_scores, kind="stable"):
+        for j in np.argsort(-iou[i], kind="stable"):
+            if iou[i, j] < MIN_MASK_IOU:
+                break
+            if j not in used:
+                pairs[int(i)] = int(j)
+                used.add(int(j))
+                break
+    return pairs
+
+
+class _ModelPoints:
+    """Complete GT model points (``models/<key>/points``) per (shard, key), read once."""
+
+    def __init__(self, ds: FrameDataset):
+        self.paths = {s.path.name: s.path for s in ds.index.shards}
+        self.cache: dict[tuple[str, str], torch.Tensor] = {}
+
+    def get(self, shard: str, key: str) -> torch.Tensor:
+        k = (shard, key)
+        if k not in self.cache:
+            path = self.paths[shard]
+            with h5py.File(path, "r") as f:
+                if f"models/{key}/points" not in f:
+                    raise ValueError(f"{path}: no 'models/{key}/points' for the chamfer table")
+                self.cache[k] = torch.from_numpy(f[f"models/{key}/points"][...].astype(np.float32))
+        return self.cache[k]
+
+
+def _record(frame: int, gt: dict[str, np.ndarray], results: list[InstanceResult]) -> dict[str, Any]:
+    return {
+        "frame": int(frame),
+        "gt_class_ids": gt["class_ids"].tolist(),
+        "gt_RTs": gt["RTs"].tolist(),
+        "gt_scales": gt["scales"].tolist(),
+        "gt_handle_visibility": gt["handle"].astype(int).tolist(),
+        "pred_class_ids": [r.category_id for r in results],
+        "pred_RTs": [r.sRT.tolist() for r in results],
+        "pred_scales": [r.size.tolist() for r in results],
+        "pred_scores": [r.score for r in results],
+    }
+
+
+def evaluate_split(
+    estimator: PoseEstimator,
+    data_dir: Path,
+    out_dir: Path,
+    *,
+    masks: str | Path = "gt",
+    symmetric: list[str] | None = None,
+    oracle: bool = True,
+    plots: bool = True,
+    progress: bool = True,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Predict every frame of ``data_dir`` and evaluate (the body of :func:`evaluate_stage`).
+
+    Returns the metrics.json dict (with ``chamfer``, ``oracle`` and ``estimator`` added).
+    """
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cats = estimator.categories
+    ds = FrameDataset(data_dir, load_nocs=oracle)
+    # dataset category id -> estimator category id (by name)
+    lut: dict[int, int] = {}
+    for c in ds.categories:
+        if c["name"] in cats:
+            lut[int(c["id"])] = cats.index(c["name"]) + 1
+    det_dir = None if str(masks) == "gt" else Path(masks)
+    if det_dir is not None and not det_dir.is_dir():
+        raise DetectionError(f"{det_dir}: evaluate.masks is neither 'gt' nor a folder of detections")
+    models = _ModelPoints(ds)
+    records, oracle_records = [], []
+    cd_vals, cd_ids = [], []
+    status = {s: 0 for s in STATUSES}
+    stage_t: dict[str, float] = {}
+    n_inst = 0
+    try:
+        for i in tqdm(range(len(ds)), desc="evaluate", unit="frame", disable=not progress, dynamic_ncols=True):
+            fr = ds[i]
+            inst = fr["instances"]
+            unknown = sorted({int(c) for c in inst["category"].tolist()} - set(lut))
+            if unknown:
+                names = [ds.index.category_name(u) for u in unknown]
+                raise ValueError(f"{data_dir}: frame {fr['frame_index']} has categories {names} that the run's "
+                                 f"priors ({cats}) do not cover")
+            gt = {
+                "class_ids": np.array([lut[int(c)] for c in inst["category"].tolist()], np.int64),
+                "RTs": inst["sRT"].numpy(),
+                "scales": inst["size"].numpy(),
+                "handle": inst["handle_visible"].numpy(),
+            }
+            gt_masks = (fr["mask"][None] == inst["index"][:, None, None].to(fr["mask"].dtype)).numpy() \
+                if len(gt["class_ids"]) else np.zeros((0, *fr["depth"].shape), bool)
+            if det_dir is None:
+                dm, did, dsc = gt_masks, gt["class_ids"], np.ones(len(gt["class_ids"]))
+            else:
+                dm, did, dsc = load_detections(det_dir / f"{int(fr['frame_index']):06d}.npz",
+                                               tuple(fr["depth"].shape), len(cats))
+            res = estimator.estimate(fr["depth"], dm, did, dsc, fr["K"], seed=i) if len(did) else []
+            if len(did):
+                for k, v in estimator.last_timings.items():
+                    stage_t[k] = stage_t.get(k, 0.0) + v
+            n_inst += len(res)
+            for r in res:
+                status[r.status] += 1
+            records.append(_record(fr["frame_index"], gt, res))
+            pairs = {j: j for j in range(len(res))} if det_dir is None else _match_masks(dm, did, dsc, gt_masks,
+                                                                                         gt["class_ids"])
+            for j, g in pairs.items():
+                if res[j].deformed_prior is None:
+                    continue
+                pts = models.get(fr["shard"], inst["model"][g])
+                cd = chamfer_distance(torch.from_numpy(res[j].deformed_prior)[None], pts[None], variant="l2")
+                cd_vals.append(float(cd))
+                cd_ids.append(int(gt["class_ids"][g]))
+            if oracle:
+                ores = estimator.estimate_from_nocs(fr["depth"], gt_masks, fr["nocs"], gt["class_ids"], None,
+                                                    fr["K"], sizes=gt["scales"], seed=i) if len(gt_masks) else []
+                oracle_records.append(_record(fr["frame_index"], gt, ores))
+    finally:
+        ds.close()
+
+    table = chamfer_table(np.asarray(cd_vals), np.asarray(cd_ids, np.int64), cats)
+    write_json_atomic(out_dir / "chamfer.json", table)
+    oracle_mean = None
+    if oracle:
+        write_predictions(out_dir / "predictions_oracle.jsonl", oracle_records)
+        om = run_evaluate(out_dir / "predictions_oracle.jsonl", out_dir / "oracle", cats, symmetric, plots=False)
+        oracle_mean = {"mean": om["mean"], "metrics": "oracle/metrics.json"}
+    write_predictions(out_dir / "predictions.jsonl", records)
+    metrics = run_evaluate(out_dir / "predictions.jsonl", out_dir, cats, symmetric, plots=plots, chamfer=table)
+    metrics["chamfer"] = table
+    if oracle_mean is not None:
+        metrics["oracle"] = oracle_mean
+    metrics["estimator"] = {
+        "masks": "gt" if det_dir is None else str(det_dir),
+        "instances": n_inst,
+        "status": status,
+        "seconds_per_instance": {k: v / max(n_inst, 1) for k, v in stage_t.items()},
+    }
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    if log is not None:
+        log("evaluated", frames=len(records), instances=n_inst, **{f"status_{k}": v for k, v in status.items()})
+    return metrics
+
+
+def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
+    """Runner body of ``evaluate``: see the module docstring. Returns the headline summary.
+
+    Summary: ``frames``, ``instances``, ``status`` counts, ``legacy``/``correct`` mean
+    metrics (percent, keys of :data:`drpose.eval.METRIC_KEYS`), ``oracle_correct`` and
+    ``chamfer_mean`` (x 1e-3).
+    """
+    if not ctx.is_main:
+        return {}
+    cfg = ctx.cfg
+    ev = cfg.evaluate
+    estimator = PoseEstimator.from_run(ctx.run_dir, device=ctx.device, seed=cfg.seed)
+    cats = estimator.categories
+    if ev.symmetric is not None:
+        symmetric = list(ev.symmetric)
+    else:
+        symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in cats]
+    data_dir = ctx.run_dir / "data" / ev.split
+    metrics = evaluate_split(estimator, data_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
+                             progress=ctx.is_main, log=ctx.log)
+    summary: dict[str, Any] = {
+        "frames": metrics["num_frames"],
+        "instances": metrics["estimator"]["instances"],
+        "status": metrics["estimator"]["status"],
+    }
+    for conv in metrics["iou_conventions"]:
+        summary[conv] = {k: metrics["mean"][conv][k] for k in METRIC_KEYS}
+    if "oracle" in metrics:
+        summary["oracle_correct"] = {k: metrics["oracle"]["mean"]["correct"][k] for k in METRIC_KEYS}
+    summary["chamfer_mean"] = metrics["chamfer"]["mean"]
+    return json.loads(json.dumps(summary))

@@ -1,0 +1,257 @@
+"""Bodies of the pipeline stages, one module per stage; each exposes ``run(ctx) -> dict`` (the
+summary that goes into the stage's DONE.json).
+
+Run-directory contract (what :class:`drpose.estimator.PoseEstimator` and the evaluate stage read):
+
+* ``data/<split>/``: shard datasets (``val`` renders the held-out mesh instances).
+* ``prior/priors.pt``: ``{'categories': [names], 'priors': (C, P, 3) float32}`` and
+  ``prior/model.pt`` (kind ``prior``).
+* ``completion/model.pt`` (kind ``completion``, extra ``categories``), or
+  ``completion/disabled.json`` when no category is completed.
+* ``deformation/model.pt`` (kind ``deformation``, extra ``completion_categories``,
+  ``categories``, ``points``).
+* ``registration/model.pt`` (kind ``registration``, extra ``scaling_factors``,
+  ``full_points``, ``min_points``, ``points``).
+
+``model.pt`` holds the final weights: the best validation checkpoint when the stage validates,
+else the last. ``last.pt`` / ``best.pt`` (training state) and ``metrics.json`` sit beside it.
+This module holds what the stage bodies share.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from drpose.data import InstanceDataset, collate_instances
+from drpose.models.common import deep_merge
+from drpose.utils.config import ConfigError, validate_config
+from drpose.utils.io import write_json_atomic
+from pipelines.config import ModelSpec, PipelineConfig
+from pipelines.runner import StageContext
+from pipelines.training import TrainResult, load_weights, to_device, train_loop
+
+__all__ = [
+    "StageError",
+    "category_names",
+    "select_categories",
+    "model_config",
+    "data_dir",
+    "instance_dataset",
+    "evenly_spaced",
+    "iterate_batches",
+    "freeze",
+    "train_stage",
+    "finalize_weights",
+    "write_stage_json",
+    "load_priors",
+    "validate_pipeline",
+]
+
+# Instances with fewer valid pixels are left out of training (the reference's validity rule).
+MIN_POINTS = 32
+
+
+class StageError(RuntimeError):
+    """A stage cannot run with the inputs it finds; the message names the file or config key."""
+
+
+# ----------------------------------------------------------------------------- config
+def category_names(cfg: PipelineConfig) -> list[str]:
+    """The run's categories in data-config order (0-based labels everywhere in training)."""
+    return cfg.data.category_names()
+
+
+def select_categories(section: Any, field: str, available: Sequence[str], key: str) -> list[str]:
+    """``section.<field>`` restricted to ``available`` (in ``available`` order).
+
+    A list left at its default (the four NOCS completion categories) silently drops names the
+    run does not have, so custom-category runs work unchanged; a list the config sets
+    explicitly must name only available categories (a typo is an error naming ``key``).
+    """
+    wanted = list(getattr(section, field))
+    explicit = field in section.model_fields_set
+    unknown = [c for c in wanted if c not in available]
+    if explicit and unknown:
+        raise ConfigError(f"{key}: categories {unknown} are not among this run's categories {list(available)}")
+    return [c for c in available if c in wanted]
+
+
+def model_config(config_cls: type, spec: ModelSpec, key: str, forced: Optional[Mapping[str, Any]] = None,
+                 source: str = "<config>") -> Any:
+    """Build ``config_cls.preset(spec.preset)`` + ``spec.overrides`` + ``forced`` values.
+
+    ``forced`` are values the stage decides (number of categories, prior points, ...); an
+    override that contradicts one is an error. Errors name ``source`` and the dotted key
+    (``deformation.model.overrides.head_dims``).
+    """
+    presets = getattr(config_cls, "PRESETS", {"paper": {}})
+    if spec.preset not in presets:
+        raise ConfigError(f"{source}: {key}.preset: unknown preset '{spec.preset}' "
+                          f"(choose from {sorted(presets)})")
+    forced = dict(forced or {})
+    for k, v in forced.items():
+        if k in spec.overrides and spec.overrides[k] != v:
+            raise ConfigError(f"{source}: {key}.overrides.{k}: set to {spec.overrides[k]!r}, but the stage "
+                              f"needs {v!r} here (it follows from the rest of the config)")
+    data = deep_merge(deep_merge(config_cls().model_dump(), presets[spec.preset]), {**spec.overrides, **forced})
+    return validate_config(config_cls, data, source, prefix=f"{key}.overrides")
+
+
+def validate_pipeline(cfg: PipelineConfig, source: str = "<config>") -> None:
+    """Check what the stages would only find out later: network overrides and category lists.
+
+    Called before anything runs, so a typo in ``deformation.model.overrides`` fails at once
+    instead of after rendering and three training stages.
+    """
+    from pipelines.stages import completion, deformation, prior, registration
+
+    cats = category_names(cfg)
+    prior.network_config(cfg, source)
+    completion.network_config(cfg, source)
+    deformation.network_config(cfg, source)
+    registration.network_config(cfg, source)
+    enabled = select_categories(cfg.completion, "enabled_categories", cats, f"{source}: completion.enabled_categories")
+    deformation.completion_categories(cfg, enabled, source)
+    for stage in ("prior", "completion", "deformation", "registration"):
+        sec = getattr(cfg, stage)
+        for split in (sec.split, sec.val_split):
+            if split is not None and split not in cfg.data.frames:
+                raise ConfigError(f"{source}: {stage}: split '{split}' is not rendered "
+                                  f"(data.frames has {sorted(cfg.data.frames)})")
+        if cfg.data.frames.get(sec.split, 0) < 1:
+            raise ConfigError(f"{source}: {stage}.split: split '{sec.split}' has no frames in data.frames")
+    if cfg.evaluate.split not in cfg.data.frames or cfg.data.frames[cfg.evaluate.split] < 1:
+        raise ConfigError(f"{source}: evaluate.split: split '{cfg.evaluate.split}' has no frames in data.frames")
+
+
+# ----------------------------------------------------------------------------- data
+def data_dir(ctx: StageContext, split: str) -> Path:
+    """``run_dir/data/<split>``; an error naming the folder when the split was not rendered."""
+    d = ctx.run_dir / "data" / split
+    if not (d / "dataset.json").is_file():
+        raise StageError(f"{d}: no rendered dataset for split '{split}' (is '{split}' in data.frames?)")
+    return d
+
+
+def instance_dataset(ctx: StageContext, split: str, *, n_points: int, n_model_points: int,
+                     categories: Optional[Sequence[str]] = None, n_full_points: int = 6000,
+                     min_points: int = MIN_POINTS, augment: bool = False) -> InstanceDataset:
+    """:class:`InstanceDataset` over ``run_dir/data/<split>`` with labels in run-category order.
+
+    ``categories`` selects a subset of instances (e.g. the completion categories); their
+    ``category`` labels are still 0-based into the run's full category list.
+    """
+    names = category_names(ctx.cfg)
+    ds = InstanceDataset([data_dir(ctx, split)], categories=names, n_points=n_points, n_full_points=n_full_points,
+                         n_model_points=n_model_points, min_points=min_points, augment=augment, seed=ctx.cfg.seed)
+    if categories is not None:
+        keep = set(names.index(c) for c in categories)
+        return _Subset(ds, [i for i, c in enumerate(ds.labels.tolist()) if c in keep])
+    return ds
+
+
+class _Subset(torch.utils.data.Dataset):
+    """Samples ``indices`` of an InstanceDataset (forwards ``set_epoch``, ``labels``, ``close``)."""
+
+    def __init__(self, base: InstanceDataset, indices: list[int]):
+        self.base, self.indices = base, list(indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        return self.base[self.indices[i]]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.base.set_epoch(epoch)
+
+    @property
+    def labels(self) -> np.ndarray:
+        return self.base.labels[self.indices]
+
+    def category_counts(self) -> dict[str, int]:
+        counts = np.bincount(self.labels, minlength=len(self.base.categories))
+        return {c: int(n) for c, n in zip(self.base.categories, counts) if n}
+
+    def close(self) -> None:
+        self.base.close()
+
+
+def evenly_spaced(n: int, k: int) -> list[int]:
+    """At most ``k`` indices spread evenly over ``range(n)`` (all of them when n <= k)."""
+    if n <= k:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64)).tolist()
+
+
+def iterate_batches(dataset: Any, indices: Sequence[int], batch_size: int, device: torch.device,
+                    collate: Callable = collate_instances) -> Iterator[dict[str, Tensor]]:
+    """Batches of ``dataset[indices]`` in order, on ``device`` (for validation)."""
+    for s in range(0, len(indices), batch_size):
+        yield to_device(collate([dataset[i] for i in indices[s:s + batch_size]]), device)
+
+
+def freeze(model: nn.Module) -> nn.Module:
+    """Eval mode, no gradients: an upstream network used as a fixed function."""
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+# ----------------------------------------------------------------------------- training
+def train_stage(ctx: StageContext, model: nn.Module, loss_fn: Callable, dataset: Any, *,
+                val_fn: Optional[Callable] = None, train_cfg: Any = None, progress: bool = True,
+                collate_fn: Callable = collate_instances) -> TrainResult:
+    """:func:`pipelines.training.train_loop` with the stage's train config, folder, log and seed.
+
+    Resumes from ``last.pt`` when the runner found this stage partial (``ctx.resume``).
+    """
+    if len(dataset) == 0:
+        raise StageError(f"{ctx.stage}: no training samples (split '{ctx.section.split}' has no instance with "
+                         f">= {MIN_POINTS} visible pixels of the selected categories)")
+    return train_loop(model, loss_fn, dataset, train_cfg if train_cfg is not None else ctx.section.train,
+                      ctx.stage_dir, collate_fn=collate_fn, val_fn=val_fn, device=ctx.device, log=ctx.log,
+                      seed=ctx.cfg.seed, resume=ctx.resume, progress=progress and ctx.is_main)
+
+
+def finalize_weights(model: nn.Module, stage_dir: Path, validated: bool) -> str:
+    """Load the final weights into ``model``: ``best.pt`` when the stage validated (and one was
+    written), else ``last.pt``. Returns which one ('best' | 'last')."""
+    best = stage_dir / "best.pt"
+    which = "best" if validated and best.exists() else "last"
+    load_weights(model, stage_dir / f"{which}.pt")
+    return which
+
+
+def write_stage_json(ctx: StageContext, name: str, obj: Any) -> Path:
+    """Write ``stage_dir/<name>`` atomically on rank 0; returns the path."""
+    path = ctx.stage_dir / name
+    if ctx.is_main:
+        write_json_atomic(path, obj)
+    return path
+
+
+def load_priors(path: Path, categories: Sequence[str], device: torch.device | str = "cpu") -> Tensor:
+    """``priors.pt`` -> (C, P, 3) float32 in the order of ``categories``; errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise StageError(f"{path}: no priors (run the prior stage)")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise StageError(f"{path}: cannot read priors ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict) or "categories" not in obj or "priors" not in obj:
+        raise StageError(f"{path}: not a priors file (expected keys 'categories' and 'priors')")
+    have = list(obj["categories"])
+    missing = [c for c in categories if c not in have]
+    if missing:
+        raise StageError(f"{path}: no prior for categories {missing} (file has {have})")
+    pri = obj["priors"]
+    if not isinstance(pri, Tensor) or pri.dim() != 3 or pri.shape[0] != len(have) or pri.shape[2] != 3:
+        raise StageError(f"{path}: 'priors' must be a (C={len(have)}, P, 3) tensor")
+    return pri[[have.index(c) for c in categories]].to(device=device, dtype=torch.float32)

@@ -1,0 +1,153 @@
+"""Stage ``registration``: the scaled registration network (paper §3.3, spec §1.5, §4.6).
+
+Trained on the frozen deformation net's outputs (the paper's second stage): per instance
+
+* source = its observed "full points" (at most ``registration.full_points``, metres, camera
+  frame; the variable-size set of :class:`~drpose.data.InstanceDataset`);
+* target = the deformed prior S of the frozen deformation net (fed as at inference: completed
+  points for the completion categories, see :mod:`pipelines.stages.deformation`);
+* ground truth = the per-pixel GT NOCS of the source points, carried to the coarse points
+  through the same subsampling (:func:`~drpose.models.coarse_nocs_targets`).
+
+Loss: :func:`~drpose.models.registration_loss` (0.6 L_corr0 + 0.4 L_corr1 + 1e-4 entropy).
+``registration.scaling_factors: false`` is the paper's Table IV ablation: gamma is fixed at 1
+(the network's ``scale_clamp`` = 0) and the correspondence loss is L_corr0 alone.
+
+Writes ``model.pt`` (kind ``registration``, extra ``scaling_factors``, ``full_points``,
+``min_points``, ``points``) and ``metrics.json`` (validation loss terms and NOCS error).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from drpose.models import (MODEL_REGISTRY, RegistrationConfig, RegistrationNet, build_from_checkpoint,
+                           coarse_nocs_targets, registration_loss, save_checkpoint)
+from drpose.models.registration import RegistrationLossConfig
+from pipelines.config import PipelineConfig
+from pipelines.runner import StageContext
+from pipelines.stages import (MIN_POINTS, category_names, evenly_spaced, finalize_weights, freeze, instance_dataset,
+                              iterate_batches, load_priors, model_config, train_stage, write_stage_json)
+from pipelines.stages.deformation import InstancePoints, completion_categories, load_completion
+
+__all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "Upstream"]
+
+
+def network_config(cfg: PipelineConfig, source: str = "<config>") -> RegistrationConfig:
+    """Registration net config; without scaling factors gamma is pinned to 1 (``scale_clamp`` 0)."""
+    forced = {} if cfg.registration.scaling_factors else {"scale_clamp": 0.0}
+    return model_config(RegistrationConfig, cfg.registration.model, "registration.model", forced, source)
+
+
+def loss_config(scaling_factors: bool) -> RegistrationLossConfig:
+    """The paper's weights; without scaling factors L_corr = L_corr0 (paper §4.4)."""
+    return RegistrationLossConfig() if scaling_factors else RegistrationLossConfig(corr0_weight=1.0,
+                                                                                   corr1_weight=0.0)
+
+
+def split_sources(batch: dict[str, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
+    """Padded ``full_points`` / ``full_nocs`` (B, L, 3) -> per-instance lists of (Ni, 3)."""
+    lengths = batch["full_lengths"].tolist()
+    return ([batch["full_points"][i, :n] for i, n in enumerate(lengths)],
+            [batch["full_nocs"][i, :n] for i, n in enumerate(lengths)])
+
+
+def registration_terms(net: nn.Module, batch: dict[str, Tensor], deformed: Tensor,
+                       loss_cfg: RegistrationLossConfig) -> dict[str, Tensor]:
+    """Loss terms of one batch: sources from the batch, targets ``deformed`` (B, P, 3) NOCS.
+
+    Adds ``nocs_error``: mean Euclidean distance of the predicted to the GT NOCS of the coarse
+    source points (NOCS units; no gradient).
+    """
+    src, nocs = split_sources(batch)
+    out = net(src, deformed)
+    gt = coarse_nocs_targets(out, nocs)
+    terms = dict(registration_loss(out, gt, loss_cfg))
+    with torch.no_grad():
+        mask = out.source_mask
+        err = (out.nocs - gt).norm(dim=-1)
+        terms["nocs_error"] = (err * mask).sum() / mask.sum().clamp(min=1)
+    return terms
+
+
+class Upstream(nn.Module):
+    """The frozen first stage: batch -> deformed prior (B, P, 3) NOCS, as at inference."""
+
+    def __init__(self, feed: InstancePoints, deform: nn.Module, priors: Tensor):
+        super().__init__()
+        self.feed, self.deform = feed, deform
+        self.register_buffer("priors", priors, persistent=False)
+
+    @torch.no_grad()
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        cat = batch["category"]
+        self.deform.eval()
+        return self.deform(self.feed(batch), self.priors[cat], cat).deformed
+
+
+def _val_fn(ds: Any, idx: Sequence[int], batch_size: int, target: Callable[[nn.Module, dict], Tensor],
+            loss_cfg: RegistrationLossConfig, pick: Callable[[nn.Module], nn.Module] = lambda m: m):
+    """Validation over ``ds[idx]``: mean of every loss term (per-instance weighted)."""
+    def val_fn(model: nn.Module) -> dict[str, float]:
+        dev = next(model.parameters()).device
+        sums: dict[str, float] = {}
+        n = 0
+        for batch in iterate_batches(ds, idx, batch_size, dev):
+            terms = registration_terms(pick(model), batch, target(model, batch), loss_cfg)
+            b = len(batch["category"])
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * b
+            n += b
+        return {k: v / max(n, 1) for k, v in sums.items()}
+
+    return val_fn
+
+
+def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
+    cfg, sec = ctx.cfg, ctx.cfg.registration
+    names = category_names(cfg)
+    dev = ctx.device
+    net_cfg = network_config(cfg)
+    loss_cfg = loss_config(sec.scaling_factors)
+
+    completion, _ = load_completion(ctx.inputs["completion"], dev)
+    deform, dckpt = build_from_checkpoint(ctx.inputs["deformation"] / "model.pt", MODEL_REGISTRY, dev,
+                                          kind="deformation")
+    comp_cats = list(dckpt["extra"].get("completion_categories", []))
+    feed = InstancePoints(completion, [names.index(c) for c in comp_cats if c in names])
+    priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
+    upstream = Upstream(feed, freeze(deform), priors).to(dev)
+
+    min_points = max(MIN_POINTS, net_cfg.min_source_points)
+    opts = dict(n_points=cfg.deformation.points, n_model_points=16, n_full_points=sec.full_points,
+                min_points=min_points)
+    train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
+    val_fn = None
+    if sec.val_split is not None:
+        val_ds = instance_dataset(ctx, sec.val_split, augment=False, **opts)
+        val_idx = evenly_spaced(len(val_ds), sec.val_max)
+        if val_idx:
+            val_fn = _val_fn(val_ds, val_idx, sec.train.batch_size, lambda m, b: upstream(b), loss_cfg)
+
+    torch.manual_seed(cfg.seed)
+    model = RegistrationNet(net_cfg)
+
+    def loss_fn(net, batch):
+        terms = registration_terms(net, batch, upstream(batch), loss_cfg)
+        return terms.pop("loss"), terms
+
+    result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, progress=progress)
+    if not ctx.is_main:
+        return {}
+    which = finalize_weights(model, ctx.stage_dir, val_fn is not None)
+    save_checkpoint(ctx.stage_dir / "model.pt", model, net_cfg, "registration",
+                    extra={"scaling_factors": sec.scaling_factors, "full_points": sec.full_points,
+                           "min_points": min_points, "points": cfg.deformation.points, "weights": which,
+                           "step": result.step})
+    metrics = {"train": result.summary(), "weights": which, "scaling_factors": sec.scaling_factors,
+               "samples": train_ds.category_counts(), "val": result.last_val}
+    write_stage_json(ctx, "metrics.json", metrics)
+    return {"scaling_factors": sec.scaling_factors, "steps": result.step, "weights": which,
+            "samples": len(train_ds), "val_nocs_error": (result.last_val or {}).get("nocs_error")}
