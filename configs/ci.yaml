@@ -1,4 +1,8 @@
-# CI scale: tiny procedural data, tiny networks, a few steps. README's main job runs this.
+# CI scale: tiny procedural data, tiny networks, a few steps. README's main job runs this
+# (`drpose-pipeline all --config configs/ci.yaml`, a few minutes on 2 CPU cores). The numbers
+# it produces only show that every stage runs; configs/small.yaml trains for real.
+seed: 0
+device: auto
 data:
   seed: 0
   frames: {train: 24, val: 8}
@@ -13,3 +17,54 @@ data:
   scene:
     objects: [2, 4]
     distractors: [0, 1]
+
+prior:
+  points: 256
+  model:
+    preset: small
+    overrides: {latent_dim: 32, local_dims: [16, 32], global_dims: [32, 64], decoder_dims: [64, 128]}
+  train: {steps: 40, batch_size: 16, lr: 1.0e-3, checkpoint_every: 20, log_every: 10, num_workers: 0}
+
+completion:
+  points: 256
+  model:
+    preset: small
+    overrides:
+      dim: 24
+      heads: 2
+      encoder_depth: 1
+      decoder_depth: 1
+      grouper_dims: [8, 8, 16, 16, 16]
+      grouper_points: [64, 16]
+      num_query: 8
+      fold_step: 3
+      fold_hidden: [16, 16]
+      global_dim: 32
+      hidden_dim: 32
+  train: {steps: 20, batch_size: 8, lr: 1.0e-3, checkpoint_every: 10, log_every: 10, num_workers: 0}
+
+deformation:
+  points: 256
+  model:
+    preset: small
+    overrides:
+      instance_encoder: &tiny_pointnet
+        sa_npoints: [64, 32, 16, 8]
+        sa_radii: [[0.02], [0.04], [0.08], [0.16]]
+        sa_nsamples: [[8], [8], [8], [8]]
+        sa_mlps: [[[8, 16]], [[16, 16]], [[16, 32]], [[32, 32]]]
+        fp_mlps: [[16, 16], [16, 16], [32, 32], [32, 32]]
+      prior_encoder: *tiny_pointnet
+      global_dims: [32, 64]
+      head_dims: [64, 32]
+  train: {steps: 20, batch_size: 8, lr: 1.0e-3, checkpoint_every: 10, log_every: 10, num_workers: 0}
+
+registration:
+  full_points: 512
+  model:
+    preset: small
+    overrides: {first_feats_dim: 16, d_model: 24, num_heads: 2, global_dim: 32, scale_hidden: [16], max_neighbors: 12}
+  train: {steps: 20, batch_size: 4, checkpoint_every: 10, log_every: 10, num_workers: 0}
+
+evaluate:
+  split: val

@@ -110,6 +110,18 @@ def _train(**kw: Any) -> Any:
 
 
 class _TrainStage(StrictModel):
+    """A training stage. A ``train:`` mapping in the config is merged key by key over the stage's
+    reference recipe (``train: {steps: 100}`` keeps the optimiser and schedule); a ``schedule``
+    given there replaces the default schedule as a whole."""
+
+    @field_validator("train", mode="before", check_fields=False)
+    @classmethod
+    def _merge_train(cls, v: Any) -> Any:
+        if isinstance(v, dict):
+            default = cls.model_fields["train"].default_factory().model_dump()
+            return {**default, **v}
+        return v
+
     split: str = "train"  # data split trained on
     val_split: Optional[str] = "val"  # data split validated on (None: no validation)
     val_max: int = Field(512, ge=1)  # validation uses at most this many samples (evenly spaced)
@@ -189,7 +201,13 @@ class AblateConfig(StrictModel):
 
     variants: list[Literal["no_completion", "completion_all", "no_scaling", "joint"]] = Field(
         default_factory=lambda: list(ABLATION_VARIANTS))
-    joint_train: Optional[TrainConfig] = None
+    # TrainConfig keys merged over deformation.train (e.g. {steps: 400, batch_size: 8}).
+    joint_train: dict[str, Any] = Field(default_factory=dict)
+
+    def joint_train_config(self, deformation_train: TrainConfig, source: str = "<config>") -> TrainConfig:
+        """The joint baseline's recipe: ``joint_train`` over the deformation stage's ``train``."""
+        return validate_config(TrainConfig, {**deformation_train.model_dump(), **self.joint_train}, source,
+                               prefix="ablate.joint_train")
 
 
 class PipelineConfig(StrictModel):

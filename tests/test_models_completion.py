@@ -16,23 +16,12 @@ from drpose.models import (
 )
 from drpose.models.completion import apply_rotary, rotary_tables
 from drpose.utils.config import ConfigError
+from pointsets import box_surface
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny tensors: extra intra-op threads only add contention on a shared 2-core machine.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def box_surface(n: int, ext, g: torch.Generator) -> torch.Tensor:
-    p = torch.rand(n, 3, generator=g) * 2 - 1
-    axis = torch.randint(0, 3, (n,), generator=g)
-    rows = torch.arange(n)
-    p[rows, axis] = torch.sign(p[rows, axis])
-    return p * torch.tensor(ext) / 2
 
 
 def small_net(**kw) -> CompletionNet:

@@ -30,7 +30,7 @@ from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
 from pipelines.stages import (MIN_POINTS, category_names, evenly_spaced, finalize_weights, freeze, instance_dataset,
                               iterate_batches, load_priors, model_config, train_stage, write_stage_json)
-from pipelines.stages.deformation import InstancePoints, completion_categories, load_completion
+from pipelines.stages.deformation import InstancePoints, load_completion
 
 __all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "Upstream"]
 
@@ -146,8 +146,13 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
                     extra={"scaling_factors": sec.scaling_factors, "full_points": sec.full_points,
                            "min_points": min_points, "points": cfg.deformation.points, "weights": which,
                            "step": result.step})
+    val = None
+    if val_fn is not None:  # of the final weights (best.pt may predate the last validation)
+        model.eval()
+        with torch.no_grad():
+            val = val_fn(model)
     metrics = {"train": result.summary(), "weights": which, "scaling_factors": sec.scaling_factors,
-               "samples": train_ds.category_counts(), "val": result.last_val}
+               "samples": train_ds.category_counts(), "val": val}
     write_stage_json(ctx, "metrics.json", metrics)
     return {"scaling_factors": sec.scaling_factors, "steps": result.step, "weights": which,
-            "samples": len(train_ds), "val_nocs_error": (result.last_val or {}).get("nocs_error")}
+            "samples": len(train_ds), "val_nocs_error": (val or {}).get("nocs_error")}
