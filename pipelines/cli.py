@@ -1,13 +1,24 @@
-"""``drpose-pipeline``: one command per pipeline stage (thin: parse, call the stage function)."""
+"""``drpose-pipeline``: one command per pipeline stage (thin: parse, call the stage function).
+
+Run commands (``all``, ``data``, ``prior``, ``completion``, ``deformation``, ``registration``,
+``evaluate --config/--run``) take the run from ``--config X`` (``runs/<name>/``) or ``--run RUN``
+(a run folder or a name under ``--runs-root``, using its recorded ``config.yaml``), skip what is
+done, and accept ``--force STAGE`` (repeatable; ``all`` = every stage). Under torchrun the
+process group is started first (docs/pipeline.md).
+"""
 from __future__ import annotations
 
+import os
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
 app = typer.Typer(name="drpose-pipeline", no_args_is_help=True, add_completion=False,
                   help="drpose pipeline stages.")
+
+# Data rendering can keep the other ranks waiting at a barrier for a long time.
+DIST_TIMEOUT_S = 6 * 3600.0
 
 
 @app.callback()
@@ -22,10 +33,144 @@ def _names(value: Optional[str]) -> Optional[list[str]]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
 
+def _fail(msg: str, code: int = 2):
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code=code)
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors caused by the inputs (config, data, checkpoints): reported without a traceback."""
+    from pipelines.runner import RunnerError
+    from pipelines.stages import StageError
+    from pipelines.training import NonFiniteLossError
+
+    return (ValueError, FileNotFoundError, RunnerError, StageError, NonFiniteLossError)
+
+
+def _load_run(config: Optional[Path], run: Optional[str], runs_root: Path) -> tuple[Any, Path, str]:
+    """(config, run dir, source name) from ``--config`` or ``--run``; validated up front."""
+    from pipelines.config import load_pipeline_config
+    from pipelines.runner import run_dir_for
+    from pipelines.stages import validate_pipeline
+
+    if (config is None) == (run is None):
+        _fail("give exactly one of --config FILE or --run RUN")
+    if config is not None:
+        cfg = load_pipeline_config(config)
+        run_dir, source = run_dir_for(cfg, runs_root), str(config)
+    else:
+        run_dir = Path(run)
+        if not (run_dir / "config.yaml").is_file():
+            run_dir = runs_root / str(run)
+        if not (run_dir / "config.yaml").is_file():
+            _fail(f"{run}: not a run directory (no config.yaml there or under {runs_root}/)")
+        source = str(run_dir / "config.yaml")
+        cfg = load_pipeline_config(run_dir / "config.yaml")
+    validate_pipeline(cfg, source)
+    return cfg, run_dir, source
+
+
+def _force_list(force: Optional[list[str]]) -> list[str]:
+    from pipelines.runner import STAGES
+
+    out: list[str] = []
+    for f in force or []:
+        out += list(STAGES) if f == "all" else [x.strip() for x in f.split(",") if x.strip()]
+    return out
+
+
+def _run(stages: list[str], config: Optional[Path], run: Optional[str], force: Optional[list[str]],
+         runs_root: Path, workers: int, progress: bool) -> None:
+    """Load, start torch.distributed (torchrun), run ``stages``, report."""
+    from pipelines.registry import build_registry
+    from pipelines.runner import STAGES, run_stages, stage_status
+    from pipelines.training import cleanup_distributed, dist_info, setup_distributed
+
+    try:
+        cfg, run_dir, _ = _load_run(config, run, runs_root)
+        setup_distributed(cfg.device, timeout_s=DIST_TIMEOUT_S)
+        main = dist_info().is_main
+        res = run_stages(cfg, run_dir, STAGES if stages == ["all"] else stages, _force_list(force),
+                         registry=build_registry(workers=workers, progress=progress),
+                         echo=typer.echo if main else None)
+    except typer.Exit:
+        raise
+    except _user_errors() as e:
+        if os.environ.get("DRPOSE_TRACEBACK"):
+            raise
+        _fail(str(e))
+    finally:
+        cleanup_distributed()
+    if main:
+        status = stage_status(run_dir, cfg)
+        typer.echo(f"{run_dir}: " + ", ".join(f"{s} {res[s]}" for s in res)
+                   + ("" if all(status[s] == "done" for s in res) else f" (status {status})"))
+        if "evaluate" in res:
+            _print_headline(run_dir)
+
+
+def _print_headline(run_dir: Path) -> None:
+    import json
+
+    try:
+        m = json.loads((run_dir / "evaluate" / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return
+    for conv in m.get("iou_conventions", []):
+        vals = "  ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}" for k, v in m["mean"][conv].items())
+        typer.echo(f"{conv:>8}: {vals}")
+    cd = (m.get("chamfer") or {}).get("mean")
+    if cd is not None:
+        typer.echo(f"  chamfer: {cd:.2f} x 1e-3 (mean over categories)")
+
+
+# Options shared by the run commands.
+_CONFIG = typer.Option(None, "--config", "-c", help="Pipeline YAML; the run goes to <runs-root>/<name>/.")
+_RUN = typer.Option(None, "--run", help="Existing run folder (or its name under --runs-root): use its config.yaml.")
+_FORCE = typer.Option(None, "--force", help="Re-run STAGE from scratch (repeatable; 'all' = every stage). "
+                      "Its dependants re-run too.")
+_ROOT = typer.Option(Path("runs"), "--runs-root", help="Folder holding the run directories.")
+_WORKERS = typer.Option(1, "--workers", "-j", min=1, help="Rendering processes for the data stage.")
+_PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars.")
+
+
+@app.command("all")
+def all_stages(config: Optional[Path] = _CONFIG, run: Optional[str] = _RUN, force: Optional[list[str]] = _FORCE,
+               runs_root: Path = _ROOT, workers: int = _WORKERS, progress: bool = _PROGRESS) -> None:
+    """Run every stage (data -> prior, completion -> deformation -> registration -> evaluate); done ones are skipped."""
+    _run(["all"], config, run, force, runs_root, workers, progress)
+
+
+@app.command("data")
+def data_stage(config: Optional[Path] = _CONFIG, run: Optional[str] = _RUN, force: Optional[list[str]] = _FORCE,
+               runs_root: Path = _ROOT, workers: int = _WORKERS, progress: bool = _PROGRESS) -> None:
+    """Render the train/val (test) splits into <run>/data/ (resumable)."""
+    _run(["data"], config, run, force, runs_root, workers, progress)
+
+
+def _stage_command(stage: str, doc: str):
+    def command(config: Optional[Path] = _CONFIG, run: Optional[str] = _RUN, force: Optional[list[str]] = _FORCE,
+                runs_root: Path = _ROOT, progress: bool = _PROGRESS) -> None:
+        _run([stage], config, run, force, runs_root, 1, progress)
+
+    command.__doc__ = doc
+    command.__name__ = f"{stage}_stage"
+    return app.command(stage)(command)
+
+
+_stage_command("prior", "Train the shape-prior autoencoder and write prior/priors.pt (needs data).")
+_stage_command("completion", "Train the completion network (needs data).")
+_stage_command("deformation", "Train the deformation network on the frozen completion net's outputs "
+                              "(needs data, prior, completion).")
+_stage_command("registration", "Train the registration network on the frozen deformation net's outputs "
+                               "(needs data, deformation).")
+
+
 @app.command()
 def evaluate(
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="predictions.jsonl (one frame per line)."),
-    out: Path = typer.Option(..., "--out", help="Output folder for metrics.json, report.md and plots."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder for metrics.json, report.md and plots "
+                                       "(with --predictions / --pickles)."),
     categories: Optional[str] = typer.Option(None, help="Comma-separated category list (class id k = k-th name). "
                                              "Default: bottle,bowl,camera,can,laptop,mug."),
     symmetric: Optional[str] = typer.Option(None, help="Comma-separated y-symmetric categories "
@@ -39,8 +184,31 @@ def evaluate(
                                        "(pickle can run arbitrary code)."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write AP-curve PNGs."),
     full_pose_grid: bool = typer.Option(False, help="Also compute and store pose AP on the full degree x cm grid."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Run the evaluate stage of this pipeline "
+                                          "config (instead of scoring a predictions file)."),
+    run: Optional[str] = _RUN,
+    force: Optional[list[str]] = _FORCE,
+    runs_root: Path = _ROOT,
+    progress: bool = _PROGRESS,
 ) -> None:
-    """Evaluate predictions under the NOCS protocol (both IoU conventions)."""
+    """Evaluate under the NOCS protocol: a predictions file (--predictions/--pickles --out DIR), or a
+    trained run's evaluate stage (--config X / --run RUN)."""
+    stage_mode = config is not None or run is not None
+    file_mode = predictions is not None or pickles is not None
+    if stage_mode and file_mode:
+        _fail("evaluate: give either --predictions/--pickles (score a file) or --config/--run (run the "
+              "evaluate stage), not both")
+    if not stage_mode and not file_mode:
+        _fail("evaluate: give exactly one of --predictions FILE / --pickles DIR (with --out DIR), or "
+              "--config FILE / --run RUN (run the evaluate stage)")
+    if stage_mode:
+        if out is not None:
+            _fail("evaluate: --out belongs to --predictions; the evaluate stage writes to <run>/evaluate/")
+        _run(["evaluate"], config, run, force, runs_root, 1, progress)
+        return
+    if out is None:
+        _fail("evaluate: --out DIR is required with --predictions / --pickles")
+
     from drpose.eval.predictions import UntrustedPickleError
     from pipelines.evaluate import run_evaluate
 
@@ -49,12 +217,116 @@ def evaluate(
                          handle_symmetric=_names(handle_symmetric), pickles=pickles, trust_pickles=trust_pickles,
                          plots=plots, full_pose_grid=full_pose_grid)
     except (ValueError, UntrustedPickleError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(code=2) from None
+        _fail(str(e))
     for conv in m["iou_conventions"]:
         vals = "  ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}" for k, v in m["mean"][conv].items())
         typer.echo(f"{conv:>8}: {vals}")
     typer.echo(f"wrote {Path(out) / 'metrics.json'} and report.md")
+
+
+@app.command()
+def status(
+    run: Optional[str] = typer.Argument(None, help="Run folder, or its name under --runs-root."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Compare the run of this config to the "
+                                          "config as it is now (shows what an edit made stale)."),
+    runs_root: Path = _ROOT,
+) -> None:
+    """Per stage: done / stale / partial / missing (and when each done stage finished)."""
+    from pipelines.runner import STAGES, read_marker, stage_status
+
+    try:
+        cfg, run_dir, _ = _load_run(config, run, runs_root)
+        st = stage_status(run_dir, cfg)
+    except typer.Exit:
+        raise
+    except _user_errors() as e:
+        _fail(str(e))
+    typer.echo(f"{run_dir} ({cfg.name})")
+    for s in STAGES:
+        extra = ""
+        m = read_marker(run_dir / s / "DONE.json")
+        if st[s] == "done" and m:
+            extra = f"{m.get('seconds', 0):8.1f} s  finished {m.get('finished_at', '?')}"
+        elif st[s] == "partial":
+            step = _checkpoint_step(run_dir / s / "last.pt")
+            extra = "resumes" + (f" from step {step}" if step is not None else "")
+        elif st[s] == "stale":
+            extra = "inputs changed (or an upstream stage re-ran): runs from scratch"
+        typer.echo(f"  {s:<13} {st[s]:<8} {extra}".rstrip())
+
+
+def _checkpoint_step(path: Path) -> Optional[int]:
+    if not path.exists():
+        return None
+    try:
+        from pipelines.training import load_training_checkpoint
+
+        return int(load_training_checkpoint(path)["state"]["step"])
+    except (ValueError, KeyError, FileNotFoundError):
+        return None
+
+
+@app.command()
+def ablate(
+    config: Path = typer.Option(..., "--config", "-c", help="Base pipeline config."),
+    variants: Optional[str] = typer.Option(None, help="Comma-separated subset of no_completion, completion_all, "
+                                           "no_scaling, joint (default: the config's ablate.variants)."),
+    runs_root: Path = _ROOT,
+    workers: int = _WORKERS,
+    progress: bool = _PROGRESS,
+) -> None:
+    """Train ablation variants on the base run's data; write <runs-root>/<name>-ablate/ablation.{md,json}."""
+    from pipelines.ablate import ablation_dir, run_ablation
+    from pipelines.training import cleanup_distributed, dist_info, setup_distributed
+
+    try:
+        cfg, _, _ = _load_run(config, None, runs_root)
+        setup_distributed(cfg.device, timeout_s=DIST_TIMEOUT_S)
+        main = dist_info().is_main
+        run_ablation(cfg, runs_root, _names(variants), workers=workers, progress=progress,
+                     echo=typer.echo if main else None)
+    except typer.Exit:
+        raise
+    except _user_errors() as e:
+        if os.environ.get("DRPOSE_TRACEBACK"):
+            raise
+        _fail(str(e))
+    finally:
+        cleanup_distributed()
+    if main:
+        out = ablation_dir(cfg, runs_root)
+        typer.echo((out / "ablation.md").read_text())
+        typer.echo(f"wrote {out / 'ablation.md'} and ablation.json")
+
+
+@app.command()
+def predict(
+    run: str = typer.Option(..., "--run", help="Trained run folder (or its name under --runs-root)."),
+    depth: Path = typer.Option(..., "--depth", help="Depth image (16-bit PNG, TIFF) or .npy."),
+    masks: Path = typer.Option(..., "--masks", help="Instance-id image or .npy: 0 background, k = instance k."),
+    categories: str = typer.Option(..., "--categories", help="Comma-separated category of instance 1, 2, ..."),
+    color: Optional[Path] = typer.Option(None, "--color", help="RGB image for the overlay."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="'fx,fy,cx,cy' (default: the run's camera)."),
+    depth_scale: float = typer.Option(0.001, "--depth-scale", help="Metres per raw depth unit."),
+    out: Path = typer.Option(Path("prediction.json"), "--out", help="Result JSON."),
+    png: Optional[Path] = typer.Option(None, "--png", help="Overlay PNG with the 3D boxes."),
+    runs_root: Path = _ROOT,
+) -> None:
+    """Estimate pose and size of every masked instance in one RGB-D frame."""
+    run_dir = Path(run)
+    if not (run_dir / "config.yaml").is_file() and (runs_root / run / "config.yaml").is_file():
+        run_dir = runs_root / run
+    try:
+        from pipelines.predict import predict_frame
+
+        res = predict_frame(run_dir, depth, masks, _names(categories) or [], color, intrinsics, depth_scale, out, png)
+    except _user_errors() as e:
+        _fail(str(e))
+    for inst in res.get("instances", []):
+        t = inst.get("t") or [None] * 3
+        pos = ", ".join("n/a" if v is None else f"{v:.3f}" for v in t)
+        typer.echo(f"  instance {inst.get('instance')}: {inst.get('category')} {inst.get('status')}  t = ({pos}) m")
+    typer.echo(f"wrote {out}" + (f" and {png}" if png else ""))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -103,7 +103,8 @@ def load_color(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     except Exception as e:  # noqa: BLE001
         raise PredictInputError(f"{path}: cannot read color ({type(e).__name__}: {e})") from None
     if rgb.shape[:2] != tuple(shape):
-        raise PredictInputError(f"{path}: color is {rgb.shape[1]}x{rgb.shape[0]} but the depth is {shape[1]}x{shape[0]}")
+        raise PredictInputError(
+            f"{path}: color is {rgb.shape[1]}x{rgb.shape[0]} but the depth is {shape[1]}x{shape[0]}")
     return rgb
 
 

@@ -286,3 +286,43 @@ def test_evaluate_stage_writes_predictions_metrics_chamfer_and_oracle(rendered_r
     assert summary["oracle_correct"]["5deg2cm"] > 99.0
     assert (stage_dir / "predictions_oracle.jsonl").exists()
     assert summary["frames"] == 3 and sum(summary["status"].values()) == summary["instances"]
+
+
+def test_evaluate_split_with_a_detections_folder(rendered_run, tmp_path):
+    from pipelines.stage_evaluate import DetectionError, evaluate_split
+
+    run, _ = rendered_run
+    est = PoseEstimator.from_run(run, device="cpu", n_full_points=1500)
+    ds = FrameDataset(run / "data" / "val")
+    det = tmp_path / "det"
+    det.mkdir()
+    n_det = 0
+    for i in range(len(ds)):
+        fr = ds[i]
+        inst = fr["instances"]
+        keep = np.arange(len(inst["index"]))[::2]  # every other GT instance is "detected"
+        imap = np.zeros(fr["mask"].shape, np.uint8)
+        for j, g in enumerate(keep, 1):
+            imap[fr["mask"].numpy() == int(inst["index"][g])] = j
+        np.savez(det / f"{fr['frame_index']:06d}.npz", masks=imap, class_ids=inst["category"].numpy()[keep],
+                 scores=np.linspace(0.9, 0.5, len(keep)))
+        n_det += len(keep)
+    ds.close()
+    out = tmp_path / "eval"
+    m = evaluate_split(est, run / "data" / "val", out, masks=det, oracle=False, plots=False, progress=False)
+    assert m["estimator"]["instances"] == n_det and m["estimator"]["masks"] == str(det)
+    recs = [json.loads(x) for x in (out / "predictions.jsonl").read_text().splitlines()]
+    assert sum(len(r["pred_class_ids"]) for r in recs) == n_det
+    assert sum(len(r["gt_class_ids"]) for r in recs) > n_det  # GT keeps every instance
+    # each detection's mask is exactly a GT mask: all valid ones pair for the Chamfer table
+    assert sum(m["chamfer"]["count"].values()) == n_det - m["estimator"]["status"]["too_few_points"]
+    assert not (out / "oracle").exists()
+    first = sorted(det.glob("*.npz"))[0]
+    first.unlink()
+    with pytest.raises(DetectionError, match=rf"{first.name}: detections file missing"):
+        evaluate_split(est, run / "data" / "val", tmp_path / "e2", masks=det, oracle=False, plots=False,
+                       progress=False)
+    np.savez(first, masks=np.zeros((2, 3), bool), class_ids=np.array([1]))
+    with pytest.raises(DetectionError, match=rf"{first.name}: 'masks' must be"):
+        evaluate_split(est, run / "data" / "val", tmp_path / "e3", masks=det, oracle=False, plots=False,
+                       progress=False)

@@ -1,0 +1,346 @@
+"""Ablations of a run on the same data (paper Tables I-IV): ``drpose-pipeline ablate --config X``.
+
+The base run (``runs/<name>/``) runs first, as ``all`` would. Each variant is a run of its own
+under ``runs/<name>-ablate/<variant>/`` whose config differs from the base in one place; the
+stages it shares with the base (same input hash: data, prior, usually completion) are
+symlinks to the base run's folders, so only what the change touches is trained again.
+
+Variants (``ablate.variants``):
+
+* ``no_completion``: the deformation net gets the raw observed points for every category
+  (paper: Ours_w/o, Tables II-III).
+* ``completion_all``: completion trained on and used for every category (paper §4.4 reports
+  completing only four categories works best).
+* ``no_scaling``: registration without scaling factors, gamma = 1 and L_corr = L_corr0
+  (Table IV).
+* ``joint``: single-stage baseline (Table I): the deformation and registration nets trained
+  together, one optimiser on the summed losses (``ablate.joint_train`` over the deformation
+  stage's recipe, SGPA-style). The registration net takes the deformed prior as fixed geometry
+  (its neighbourhoods are built from detached points), so the coupling is that it trains on the
+  deformation net's current outputs instead of a finished first stage.
+
+A variant whose stage hashes all equal the base's (e.g. ``completion_all`` on a run that
+already completes every category) is reported as identical and not run. Results go to
+``runs/<name>-ablate/ablation.{md,json}``: the Chamfer table of the deformed priors per
+category and the 5°2cm / 5°5cm / 10°2cm / 10°5cm (and 3D50) pose accuracies of each variant.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from drpose.models import (DeformationNet, RegistrationNet, coarse_nocs_targets, deformation_loss, registration_loss,
+                           save_checkpoint)
+from drpose.utils.io import write_json_atomic, write_text_atomic
+from pipelines.config import ABLATION_VARIANTS, PipelineConfig
+from pipelines.runner import STAGES, StageContext, read_marker, run_stages, stage_hashes, stage_status
+from pipelines.stages import (MIN_POINTS, StageError, category_names, evenly_spaced, finalize_weights,
+                              instance_dataset, iterate_batches, load_priors, train_stage, write_stage_json)
+from pipelines.stages import deformation as deformation_stage
+from pipelines.training import barrier, dist_info
+from pipelines.stages import registration as registration_stage
+
+__all__ = ["VARIANT_LABELS", "POSE_KEYS", "variant_config", "ablation_dir", "link_shared_stages", "JointNet",
+           "joint_deformation_stage", "joint_registration_stage", "collect_results", "render_ablation",
+           "run_ablation"]
+
+VARIANT_LABELS = {
+    "base": "two-stage (configured)",
+    "no_completion": "w/o completion",
+    "completion_all": "completion on every category",
+    "no_scaling": "w/o scaling factors",
+    "joint": "joint single-stage",
+}
+POSE_KEYS = ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "3D50")
+JOINT_REGISTRATION = "joint_registration.pt"
+
+
+def ablation_dir(cfg: PipelineConfig, runs_root: str | Path = "runs") -> Path:
+    return Path(runs_root) / f"{cfg.name}-ablate"
+
+
+def variant_config(cfg: PipelineConfig, variant: str) -> PipelineConfig:
+    """The base config with the one change of ``variant`` (named ``<name>-<variant>``)."""
+    if variant not in ABLATION_VARIANTS:
+        raise ValueError(f"unknown ablation variant '{variant}' (choose from {', '.join(ABLATION_VARIANTS)})")
+    c = cfg.model_copy(deep=True)
+    c.name = f"{cfg.name}-{variant}"
+    names = category_names(cfg)
+    if variant == "no_completion":
+        c.deformation.completion_categories = []
+    elif variant == "completion_all":
+        c.completion.enabled_categories = list(names)
+        c.deformation.completion_categories = list(names)
+    elif variant == "no_scaling":
+        c.registration.scaling_factors = False
+    return c
+
+
+def _changes(variant: str, cfg: PipelineConfig) -> str:
+    return {
+        "no_completion": "deformation.completion_categories: []",
+        "completion_all": f"completion.enabled_categories = deformation.completion_categories = {category_names(cfg)}",
+        "no_scaling": "registration.scaling_factors: false",
+        "joint": "deformation + registration trained together (summed losses)",
+    }.get(variant, "")
+
+
+def link_shared_stages(base_dir: Path, var_dir: Path, base_cfg: PipelineConfig, var_cfg: PipelineConfig,
+                       own: Sequence[str] = ()) -> list[str]:
+    """Symlink ``var_dir/<stage>`` -> ``base_dir/<stage>`` for every done base stage whose input
+    hash the variant shares (except ``own``). A real folder in the way moves to ``<stage>.prev``.
+    Returns the linked stages."""
+    hb, hv = stage_hashes(base_cfg), stage_hashes(var_cfg)
+    status = stage_status(base_dir, base_cfg)
+    var_dir.mkdir(parents=True, exist_ok=True)
+    linked = []
+    for s in STAGES:
+        if s in own or hb[s] != hv[s] or status[s] != "done":
+            continue
+        target = (base_dir / s).resolve()
+        link = var_dir / s
+        if link.is_symlink():
+            if Path(os.readlink(link)) == target:
+                linked.append(s)
+                continue
+            link.unlink()
+        elif link.exists():
+            prev = var_dir / f"{s}.prev"
+            if prev.is_symlink() or prev.is_file():
+                prev.unlink()
+            elif prev.exists():
+                shutil.rmtree(prev)
+            link.rename(prev)
+        link.symlink_to(target, target_is_directory=True)
+        linked.append(s)
+    return linked
+
+
+# ---------------------------------------------------------------------------- joint baseline
+class JointNet(nn.Module):
+    """Deformation and registration nets behind one forward, so DDP sees one module."""
+
+    def __init__(self, deformation: DeformationNet, registration: RegistrationNet):
+        super().__init__()
+        self.deformation, self.registration = deformation, registration
+
+    def forward(self, points: Tensor, prior: Tensor, category: Tensor, sources: list[Tensor]):
+        d = self.deformation(points, prior, category)
+        return d, self.registration(sources, d.deformed)
+
+
+def _joint_terms(net: nn.Module, batch: dict[str, Tensor], feed: nn.Module, priors: Tensor,
+                 reg_loss_cfg: Any) -> dict[str, Tensor]:
+    cat = batch["category"]
+    src, nocs = registration_stage.split_sources(batch)
+    d, r = net(feed(batch), priors[cat], cat, src)
+    dl = deformation_loss(d, batch["model_points"])
+    rl = registration_loss(r, coarse_nocs_targets(r, nocs), reg_loss_cfg)
+    return {"loss": dl["loss"] + rl["loss"], "deformation": dl["loss"], "registration": rl["loss"],
+            "chamfer": dl["chamfer"], "corr": rl["corr"]}
+
+
+def joint_deformation_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
+    """``deformation`` body of the joint variant: trains both nets; writes ``model.pt`` (the
+    deformation net, kind ``deformation``) and ``joint_registration.pt`` (the registration net)."""
+    cfg = ctx.cfg
+    dsec, rsec = cfg.deformation, cfg.registration
+    names = category_names(cfg)
+    dev = ctx.device
+    completion, trained = deformation_stage.load_completion(ctx.inputs["completion"], dev)
+    comp_cats = deformation_stage.completion_categories(cfg, trained)
+    feed = deformation_stage.InstancePoints(completion, [names.index(c) for c in comp_cats]).to(dev)
+    priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
+    d_cfg, r_cfg = deformation_stage.network_config(cfg), registration_stage.network_config(cfg)
+    reg_loss_cfg = registration_stage.loss_config(rsec.scaling_factors)
+    train_cfg = cfg.ablate.joint_train_config(dsec.train)
+    min_points = max(MIN_POINTS, r_cfg.min_source_points)
+    opts = dict(n_points=dsec.points, n_model_points=priors.shape[1], n_full_points=rsec.full_points,
+                min_points=min_points)
+    train_ds = instance_dataset(ctx, dsec.split, augment=dsec.augment, **opts)
+    val_ds, val_idx, val_fn = None, [], None
+    if dsec.val_split is not None:
+        val_ds = instance_dataset(ctx, dsec.val_split, augment=False, **opts)
+        val_idx = evenly_spaced(len(val_ds), dsec.val_max)
+        if val_idx:
+            def val_fn(model: JointNet) -> dict[str, float]:
+                sums, n = {}, 0
+                for batch in iterate_batches(val_ds, val_idx, train_cfg.batch_size, dev):
+                    b = len(batch["category"])
+                    for k, v in _joint_terms(model, batch, feed, priors, reg_loss_cfg).items():
+                        sums[k] = sums.get(k, 0.0) + float(v) * b
+                    n += b
+                return {k: v / max(n, 1) for k, v in sums.items()}
+
+    torch.manual_seed(cfg.seed)
+    model = JointNet(DeformationNet(d_cfg), RegistrationNet(r_cfg))
+
+    def loss_fn(net, batch):
+        terms = _joint_terms(net, batch, feed, priors, reg_loss_cfg)
+        return terms.pop("loss"), terms
+
+    result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, train_cfg=train_cfg, progress=progress)
+    if not ctx.is_main:
+        return {}
+    which = finalize_weights(model, ctx.stage_dir, val_fn is not None)
+    save_checkpoint(ctx.stage_dir / "model.pt", model.deformation, d_cfg, "deformation",
+                    extra={"completion_categories": comp_cats, "categories": names, "points": dsec.points,
+                           "weights": which, "step": result.step, "joint": True})
+    save_checkpoint(ctx.stage_dir / JOINT_REGISTRATION, model.registration, r_cfg, "registration",
+                    extra={"scaling_factors": rsec.scaling_factors, "full_points": rsec.full_points,
+                           "min_points": min_points, "points": dsec.points, "weights": which, "step": result.step,
+                           "joint": True})
+    report = None
+    if val_idx:
+        report = deformation_stage.chamfer_report(model.deformation, feed, priors, val_ds, val_idx,
+                                                  train_cfg.batch_size, names)
+    write_stage_json(ctx, "metrics.json", {"train": result.summary(), "weights": which, "joint": True,
+                                           "val": result.last_val, "chamfer": report["table"] if report else None})
+    return {"joint": True, "steps": result.step, "weights": which,
+            "chamfer_mean": report["table"]["mean"] if report else None}
+
+
+def joint_registration_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
+    """``registration`` body of the joint variant: the registration net trained jointly."""
+    src = ctx.inputs["deformation"] / JOINT_REGISTRATION
+    if not src.is_file():
+        raise StageError(f"{src}: missing; the joint variant's deformation stage writes it")
+    if ctx.is_main:
+        tmp = ctx.stage_dir / ".tmp-model.pt"
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, ctx.stage_dir / "model.pt")
+    return {"joint": True, "from": str(src)}
+
+
+# ---------------------------------------------------------------------------- results
+def _read_json(path: Path) -> Optional[dict]:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def collect_results(run_dir: Path) -> dict[str, Any]:
+    """Chamfer table, pose accuracies (both IoU conventions) and stage seconds of a finished run.
+
+    The Chamfer table is the evaluate stage's (the estimator's deformed priors on the evaluated
+    split) when present, else the deformation stage's validation table.
+    """
+    run_dir = Path(run_dir)
+    ev = _read_json(run_dir / "evaluate" / "metrics.json") or {}
+    chamfer, source = ev.get("chamfer"), "evaluate"
+    if chamfer is None:
+        chamfer, source = deformation_stage.read_chamfer(run_dir / "deformation"), "deformation (val)"
+    pose = {conv: {k: vals.get(k) for k in POSE_KEYS} for conv, vals in (ev.get("mean") or {}).items()}
+    seconds = {}
+    for s in STAGES:
+        m = read_marker(run_dir / s / "DONE.json")
+        if m is not None:
+            seconds[s] = m.get("seconds")
+    return {"run_dir": str(run_dir), "chamfer": chamfer, "chamfer_source": source if chamfer else None,
+            "pose": pose, "oracle": (ev.get("oracle") or {}).get("mean"), "seconds": seconds}
+
+
+def _fmt(v: Any) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.2f}" if isinstance(
+        v, float) else str(v)
+
+
+def render_ablation(results: dict[str, Any]) -> str:
+    """ablation.md: the CD table and one pose table per IoU convention, a row per variant."""
+    rows = results["variants"]
+    names = results["categories"]
+    lines = [f"# Ablations of `{results['base']}`", "",
+             f"Same data for every variant (`{results['split']}` split). Variants differ from the base run in one "
+             "place; stages they share with it are links to the base run's folders.", ""]
+    lines += ["| variant | change |", "|---|---|"]
+    for v, r in rows.items():
+        note = r.get("changes") or ("—" if v == "base" else "")
+        if r.get("identical_to_base"):
+            note += " (identical to the base run: not run)"
+        lines.append(f"| {r['label']} | {note} |")
+    lines += ["", "## Reconstruction: Chamfer distance of the deformed prior (×10⁻³)", "",
+              "| variant | " + " | ".join(names) + " | mean |", "|---|" + "---:|" * (len(names) + 1)]
+    for v, r in rows.items():
+        t = r.get("chamfer") or {}
+        per = t.get("per_class") or {}
+        lines.append(f"| {r['label']} | " + " | ".join(_fmt(per.get(n)) for n in names) + f" | {_fmt(t.get('mean'))} |")
+    convs = sorted({c for r in rows.values() for c in (r.get("pose") or {})}, key=lambda c: (c != "legacy", c))
+    heads = {"5deg2cm": "5°2cm", "5deg5cm": "5°5cm", "10deg2cm": "10°2cm", "10deg5cm": "10°5cm", "3D50": "3D50"}
+    for conv in convs:
+        lines += ["", f"## Pose accuracy (%), {conv} IoU convention", "",
+                  "| variant | " + " | ".join(heads[k] for k in POSE_KEYS) + " |", "|---|" + "---:|" * len(POSE_KEYS)]
+        for v, r in rows.items():
+            p = (r.get("pose") or {}).get(conv) or {}
+            lines.append(f"| {r['label']} | " + " | ".join(_fmt(p.get(k)) for k in POSE_KEYS) + " |")
+    lines += ["", "Chamfer: SPD's squared-L2 CD between each deformed prior and its instance's complete model "
+              "points (NOCS units), mean per category. Pose: NOCS-protocol AP at the thresholds; the IoU "
+              "conventions differ only in the 3D IoU (and the IoU > 0.1 match gate), see docs/evaluation.md.", ""]
+    return "\n".join(lines)
+
+
+def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: Optional[Sequence[str]] = None, *,
+                 workers: int = 1, progress: bool = True,
+                 echo: Optional[Callable[[str], None]] = None) -> dict[str, Any]:
+    """Run the base run and every variant, then write ``ablation.md`` and ``ablation.json``.
+
+    Args:
+        cfg: the base config (its ``ablate`` section lists the default variants).
+        runs_root: folder holding ``<name>/`` and ``<name>-ablate/``.
+        variants: overrides ``cfg.ablate.variants``.
+        workers, progress: as for :func:`pipelines.registry.build_registry`.
+        echo: receives one line per stage event (rank 0).
+
+    Returns:
+        the ablation.json object.
+    """
+    from pipelines.registry import build_registry
+
+    def make(overrides=None):
+        return build_registry(workers=workers, progress=progress, overrides=overrides)
+
+    variants = list(cfg.ablate.variants if variants is None else variants)
+    for v in variants:
+        if v not in ABLATION_VARIANTS:
+            raise ValueError(f"unknown ablation variant '{v}' (choose from {', '.join(ABLATION_VARIANTS)})")
+    main = dist_info().is_main
+    root = Path(runs_root)
+    base_dir = root / cfg.name
+    out_dir = ablation_dir(cfg, root)
+    say = echo or (lambda m: None)
+    say(f"== base run {base_dir}")
+    run_stages(cfg, base_dir, STAGES, registry=make(), echo=echo)
+    hb = stage_hashes(cfg)
+    names = category_names(cfg)
+    rows: dict[str, Any] = {"base": {"label": VARIANT_LABELS["base"], "changes": "",
+                                     **collect_results(base_dir)}}
+    joint_bodies = {"deformation": partial(joint_deformation_stage, progress=progress),
+                    "registration": joint_registration_stage}
+    for v in variants:
+        vcfg = variant_config(cfg, v)
+        vdir = out_dir / v
+        row: dict[str, Any] = {"label": VARIANT_LABELS[v], "changes": _changes(v, cfg)}
+        if v != "joint" and stage_hashes(vcfg) == hb:
+            rows[v] = {**row, "identical_to_base": True, **collect_results(base_dir)}
+            say(f"== {v}: identical to the base run, not run")
+            continue
+        own = ("deformation", "registration", "evaluate") if v == "joint" else ()
+        if main:
+            linked = link_shared_stages(base_dir, vdir, cfg, vcfg, own=own)
+            say(f"== variant {v} in {vdir} (shared with the base: {', '.join(linked) or 'nothing'})")
+        barrier()
+        run_stages(vcfg, vdir, STAGES, registry=make(joint_bodies if v == "joint" else None), echo=echo)
+        rows[v] = {**row, **collect_results(vdir)}
+    result = {"base": cfg.name, "split": cfg.evaluate.split, "categories": names, "variants": rows}
+    if main:
+        write_json_atomic(out_dir / "ablation.json", result)
+        write_text_atomic(out_dir / "ablation.md", render_ablation(result))
+    return result
