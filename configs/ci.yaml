@@ -23,7 +23,7 @@ prior:
   model:
     preset: small
     overrides: {latent_dim: 32, local_dims: [16, 32], global_dims: [32, 64], decoder_dims: [64, 128]}
-  train: {steps: 40, batch_size: 16, lr: 1.0e-3, checkpoint_every: 20, log_every: 10, num_workers: 0}
+  train: {steps: 80, batch_size: 16, lr: 1.0e-3, checkpoint_every: 40, log_every: 10, num_workers: 0}
 
 completion:
   points: 256
@@ -41,7 +41,7 @@ completion:
       fold_hidden: [16, 16]
       global_dim: 32
       hidden_dim: 32
-  train: {steps: 20, batch_size: 8, lr: 1.0e-3, checkpoint_every: 10, log_every: 10, num_workers: 0}
+  train: {steps: 40, batch_size: 8, lr: 1.0e-3, checkpoint_every: 20, log_every: 10, num_workers: 0}
 
 deformation:
   points: 256
@@ -57,14 +57,14 @@ deformation:
       prior_encoder: *tiny_pointnet
       global_dims: [32, 64]
       head_dims: [64, 32]
-  train: {steps: 20, batch_size: 8, lr: 1.0e-3, checkpoint_every: 10, log_every: 10, num_workers: 0}
+  train: {steps: 40, batch_size: 8, lr: 1.0e-3, checkpoint_every: 20, log_every: 10, num_workers: 0}
 
 registration:
   full_points: 512
   model:
     preset: small
     overrides: {first_feats_dim: 16, d_model: 24, num_heads: 2, global_dim: 32, scale_hidden: [16], max_neighbors: 12}
-  train: {steps: 20, batch_size: 4, checkpoint_every: 10, log_every: 10, num_workers: 0}
+  train: {steps: 40, batch_size: 4, checkpoint_every: 20, log_every: 10, num_workers: 0}
 
 evaluate:
   split: val

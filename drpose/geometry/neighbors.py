@@ -205,25 +205,67 @@ def radius_neighbors(
     if ql.shape != sl.shape:
         raise ValueError(f"q_lengths has {ql.numel()} clouds but s_lengths has {sl.numel()}")
     ns = supports.shape[0]
-    out = torch.full((queries.shape[0], max_neighbors), ns, dtype=torch.long, device=dev)
-    r2 = radius * radius
-    q_off, s_off = 0, 0
     with torch.no_grad():
-        for nq_b, ns_b in zip(ql.tolist(), sl.tolist()):
-            if nq_b and ns_b:
-                kk = min(max_neighbors, ns_b)
-                sup = supports[s_off : s_off + ns_b].detach()
-                step = _chunk_rows(1, ns_b)
-                for s in range(0, nq_b, step):
-                    q = queries[q_off + s : q_off + min(s + step, nq_b)].detach()
-                    d2 = pairwise_dist(q, sup).square()
-                    d2 = torch.where(d2 < r2, d2, torch.full_like(d2, math.inf))
-                    val, ind = d2.topk(kk, dim=-1, largest=False, sorted=True)
-                    ind = torch.where(torch.isinf(val), torch.full_like(ind, ns), ind + s_off)
-                    out[q_off + s : q_off + s + q.shape[0], :kk] = ind
-            q_off += nq_b
-            s_off += ns_b
+        out = _radius_search_grid(queries.detach(), supports.detach(), ql, sl, radius, max_neighbors)
     if trim and out.numel():
         width = int((out < ns).sum(1).max())
         out = out[:, : max(1, min(width, max_neighbors))]
+    return out
+
+
+_OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"), -1).reshape(27, 3)
+
+
+def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tensor, radius: float, k: int) -> Tensor:
+    """Radius search through a hash grid of cell size ``radius`` (no N x M distance matrix).
+
+    Candidates are the supports in the 27 cells around each query's cell, in the same cloud;
+    they are filtered by d^2 < r^2, ordered by (query, d^2, support index) and the first ``k``
+    per query kept. Returns (Nq, k) indices into the stacked supports, shadow index Ns.
+    """
+    dev = queries.device
+    nq, ns = queries.shape[0], supports.shape[0]
+    out = torch.full((nq, k), ns, dtype=torch.long, device=dev)
+    if nq == 0 or ns == 0:
+        return out
+    qb = torch.repeat_interleave(torch.arange(ql.numel(), device=dev), ql)
+    sb = torch.repeat_interleave(torch.arange(sl.numel(), device=dev), sl)
+    origin = torch.minimum(queries.min(0).values, supports.min(0).values)
+    qc = torch.floor((queries - origin) / radius).long() + 1  # +1: room for the -1 offset
+    sc = torch.floor((supports - origin) / radius).long() + 1
+    dims = torch.maximum(qc.max(0).values, sc.max(0).values) + 2
+
+    def key(cell: Tensor, cloud: Tensor) -> Tensor:
+        return ((cloud * dims[0] + cell[:, 0]) * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+
+    skey = key(sc, sb)
+    sorted_key, order = torch.sort(skey, stable=True)
+    qi_parts, si_parts = [], []
+    arange_q = torch.arange(nq, device=dev)
+    for off in _OFFSETS.to(dev):
+        qk = key(qc + off, qb)
+        lo = torch.searchsorted(sorted_key, qk, right=False)
+        cnt = torch.searchsorted(sorted_key, qk, right=True) - lo
+        total = int(cnt.sum())
+        if total == 0:
+            continue
+        qi = torch.repeat_interleave(arange_q, cnt)
+        first = torch.repeat_interleave(lo - (torch.cumsum(cnt, 0) - cnt), cnt)
+        si_parts.append(order[first + torch.arange(total, device=dev)])
+        qi_parts.append(qi)
+    if not qi_parts:
+        return out
+    qi, si = torch.cat(qi_parts), torch.cat(si_parts)
+    d2 = (queries[qi] - supports[si]).square().sum(-1)
+    inside = d2 < radius * radius
+    qi, si, d2 = qi[inside], si[inside], d2[inside]
+    # Order by (query, distance): d^2 / r^2 lies in [0, 1), so one float64 key sorts both;
+    # the stable sort keeps equal distances in a fixed (deterministic) candidate order.
+    frac = (d2.double() / (radius * radius)).clamp_max(1.0 - 1e-12)  # float32 d2 < r2 can round up
+    o = torch.argsort(qi.double() + frac, stable=True)
+    qi, si = qi[o], si[o]
+    counts = torch.bincount(qi, minlength=nq)
+    rank = torch.arange(qi.numel(), device=dev) - (torch.cumsum(counts, 0) - counts)[qi]
+    keep = rank < k
+    out[qi[keep], rank[keep]] = si[keep]
     return out
