@@ -1,5 +1,5 @@
 # CI scale: tiny procedural data, tiny networks, a few steps. README's main job runs this
-# (`drpose-pipeline all --config configs/ci.yaml`, a few minutes on 2 CPU cores). The numbers
+# (`drpose-pipeline all --config configs/ci.yaml`, about a minute on 2 CPU cores). The numbers
 # it produces only show that every stage runs; configs/small.yaml trains for real.
 seed: 0
 device: auto

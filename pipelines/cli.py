@@ -310,6 +310,7 @@ def predict(
     depth_scale: float = typer.Option(0.001, "--depth-scale", help="Metres per raw depth unit."),
     out: Path = typer.Option(Path("prediction.json"), "--out", help="Result JSON."),
     png: Optional[Path] = typer.Option(None, "--png", help="Overlay PNG with the 3D boxes."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     runs_root: Path = _ROOT,
 ) -> None:
     """Estimate pose and size of every masked instance in one RGB-D frame."""
@@ -319,7 +320,8 @@ def predict(
     try:
         from pipelines.predict import predict_frame
 
-        res = predict_frame(run_dir, depth, masks, _names(categories) or [], color, intrinsics, depth_scale, out, png)
+        res = predict_frame(run_dir, depth, masks, _names(categories) or [], color, intrinsics, depth_scale, out, png,
+                            device=device)
     except _user_errors() as e:
         _fail(str(e))
     for inst in res.get("instances", []):

@@ -103,3 +103,36 @@ def test_ci_rerun_skips_everything_and_status(ci_run):
     assert r.exit_code == 0, r.output
     lines = {ln.split()[0]: ln.split()[1] for ln in r.output.splitlines()[1:] if ln.strip()}
     assert lines == {s: "done" for s in STAGES}
+
+
+@pytest.mark.slow
+def test_ci_predict_and_evaluate_stage_commands(ci_run, tmp_path):
+    import h5py
+    import numpy as np
+    from PIL import Image
+
+    run, _ = ci_run
+    with h5py.File(run / "data" / "val" / "shard-00000.h5", "r") as f:
+        depth, mask = f["depth"][0], f["mask"][0]
+        g = f["instances"]
+        rows = np.flatnonzero((g["frame"][...] == 0) & (g["category"][...] > 0))
+        ks, cids = g["index"][...][rows], g["category"][...][rows]
+    ids = np.zeros_like(mask)
+    for j, k in enumerate(ks, 1):
+        ids[mask == k] = j
+    Image.fromarray(depth.astype(np.uint16)).save(tmp_path / "depth.png")
+    Image.fromarray(ids).save(tmp_path / "masks.png")
+    cats = ",".join(CATS[c - 1] for c in cids)
+    cli = CliRunner()
+    r = cli.invoke(app, ["predict", "--run", str(run), "--depth", str(tmp_path / "depth.png"), "--masks",
+                         str(tmp_path / "masks.png"), "--categories", cats, "--out", str(tmp_path / "p.json"),
+                         "--png", str(tmp_path / "p.png"), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "p.json").read_text())
+    assert [i["category"] for i in res["instances"]] == cats.split(",")
+    assert (tmp_path / "p.png").stat().st_size > 0
+    # the evaluate command's stage mode (done: skipped) and its error when both modes are given
+    r = cli.invoke(app, ["evaluate", "--run", str(run), "--no-progress"])
+    assert r.exit_code == 0 and "[evaluate] done (inputs unchanged), skipped" in r.output, r.output
+    r = cli.invoke(app, ["evaluate", "--run", str(run), "--predictions", str(run / "evaluate" / "predictions.jsonl")])
+    assert r.exit_code == 2 and "not both" in r.output

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from datagen.config import NOCS_CATEGORIES
 from drpose.data import InstanceDataset, collate_instances
 from drpose.models.common import deep_merge
 from drpose.utils.config import ConfigError, validate_config
@@ -65,17 +66,15 @@ def category_names(cfg: PipelineConfig) -> list[str]:
     return cfg.data.category_names()
 
 
-def select_categories(section: Any, field: str, available: Sequence[str], key: str) -> list[str]:
-    """``section.<field>`` restricted to ``available`` (in ``available`` order).
+def select_categories(wanted: Sequence[str], available: Sequence[str], key: str) -> list[str]:
+    """The names of ``wanted`` that are run categories, in ``available`` order.
 
-    A list left at its default (the four NOCS completion categories) silently drops names the
-    run does not have, so custom-category runs work unchanged; a list the config sets
-    explicitly must name only available categories (a typo is an error naming ``key``).
+    Built-in NOCS names the run does not have are dropped (the stage lists default to NOCS
+    categories, so custom-category runs work unchanged); any other unknown name is an error
+    naming ``key`` (a typo, or a category missing from ``data.categories``).
     """
-    wanted = list(getattr(section, field))
-    explicit = field in section.model_fields_set
-    unknown = [c for c in wanted if c not in available]
-    if explicit and unknown:
+    unknown = [c for c in wanted if c not in available and c not in NOCS_CATEGORIES]
+    if unknown:
         raise ConfigError(f"{key}: categories {unknown} are not among this run's categories {list(available)}")
     return [c for c in available if c in wanted]
 
@@ -114,18 +113,21 @@ def validate_pipeline(cfg: PipelineConfig, source: str = "<config>") -> None:
     completion.network_config(cfg, source)
     deformation.network_config(cfg, source)
     registration.network_config(cfg, source)
-    enabled = select_categories(cfg.completion, "enabled_categories", cats, f"{source}: completion.enabled_categories")
+    enabled = select_categories(cfg.completion.enabled_categories, cats, f"{source}: completion.enabled_categories")
     deformation.completion_categories(cfg, enabled, source)
+    frames = cfg.data.frames
     for stage in ("prior", "completion", "deformation", "registration"):
         sec = getattr(cfg, stage)
-        for split in (sec.split, sec.val_split):
-            if split is not None and split not in cfg.data.frames:
-                raise ConfigError(f"{source}: {stage}: split '{split}' is not rendered "
-                                  f"(data.frames has {sorted(cfg.data.frames)})")
-        if cfg.data.frames.get(sec.split, 0) < 1:
-            raise ConfigError(f"{source}: {stage}.split: split '{sec.split}' has no frames in data.frames")
-    if cfg.evaluate.split not in cfg.data.frames or cfg.data.frames[cfg.evaluate.split] < 1:
-        raise ConfigError(f"{source}: evaluate.split: split '{cfg.evaluate.split}' has no frames in data.frames")
+        if frames.get(sec.split, 0) < 1:
+            raise ConfigError(f"{source}: {stage}.split: split '{sec.split}' has no frames in data.frames "
+                              f"({frames})")
+        if sec.val_split is not None and frames.get(sec.val_split, 0) < 1:
+            raise ConfigError(f"{source}: {stage}.val_split: split '{sec.val_split}' has no frames in data.frames "
+                              f"({frames}); render it or set {stage}.val_split: null")
+    if frames.get(cfg.evaluate.split, 0) < 1:
+        raise ConfigError(f"{source}: evaluate.split: split '{cfg.evaluate.split}' has no frames in data.frames "
+                          f"({frames})")
+    cfg.ablate.joint_train_config(cfg.deformation.train, source)
 
 
 # ----------------------------------------------------------------------------- data

@@ -35,9 +35,8 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> CompletionC
 
 
 def enabled_categories(cfg: PipelineConfig) -> list[str]:
-    """``completion.enabled_categories`` among the run's categories (see ``select_categories``)."""
-    return select_categories(cfg.completion, "enabled_categories", category_names(cfg),
-                             "completion.enabled_categories")
+    """``completion.enabled_categories`` among the run's categories (see :func:`select_categories`)."""
+    return select_categories(cfg.completion.enabled_categories, category_names(cfg), "completion.enabled_categories")
 
 
 def _losses(net, batch) -> dict[str, torch.Tensor]:

@@ -35,7 +35,7 @@ from drpose.models import (MODEL_REGISTRY, CompletionNet, DeformationConfig, Def
 from drpose.utils.config import ConfigError
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
-from pipelines.stages import (StageError, category_names, evenly_spaced, finalize_weights, freeze, instance_dataset,
+from pipelines.stages import (StageError, category_names, evenly_spaced, select_categories, finalize_weights, freeze, instance_dataset,
                               iterate_batches, load_priors, model_config, train_stage, write_stage_json)
 
 __all__ = ["run", "network_config", "completion_categories", "load_completion", "InstancePoints",
@@ -50,24 +50,19 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> Deformation
 
 def completion_categories(cfg: PipelineConfig, trained: Sequence[str], source: str = "<config>") -> list[str]:
     """Categories whose deformation input is completed: ``deformation.completion_categories``
-    among the run's categories, restricted to those the completion net was ``trained`` on.
-
-    Left at its default the list is silently narrowed; set explicitly, a category the run does
-    not have or the completion net was not trained on is an error naming the key.
+    among the run's categories (see :func:`~pipelines.stages.select_categories`). Each must be
+    one the completion net was ``trained`` on (``completion.enabled_categories``); a run
+    category listed without a trained completion is an error naming both keys.
     """
-    sec = cfg.deformation
     names = category_names(cfg)
-    wanted = list(sec.completion_categories)
-    if "completion_categories" in sec.model_fields_set:
-        unknown = [c for c in wanted if c not in names]
-        if unknown:
-            raise ConfigError(f"{source}: deformation.completion_categories: {unknown} are not among this run's "
-                              f"categories {names}")
-        untrained = [c for c in wanted if c not in trained]
-        if untrained:
-            raise ConfigError(f"{source}: deformation.completion_categories: {untrained} are not in "
-                              f"completion.enabled_categories (the completion net is trained on {list(trained)})")
-    return [c for c in names if c in wanted and c in trained]
+    cats = select_categories(cfg.deformation.completion_categories, names,
+                             f"{source}: deformation.completion_categories")
+    untrained = [c for c in cats if c not in trained]
+    if untrained:
+        raise ConfigError(f"{source}: deformation.completion_categories: {untrained} are not completed by the "
+                          f"completion net (completion.enabled_categories gives {list(trained)}); add them there "
+                          "or remove them here")
+    return cats
 
 
 def load_completion(completion_dir: Path, device: torch.device) -> tuple[Optional[CompletionNet], list[str]]:

@@ -1,0 +1,156 @@
+"""Training pipeline end to end: wall time per stage, accuracy on held-out instances, ablations.
+
+    .venv/bin/python benchmarks/bench_pipeline.py [--configs ci,small] [--runs-root runs/bench]
+        [--no-ablate] [--max-minutes M] [--dry-run] [--write-readme]
+
+For each config (``configs/<name>.yaml``) it runs ``drpose-pipeline all`` (a fresh process; a
+finished run is reused, a partial one resumes) and, unless ``--no-ablate``, ``drpose-pipeline
+ablate``. It reports the wall time of every stage (from the stages' DONE markers), the
+10deg5cm / 5deg2cm / 3D50 accuracies under both IoU conventions on the ``val`` split (mesh
+instances never seen in training), the GT-NOCS oracle (the same pose fitting fed ground-truth
+coordinates: ~100 means the fitting is right), the mean Chamfer distance, and the ablation table.
+
+``small`` takes about two hours on 2 CPU cores (the ablation several more). ``--max-minutes``
+stops a config after that long (the run resumes next time); ``--dry-run`` runs ``ci`` and
+only the first stage of the others, and writes nothing to the README. ``--write-readme`` puts
+the result between the ``<!-- bench:pipeline -->`` markers of README.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.readme import machine_line, replace_block  # noqa: E402
+from pipelines.config import load_pipeline_config  # noqa: E402
+from pipelines.runner import STAGES, read_marker, stage_status  # noqa: E402
+
+HEADLINE = ("10deg5cm", "5deg2cm", "3D50")
+
+
+def _cli() -> list[str]:
+    script = Path(sys.executable).parent / "drpose-pipeline"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "pipelines.cli"]
+
+
+def _invoke(args: list[str], deadline: Optional[float]) -> tuple[int, float, bool]:
+    """Run the CLI; returns (exit code, seconds, timed out). A timed-out run is killed and resumes later."""
+    t0 = time.perf_counter()
+    timeout = None if deadline is None else max(deadline - time.perf_counter(), 1.0)
+    print("$ drpose-pipeline " + " ".join(args), flush=True)
+    try:
+        rc = subprocess.run(_cli() + args, cwd=ROOT, timeout=timeout, env=dict(os.environ)).returncode
+        return rc, time.perf_counter() - t0, False
+    except subprocess.TimeoutExpired:
+        return -1, time.perf_counter() - t0, True
+
+
+def _json(path: Path) -> Optional[dict]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optional[float], dry_run: bool,
+               workers: int) -> dict[str, Any]:
+    """Run (or resume) one config and collect its figures."""
+    cfg_path = ROOT / "configs" / f"{name}.yaml"
+    cfg = load_pipeline_config(cfg_path)
+    run_dir = runs_root / cfg.name
+    deadline = None if max_minutes is None else time.perf_counter() + 60 * max_minutes
+    first_only = dry_run and name != "ci"
+    common = ["--config", str(cfg_path), "--runs-root", str(runs_root), "--no-progress"]
+    if first_only:
+        rc, secs, timed_out = _invoke(["data", *common, "-j", str(workers)], deadline)
+    else:
+        rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers)], deadline)
+    out: dict[str, Any] = {"config": name, "run_dir": str(run_dir), "exit_code": rc, "wall_s": secs,
+                           "timed_out": timed_out, "status": stage_status(run_dir, cfg)}
+    out["stage_s"] = {s: (read_marker(run_dir / s / "DONE.json") or {}).get("seconds") for s in STAGES}
+    m = _json(run_dir / "evaluate" / "metrics.json")
+    if m is not None:
+        out["metrics"] = {conv: {k: m["mean"][conv][k] for k in HEADLINE} for conv in m["iou_conventions"]}
+        out["oracle"] = {conv: {k: v[k] for k in HEADLINE}
+                         for conv, v in ((m.get("oracle") or {}).get("mean") or {}).items()}
+        out["chamfer_mean"] = (m.get("chamfer") or {}).get("mean")
+        out["instances"] = (m.get("estimator") or {}).get("instances")
+    if ablate and not first_only and rc == 0:
+        arc, asecs, atimed = _invoke(["ablate", "--config", str(cfg_path), "--runs-root", str(runs_root),
+                                      "--no-progress", "-j", str(workers)], deadline)
+        out["ablation_wall_s"], out["ablation_timed_out"] = asecs, atimed
+        abl = runs_root / f"{cfg.name}-ablate"
+        if arc == 0:
+            out["ablation_md"] = (abl / "ablation.md").read_text()
+    return out
+
+
+def _fmt(v: Any, nd: int = 1) -> str:
+    return "n/a" if v is None else f"{v:.{nd}f}"
+
+
+def render(results: list[dict[str, Any]]) -> str:
+    lines = [f"Machine: {machine_line()}.", ""]
+    names = [r["config"] for r in results]
+    lines += ["| stage | " + " | ".join(f"`{n}` (s)" for n in names) + " |", "|---|" + "---:|" * len(names)]
+    for s in STAGES:
+        lines.append(f"| {s} | " + " | ".join(_fmt(r["stage_s"].get(s)) for r in results) + " |")
+    def total(r: dict[str, Any]) -> str:
+        vals = [v for v in r["stage_s"].values() if v is not None]
+        done = len(vals) == len(STAGES)
+        return _fmt(sum(vals)) + ("" if done else f" ({len(vals)} of {len(STAGES)} stages"
+                                  + (", stopped by --max-minutes" if r["timed_out"] else "") + ")")
+
+    lines.append("| **total** | " + " | ".join(total(r) for r in results) + " |")
+    lines += ["", "Accuracy on the `val` split (held-out mesh instances), GT masks, percent:", "",
+              "| config | convention | " + " | ".join(HEADLINE) + " | oracle 10deg5cm | CD mean (×10⁻³) |",
+              "|---|---|" + "---:|" * (len(HEADLINE) + 2)]
+    for r in results:
+        for conv, vals in (r.get("metrics") or {}).items():
+            orc = (r.get("oracle") or {}).get(conv, {}).get("10deg5cm")
+            lines.append(f"| `{r['config']}` | {conv} | " + " | ".join(_fmt(vals[k]) for k in HEADLINE)
+                         + f" | {_fmt(orc)} | {_fmt(r.get('chamfer_mean'), 2)} |")
+    for r in results:
+        if r.get("ablation_md"):
+            body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")
+            lines += ["", f"Ablations of `{r['config']}` ({_fmt(r.get('ablation_wall_s'), 0)} s):", "", body.strip()]
+    lines += ["", "`ci` only shows that every stage runs (a few steps each); `small` trains for real. "
+              "Written by `benchmarks/bench_pipeline.py`."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", default="ci,small", help="comma-separated configs/<name>.yaml")
+    ap.add_argument("--runs-root", type=Path, default=ROOT / "runs" / "bench")
+    ap.add_argument("--no-ablate", action="store_true")
+    ap.add_argument("--max-minutes", type=float, default=None, help="per config; the run resumes next time")
+    ap.add_argument("--dry-run", action="store_true", help="ci fully, only the first stage of the others")
+    ap.add_argument("--workers", type=int, default=2, help="rendering processes")
+    ap.add_argument("--write-readme", action="store_true")
+    args = ap.parse_args(argv)
+
+    results = [run_config(n.strip(), args.runs_root, ablate=not args.no_ablate, max_minutes=args.max_minutes,
+                          dry_run=args.dry_run, workers=args.workers)
+               for n in args.configs.split(",") if n.strip()]
+    text = render(results)
+    print(text)
+    print(json.dumps([{k: v for k, v in r.items() if k != "ablation_md"} for r in results], indent=1))
+    bad = [r["config"] for r in results if r["exit_code"] not in (0,) and not r["timed_out"]]
+    if args.write_readme and not args.dry_run:
+        readme = ROOT / "README.md"
+        replace_block(readme, "bench:pipeline", text)
+        print(f"updated {readme}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,56 @@
+# Small scale: trains every stage for real on 2 CPU cores in under two hours
+# (`drpose-pipeline all --config configs/small.yaml -j 2`; a GPU takes minutes).
+# Networks: the `small` presets (docs/networks.md). Schedules: the reference recipes of each
+# stage (docs/pipeline.md), shortened; the fractions (decay points) are of these step counts.
+# Budget on a 2-core CPU (per-step times measured with the small presets, 2 threads): data
+# ~1.5 min (-j 2), prior ~9 min (0.53 s/step), completion ~16 min (0.47 s/step), deformation
+# ~25 min (~0.75 s/step incl. the frozen completion), registration ~35 min (~1 s/step), evaluate
+# a few minutes: about 1.5 hours.
+# Deviation from the reference for CPU time: registration sources are capped at 2000
+# observed points (reference 6000).
+seed: 0
+device: auto
+data:
+  seed: 0
+  frames: {train: 400, val: 60}
+  frames_per_shard: 50
+  categories:   # procedural meshes; val renders the held-out instances (a quarter of each category)
+    - {name: bottle, symmetry: y, models: 12}
+    - {name: bowl, symmetry: y, models: 12}
+    - {name: camera, models: 12}
+    - {name: can, symmetry: y, models: 12}
+    - {name: laptop, models: 12}
+    - {name: mug, models: 12}
+  scene:
+    objects: [2, 5]
+    distractors: [0, 2]
+  noise: {enabled: true}
+
+prior:
+  points: 1024
+  model: {preset: small}
+  train: {steps: 1000, batch_size: 32, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+
+completion:
+  points: 1024
+  model: {preset: small}
+  train: {steps: 2000, batch_size: 8, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  val_max: 128
+
+deformation:
+  points: 1024
+  model: {preset: small}
+  train: {steps: 2000, batch_size: 8, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  val_max: 128
+
+registration:
+  full_points: 2000
+  model: {preset: small}
+  train: {steps: 2000, batch_size: 4, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  val_max: 64
+
+evaluate:
+  split: val
+
+ablate:
+  variants: [no_completion, completion_all, no_scaling, joint]

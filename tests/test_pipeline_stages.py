@@ -1,0 +1,289 @@
+"""Pipeline stages on a tiny run: resume after a kill, staleness after a config edit, ``status``,
+config and shard errors, a custom category from a folder of meshes end to end, ablations, and
+the pure helpers of the stage bodies."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from typer.testing import CliRunner
+
+from drpose.utils.config import ConfigError
+from pipelines import ablate
+from pipelines.cli import app
+from pipelines.config import PipelineConfig, load_pipeline_config
+from pipelines.registry import build_registry
+from pipelines.runner import STAGES, read_marker, run_stages, stage_status
+from pipelines.stages import evenly_spaced, model_config, select_categories, validate_pipeline
+from pipelines.stages import prior as prior_stage
+from pipelines.stages.deformation import completion_categories, instance_points
+
+cli = CliRunner()
+CI = Path(__file__).resolve().parents[1] / "configs" / "ci.yaml"
+TINY_TRAIN = {"batch_size": 4, "checkpoint_every": 2, "log_every": 2, "num_workers": 0}
+
+
+def tiny_config(categories: list[dict], steps: int = 3) -> dict:
+    """ci.yaml's tiny networks on a few 320x240 frames, ``steps`` per training stage."""
+    base = yaml.safe_load(CI.read_text())
+    cfg = {k: base[k] for k in ("prior", "completion", "deformation", "registration")}
+    for k in ("prior", "completion", "deformation", "registration"):
+        cfg[k]["train"] = {**cfg[k]["train"], **TINY_TRAIN, "steps": steps}
+    cfg["prior"]["train"]["steps"] = 2 * steps
+    cfg["data"] = {"seed": 1, "frames": {"train": 6, "val": 3}, "frames_per_shard": 3, "categories": categories,
+                   "camera": {"width": 320, "height": 240, "fx": 288.75, "fy": 288.75, "cx": 159.5, "cy": 119.5,
+                              "distance": [0.45, 0.7]},
+                   "scene": {"objects": [2, 3], "distractors": [0, 0]}}
+    cfg["seed"] = 0
+    cfg["device"] = "cpu"
+    return cfg
+
+
+NOCS_CATS = [{"name": "bottle", "symmetry": "y", "models": 3}, {"name": "camera", "models": 3},
+             {"name": "mug", "models": 3}]
+
+
+def write_config(path: Path, cfg: dict) -> Path:
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A tiny run with data and prior done: (config path, runs root, run dir)."""
+    d = tmp_path_factory.mktemp("tiny")
+    path = write_config(d / "tiny.yaml", tiny_config(NOCS_CATS))
+    cfg = load_pipeline_config(path)
+    run_stages(cfg, d / "runs" / "tiny", ["data", "prior"], registry=build_registry(progress=False))
+    return path, d / "runs", d / "runs" / "tiny"
+
+
+# ----------------------------------------------------------------------------- resume
+class Killed(BaseException):
+    """Stands in for SIGKILL: not an Exception, so nothing on the way catches it."""
+
+
+def test_killed_training_stage_resumes_to_the_same_result(tiny, monkeypatch):
+    path, _, run = tiny
+    cfg = load_pipeline_config(path)
+    straight = torch.load(run / "prior" / "priors.pt", weights_only=True)["priors"]
+    calls = {"n": 0}
+    real = prior_stage.prior_loss
+
+    def dying(recon, gt):
+        calls["n"] += 1
+        if calls["n"] == 4:  # mid-run, after the step-2 checkpoint, before the step-4 one
+            raise Killed
+        return real(recon, gt)
+
+    monkeypatch.setattr(prior_stage, "prior_loss", dying)
+    with pytest.raises(Killed):
+        run_stages(cfg, run, ["prior"], force=["prior"], registry=build_registry(progress=False))
+    assert stage_status(run, cfg)["prior"] == "partial"
+    ck = torch.load(run / "prior" / "last.pt", weights_only=True)
+    assert ck["state"]["step"] == 2
+    r = cli.invoke(app, ["status", "--config", str(path), "--runs-root", str(run.parent)])
+    assert "prior         partial  resumes from step 2" in r.output, r.output
+
+    monkeypatch.setattr(prior_stage, "prior_loss", real)
+    assert run_stages(cfg, run, ["prior"], registry=build_registry(progress=False)) == {"prior": "ran"}
+    events = [json.loads(x) for x in (run / "prior" / "log.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "resume" and e["step"] == 2 for e in events)
+    metrics = json.loads((run / "prior" / "metrics.json").read_text())
+    assert metrics["train"]["resumed_from"] == 2 and metrics["train"]["step"] == 6
+    resumed = torch.load(run / "prior" / "priors.pt", weights_only=True)["priors"]
+    assert torch.equal(straight, resumed)  # CPU, no workers: identical to the uninterrupted run
+
+
+# ----------------------------------------------------------------------------- status / stale
+def test_config_edit_makes_stages_stale_and_status_reports_it(tiny, tmp_path):
+    path, root, run = tiny
+    edited = tmp_path / "tiny.yaml"  # same name -> same run directory
+    cfg = yaml.safe_load(path.read_text())
+    cfg["prior"]["train"]["lr"] = 5e-4
+    write_config(edited, cfg)
+    r = cli.invoke(app, ["status", "--config", str(edited), "--runs-root", str(root)])
+    assert r.exit_code == 0, r.output
+    st = {ln.split()[0]: ln.split()[1] for ln in r.output.splitlines()[1:]}
+    assert st == {"data": "done", "prior": "stale", "completion": "missing", "deformation": "missing",
+                  "registration": "missing", "evaluate": "missing"}
+    assert "inputs changed" in r.output
+    # the run's own recorded config is unchanged: by it, prior is done
+    r = cli.invoke(app, ["status", "tiny", "--runs-root", str(root)])
+    assert r.exit_code == 0 and "prior         done" in r.output, r.output
+    # a data edit makes everything downstream stale
+    cfg["data"]["frames"]["train"] = 7
+    write_config(edited, cfg)
+    st = stage_status(run, load_pipeline_config(edited))
+    assert st["data"] == "stale" and st["prior"] == "stale"
+    # a stage whose dependency is not done is refused, naming it
+    r = cli.invoke(app, ["deformation", "--config", str(path), "--runs-root", str(root)])
+    assert r.exit_code == 2 and "needs 'completion', which is missing" in r.output, r.output
+
+
+# ----------------------------------------------------------------------------- errors
+def test_misspelled_keys_fail_naming_key_and_file(tmp_path):
+    cfg = tiny_config(NOCS_CATS)
+    cfg["prior"]["train"]["lrr"] = 0.1
+    bad = write_config(tmp_path / "typo.yaml", cfg)
+    r = cli.invoke(app, ["all", "--config", str(bad), "--runs-root", str(tmp_path / "runs")])
+    assert r.exit_code == 2 and "typo.yaml: prior.train.lrr: unknown key" in r.output, r.output
+    cfg = tiny_config(NOCS_CATS)
+    cfg["deformation"]["model"]["overrides"]["hed_dims"] = [8]
+    write_config(bad, cfg)
+    r = cli.invoke(app, ["all", "--config", str(bad), "--runs-root", str(tmp_path / "runs")])
+    assert r.exit_code == 2 and "typo.yaml: deformation.model.overrides.hed_dims: unknown key" in r.output, r.output
+    cfg = tiny_config(NOCS_CATS)
+    cfg["completion"]["enabled_categories"] = ["botle"]
+    write_config(bad, cfg)
+    r = cli.invoke(app, ["all", "--config", str(bad), "--runs-root", str(tmp_path / "runs")])
+    assert r.exit_code == 2 and "completion.enabled_categories" in r.output and "botle" in r.output, r.output
+    assert not (tmp_path / "runs").exists()  # nothing ran: the checks come first
+    r = cli.invoke(app, ["prior"])
+    assert r.exit_code == 2 and "exactly one of --config" in r.output
+    r = cli.invoke(app, ["evaluate"])
+    assert r.exit_code == 2 and "exactly one" in r.output
+
+
+@pytest.mark.parametrize("damage", ["empty", "garbage"])
+def test_damaged_shard_fails_naming_the_shard(tiny, tmp_path, damage):
+    path, _, run = tiny
+    copy = tmp_path / "runs" / "tiny"
+    shutil.copytree(run, copy, symlinks=True)
+    shard = copy / "data" / "train" / "shard-00000.h5"
+    shard.write_bytes(b"" if damage == "empty" else np.random.default_rng(0).bytes(4096))
+    r = cli.invoke(app, ["prior", "--config", str(path), "--runs-root", str(tmp_path / "runs"), "--force", "prior",
+                         "--no-progress"])
+    assert r.exit_code == 2, r.output
+    assert f"{shard}: not a valid shard" in r.output, r.output
+
+
+# ----------------------------------------------------------------------------- custom category
+def _widget_meshes(folder: Path, n: int = 3) -> None:
+    import trimesh
+
+    folder.mkdir(parents=True)
+    for i in range(n):
+        body = trimesh.creation.box(extents=(0.6 + 0.1 * i, 0.3, 0.4))
+        knob = trimesh.creation.cylinder(radius=0.08, height=0.3, sections=16)
+        knob.apply_translation((0.0, 0.25, 0.0))
+        trimesh.util.concatenate([body, knob]).export(folder / f"widget_{i}.obj")
+
+
+@pytest.mark.slow
+def test_custom_category_from_a_mesh_folder_end_to_end(tmp_path):
+    _widget_meshes(tmp_path / "cfg" / "meshes")
+    cfg = tiny_config([{"name": "widget", "source": "folder", "folder": "meshes", "scale": [0.12, 0.2],
+                        "models": 3}], steps=2)
+    path = write_config(tmp_path / "cfg" / "widgets.yaml", cfg)  # the folder is relative to this file
+    root = tmp_path / "runs"
+    r = cli.invoke(app, ["all", "--config", str(path), "--runs-root", str(root), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    run = root / "widgets"
+    assert stage_status(run, load_pipeline_config(path)) == {s: "done" for s in STAGES}
+    recorded = yaml.safe_load((run / "config.yaml").read_text())
+    assert recorded["data"]["categories"][0]["folder"] == str((tmp_path / "cfg" / "meshes").resolve())
+    assert torch.load(run / "prior" / "priors.pt", weights_only=True)["categories"] == ["widget"]
+    assert (run / "completion" / "disabled.json").exists() and not (run / "completion" / "model.pt").exists()
+    assert read_marker(run / "deformation" / "DONE.json")["summary"]["completion_categories"] == []
+    m = json.loads((run / "evaluate" / "metrics.json").read_text())
+    assert m["categories"] == ["widget"] and set(m["per_class"]) == {"widget"}
+    assert m["oracle"]["mean"]["correct"]["10deg5cm"] > 50
+
+
+# ----------------------------------------------------------------------------- ablations
+@pytest.mark.slow
+def test_ablation_variants_share_upstream_and_write_the_table(tiny, tmp_path):
+    path, _, run = tiny
+    root = tmp_path / "runs"
+    shutil.copytree(run, root / "tiny")  # reuse the fixture's data and prior (a copy: the base run grows)
+    cfg = load_pipeline_config(path)
+    res = ablate.run_ablation(cfg, root, ["no_completion", "no_scaling", "joint"], progress=False)
+    out = root / "tiny-ablate"
+    assert set(res["variants"]) == {"base", "no_completion", "no_scaling", "joint"}
+    for v in ("no_completion", "no_scaling", "joint"):
+        assert (out / v / "data").is_symlink() and (out / v / "prior").is_symlink()
+        assert stage_status(out / v, ablate.variant_config(cfg, v)) == {s: "done" for s in STAGES}
+    assert (out / "no_scaling" / "deformation").is_symlink()  # only registration + evaluate retrain
+    assert not (out / "no_completion" / "deformation").is_symlink()
+    assert not (out / "joint" / "deformation").is_symlink() and (out / "joint" / "completion").is_symlink()
+    from drpose.models import load_checkpoint
+
+    assert load_checkpoint(out / "no_scaling" / "registration" / "model.pt")["extra"]["scaling_factors"] is False
+    assert load_checkpoint(out / "no_scaling" / "registration" / "model.pt")["config"]["scale_clamp"] == 0.0
+    assert load_checkpoint(out / "joint" / "registration" / "model.pt")["extra"]["joint"] is True
+    assert load_checkpoint(out / "no_completion" / "deformation" / "model.pt")["extra"]["completion_categories"] == []
+    table = (out / "ablation.md").read_text()
+    for label in ("two-stage (configured)", "w/o completion", "w/o scaling factors", "joint single-stage"):
+        assert table.count(f"| {label} |") == 4, label  # change list, CD table, two pose tables
+    assert "| variant | bottle | camera | mug | mean |" in table and "5°2cm" in table
+    js = json.loads((out / "ablation.json").read_text())
+    assert js["variants"]["joint"]["pose"]["correct"]["10deg5cm"] is not None
+    assert set(js["variants"]["no_scaling"]["chamfer"]["per_class"]) == {"bottle", "camera", "mug"}
+
+
+# ----------------------------------------------------------------------------- helpers
+def test_category_selection_and_model_config_rules():
+    cfg = PipelineConfig.model_validate({"name": "x", "data": {"categories": [{"name": "mug"}, {"name": "bowl"}]}})
+    # built-in names the run lacks are dropped (the defaults), other unknown names are errors
+    assert select_categories(cfg.completion.enabled_categories, ["mug", "bowl"], "k") == ["bowl"]
+    with pytest.raises(ConfigError, match="k: categories \\['cup'\\]"):
+        select_categories(["mug", "cup"], ["mug", "bowl"], "k")
+    assert completion_categories(cfg, ["bowl"]) == ["bowl"]
+    cfg.deformation.completion_categories = ["mug"]
+    with pytest.raises(ConfigError, match="not completed by the completion net"):
+        completion_categories(cfg, ["bowl"])
+    from drpose.models import DeformationConfig
+
+    c = model_config(DeformationConfig, cfg.deformation.model, "deformation.model", {"num_categories": 2})
+    assert c.num_categories == 2 and c.global_dims == (64, 256)  # small preset
+    cfg.deformation.model.overrides = {"num_categories": 6}
+    with pytest.raises(ConfigError, match="deformation.model.overrides.num_categories"):
+        model_config(DeformationConfig, cfg.deformation.model, "deformation.model", {"num_categories": 2})
+    cfg.deformation.model.preset = "huge"
+    with pytest.raises(ConfigError, match="deformation.model.preset: unknown preset 'huge'"):
+        model_config(DeformationConfig, cfg.deformation.model, "deformation.model")
+    assert evenly_spaced(3, 5) == [0, 1, 2] and evenly_spaced(10, 3) == [0, 4, 9]
+
+
+def test_partial_train_section_keeps_the_stage_recipe():
+    cfg = PipelineConfig.model_validate({"name": "x", "registration": {"train": {"steps": 7}}})
+    t = cfg.registration.train
+    assert t.steps == 7 and t.optimizer == "sgd" and t.momentum == 0.93 and t.schedule.kind == "lambda"
+    validate_pipeline(cfg)
+    assert cfg.ablate.joint_train_config(cfg.deformation.train).optimizer == "adam"
+
+
+def test_instance_points_completes_only_the_completion_categories():
+    class Fake(torch.nn.Module):  # "completion": 5 predicted points at the centre, then the input copy
+        def forward(self, p):
+            from drpose.models import CompletionOutput
+
+            pred = torch.zeros(p.shape[0], 5, 3)
+            return CompletionOutput(pred[:, :1], pred, torch.cat([pred, p], 1))
+
+    pts = torch.rand(3, 4, 3)
+    center, scale = pts.mean(1), torch.full((3,), 2.0)
+    cat = torch.tensor([0, 1, 0])
+    out = instance_points(pts, cat, center, scale, Fake(), torch.tensor([1]))
+    assert out.shape == (3, 9, 3)
+    assert torch.allclose(out[1, :5], center[1].expand(5, 3)) and torch.allclose(out[1, 5:], pts[1], atol=1e-6)
+    assert torch.equal(out[0], pts[0][torch.arange(9) % 4])  # raw points, wrap-padded
+    assert instance_points(pts, torch.tensor([0, 0, 0]), center, scale, Fake(), torch.tensor([1])) is pts
+
+
+def test_variant_configs_change_one_thing():
+    cfg = PipelineConfig.model_validate({"name": "x"})
+    assert ablate.variant_config(cfg, "no_completion").deformation.completion_categories == []
+    assert ablate.variant_config(cfg, "no_scaling").registration.scaling_factors is False
+    allc = ablate.variant_config(cfg, "completion_all")
+    assert allc.completion.enabled_categories == cfg.data.category_names() == allc.deformation.completion_categories
+    j = ablate.variant_config(cfg, "joint")
+    assert j.name == "x-joint" and j.deformation == cfg.deformation
+    with pytest.raises(ValueError, match="unknown ablation variant"):
+        ablate.variant_config(cfg, "nope")
