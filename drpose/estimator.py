@@ -324,6 +324,12 @@ class PoseEstimator:
             "completion_categories": comp_cats,
             "use_scaling_factors": bool(rckpt["extra"].get("scaling_factors", True)),
         }
+        # Infer with the point counts the networks were trained with (recorded by the stages).
+        for key, extra in (("n_points", dckpt["extra"].get("points")),
+                           ("n_full_points", rckpt["extra"].get("full_points")),
+                           ("min_points", rckpt["extra"].get("min_points"))):
+            if extra is not None:
+                opts[key] = int(extra)
         opts.update(kwargs)
         return cls(priors, categories, completion, deformation, registration, device=dev, **opts)
 
