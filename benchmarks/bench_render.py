@@ -77,16 +77,29 @@ def soak(cfg: DataConfig, frames: int) -> dict:
     return {"frames": frames, "rss_after_warmup_mb": start, "rss_end_mb": end, "growth_mb": end - start}
 
 
-def throughput(cfg: DataConfig, workers: int, repeats: int) -> float:
-    rates = []
+def wall_time(cfg: DataConfig, workers: int) -> float:
+    """Seconds for ``render_split`` of the config's train frames (start-up included)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        render_split(cfg, Path(tmp) / "ds", "train", workers=workers, progress=False, log=lambda m: None)
+        return time.perf_counter() - t0
+
+
+def throughput(cfg: DataConfig, workers: int, repeats: int) -> tuple[float, float]:
+    """(frames/s including worker start-up, steady-state frames/s).
+
+    Steady state = the extra frames of a run of N frames over a run of N/3, per extra second:
+    it removes the fixed cost of spawning workers and building their renderers.
+    """
+    n = cfg.frames["train"]
+    short = cfg.model_copy(deep=True)
+    short.frames = {"train": max(cfg.frames_per_shard * workers, n // 3)}
+    full, steady = [], []
     for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "ds"
-            prepare_models(cfg.model_copy(update={}), "train", log=lambda m: None)  # warm the mesh cache
-            t0 = time.perf_counter()
-            render_split(cfg, out, "train", workers=workers, progress=False, log=lambda m: None)
-            rates.append(cfg.frames["train"] / (time.perf_counter() - t0))
-    return statistics.median(rates)
+        t_full, t_short = wall_time(cfg, workers), wall_time(short, workers)
+        full.append(n / t_full)
+        steady.append((n - short.frames["train"]) / max(t_full - t_short, 1e-9))
+    return statistics.median(full), statistics.median(steady)
 
 
 def main():
@@ -103,7 +116,9 @@ def main():
     cfg = bench_config(a.frames, a.platform)
     res = {"machine": machine_line(), "platform": a.platform, "resolution": "640x480", "objects": 5}
     res["steps_ms"] = {k: 1000 * v for k, v in per_step(cfg, a.steps_frames).items()}
-    res["fps"] = {int(w): throughput(cfg, int(w), a.repeats) for w in a.workers.split(",")}
+    res["fps"], res["fps_steady"] = {}, {}
+    for w in a.workers.split(","):
+        res["fps"][int(w)], res["fps_steady"][int(w)] = throughput(cfg, int(w), a.repeats)
     if a.soak:
         res["soak"] = soak(cfg, a.soak)
     print(json.dumps(res, indent=2))
@@ -111,9 +126,12 @@ def main():
         f"Render + write, 640×480, 5 objects, `{a.platform}`, {res['machine']}; medians of {a.repeats} runs "
         f"of {a.frames} frames (`benchmarks/bench_render.py`):",
         "",
-        "| workers | frames/s |",
-        "|---|---|",
-        *[f"| {w} | {fps:.1f} |" for w, fps in res["fps"].items()],
+        "| workers | frames/s (whole run) | frames/s (steady state) |",
+        "|---|---|---|",
+        *[f"| {w} | {fps:.1f} | {res['fps_steady'][w]:.1f} |" for w, fps in res["fps"].items()],
+        "",
+        "Steady state excludes the fixed start-up (spawning workers, building renderers): it is the",
+        f"rate of the extra frames of a {a.frames}-frame run over a {a.frames // 3}-frame run.",
         "",
         "Per-frame step medians (one process): "
         + ", ".join(f"{k} {v:.1f} ms" for k, v in res["steps_ms"].items()) + ".",
