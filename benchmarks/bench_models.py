@@ -214,7 +214,8 @@ def synthetic_frame(instances: int, seed: int = 0, h: int = 480, w: int = 640):
     return depth.astype(np.float32), inst, K
 
 
-def measure_end_to_end(preset: str, device: torch.device, instances: int, runs: int) -> dict[str, Any]:
+def measure_end_to_end(preset: str, device: torch.device, instances: int, runs: int,
+                       full_points: int = 6000) -> dict[str, Any]:
     from drpose import models as M
     from drpose.estimator import PoseEstimator
 
@@ -223,7 +224,8 @@ def measure_end_to_end(preset: str, device: torch.device, instances: int, runs: 
     est = PoseEstimator(
         _nocs_shape(6, 1024, torch.Generator().manual_seed(0)), cats,
         M.CompletionNet(M.CompletionConfig.preset(preset)), M.DeformationNet(M.DeformationConfig.preset(preset)),
-        M.RegistrationNet(M.RegistrationConfig.preset(preset)), completion_categories=cats[:4], device=device)
+        M.RegistrationNet(M.RegistrationConfig.preset(preset)), completion_categories=cats[:4], device=device,
+        n_full_points=full_points)
     depth, inst, K = synthetic_frame(instances)
     ids = np.array([1 + (k * 5) % 6 for k in range(instances)])  # alternates completion / raw categories
     est.estimate(depth, inst, ids, None, K)  # warm-up
@@ -235,7 +237,8 @@ def measure_end_to_end(preset: str, device: torch.device, instances: int, runs: 
     med = statistics.median(totals)
     split = {k: 1e3 * statistics.median(s.get(k, 0.0) for s in stages) / instances
              for k in ("points", "completion", "deformation", "registration", "ransac")}
-    return {"instances": instances, "pixels": int((inst > 0).sum()), "ms_per_instance": 1e3 * med / instances,
+    return {"instances": instances, "pixels": int((inst > 0).sum()), "full_points": full_points,
+            "ms_per_instance": 1e3 * med / instances,
             "stages_ms_per_instance": split}
 
 
@@ -247,7 +250,7 @@ def _child(spec: dict[str, Any]) -> dict[str, Any]:
         return measure_training(spec["network"], spec["preset"], device, spec["batch"], spec["runs"])
     if spec["what"] == "infer":
         return measure_inference(spec["network"], spec["preset"], device, spec["instances"], spec["runs"])
-    return measure_end_to_end(spec["preset"], device, spec["instances"], spec["runs"])
+    return measure_end_to_end(spec["preset"], device, spec["instances"], spec["runs"], spec.get("full_points", 6000))
 
 
 def run_child(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
@@ -274,14 +277,16 @@ def table(results: dict[str, Any]) -> str:
             tr, inf = per["train"].get(net, {}), per["infer"].get(net, {})
             lines.append(f"| {preset} | {net} | {tr.get('batch', 'n/a')} | {fmt(tr.get('samples_per_s'), '.2f')} | "
                          f"{fmt(tr.get('peak_step_mib'), '.0f')} MiB | {fmt(inf.get('ms_per_instance'), '.1f')} |")
-        e2e = per["end_to_end"]
         tgt = TARGETS.get(preset)
         target = f" (target <= {tgt[1]:.0f} ms on {tgt[2]})" if tgt else ""
-        st = e2e.get("stages_ms_per_instance", {})
-        split = ", ".join(f"{k} {v:.1f}" for k, v in st.items())
-        lines.append(f"| {preset} | **end to end**{target} | | | | **{fmt(e2e.get('ms_per_instance'), '.1f')}** |")
-        if split:
-            lines.append(f"| | stages (ms/instance) | | | | {split} |")
+        for e2e in [per["end_to_end"], *per.get("end_to_end_extra", [])]:
+            st = e2e.get("stages_ms_per_instance", {})
+            split = ", ".join(f"{k} {v:.1f}" for k, v in st.items())
+            pts = f", <= {e2e['full_points']} registration points" if "full_points" in e2e else ""
+            lines.append(f"| {preset} | **end to end**{target}{pts} | | | | "
+                         f"**{fmt(e2e.get('ms_per_instance'), '.1f')}** |")
+            if split:
+                lines.append(f"| | stages (ms/instance) | | | | {split} |")
     return "\n".join(lines)
 
 
@@ -296,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--instances", type=int, default=4, help="instances per inference batch / frame")
     ap.add_argument("--paper-cpu-runs", type=int, default=1, help="timed steps of the paper preset on CPU")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
+    ap.add_argument("--full-points", default="6000,2000",
+                    help="registration point caps for the end-to-end rows (6000 = reference, 2000 = configs/small.yaml)")
     ap.add_argument("--write-readme", action="store_true")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -319,8 +326,12 @@ def main(argv: list[str] | None = None) -> int:
             per["infer"][net] = run_child({**base, "what": "infer", "network": net, "instances": args.instances,
                                            "runs": runs}, args.timeout)
             print(f"[{preset}] {net}: train {per['train'][net]} | infer {per['infer'][net]}", file=sys.stderr)
-        per["end_to_end"] = run_child({**base, "what": "e2e", "instances": args.instances, "runs": runs},
-                                      args.timeout)
+        caps = [int(c) for c in args.full_points.split(",") if c]
+        per["end_to_end"] = run_child({**base, "what": "e2e", "instances": args.instances, "runs": runs,
+                                       "full_points": caps[0]}, args.timeout)
+        per["end_to_end_extra"] = [
+            run_child({**base, "what": "e2e", "instances": args.instances, "runs": runs, "full_points": c},
+                      args.timeout) for c in caps[1:]]
         e2e = per["end_to_end"].get("ms_per_instance")
         tgt = TARGETS.get(preset)
         if tgt and e2e is not None:
