@@ -147,7 +147,6 @@ class DataConfig(StrictModel):
     frames: dict[str, int] = Field(default_factory=lambda: {"train": 100, "val": 20})
     frames_per_shard: int = Field(50, ge=1)
     categories: list[CategoryConfig] = Field(default_factory=default_categories)
-    distractor_categories: list[str] = Field(default_factory=list)  # default: all procedural ones
     meshes: MeshConfig = Field(default_factory=MeshConfig)
     camera: CameraConfig = Field(default_factory=CameraConfig)
     scene: SceneConfig = Field(default_factory=SceneConfig)

@@ -56,6 +56,7 @@ from drpose.models import (
     build_from_checkpoint,
 )
 from drpose.models.points import denormalize_points, normalize_points
+from drpose.models.prior import PriorsFileError, load_priors
 
 __all__ = [
     "InstanceResult",
@@ -307,7 +308,10 @@ class PoseEstimator:
         """
         run = Path(run_dir)
         dev = resolve_device(device)
-        priors, categories = _load_priors(run / "prior" / "priors.pt")
+        try:
+            priors, categories = load_priors(run / "prior" / "priors.pt")
+        except PriorsFileError as e:
+            raise EstimatorInputError(str(e)) from None
         deformation, dckpt = build_from_checkpoint(run / "deformation" / "model.pt", MODEL_REGISTRY, dev,
                                                    kind="deformation")
         registration, rckpt = build_from_checkpoint(run / "registration" / "model.pt", MODEL_REGISTRY, dev,
@@ -569,21 +573,4 @@ class PoseEstimator:
                               res.R.numpy(), res.t.numpy(), np.asarray(size, np.float64), int(count),
                               inlier_ratio=float(res.inlier_ratio), **extra)
 
-
-def _load_priors(path: Path) -> tuple[Tensor, list[str]]:
-    """``prior/priors.pt`` -> (priors (C, Np, 3) float32, category names)."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: category priors not found (run the prior stage)")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
-        raise EstimatorInputError(f"{path}: cannot read priors ({type(e).__name__}: {e})") from None
-    if not isinstance(data, dict) or "priors" not in data or "categories" not in data:
-        raise EstimatorInputError(f"{path}: expected {{'categories': [...], 'priors': (C, Np, 3)}}")
-    pri, cats = data["priors"], data["categories"]
-    if not isinstance(pri, Tensor) or pri.dim() != 3 or pri.shape[-1] != 3:
-        raise EstimatorInputError(f"{path}: 'priors' must be a (C, Np, 3) tensor")
-    if not isinstance(cats, (list, tuple)) or len(cats) != pri.shape[0] or not all(isinstance(c, str) for c in cats):
-        raise EstimatorInputError(f"{path}: 'categories' must list {pri.shape[0]} names, got {cats!r}")
-    return pri.float(), list(cats)
 

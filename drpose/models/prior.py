@@ -6,7 +6,8 @@ here is tied to a category list: any set of models gives a prior.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from pathlib import Path
+from typing import NamedTuple, Sequence
 
 import torch
 from pydantic import Field
@@ -16,7 +17,8 @@ from drpose.geometry import chamfer_distance
 
 from .common import PresetConfig, check_points
 
-__all__ = ["ShapePriorConfig", "ShapePriorAE", "PriorOutput", "prior_loss", "category_prior"]
+__all__ = ["ShapePriorConfig", "ShapePriorAE", "PriorOutput", "prior_loss", "category_prior",
+           "PriorsFileError", "save_priors", "load_priors"]
 
 
 class ShapePriorConfig(PresetConfig):
@@ -125,3 +127,43 @@ def category_prior(model: ShapePriorAE, points_per_model: Tensor, batch_size: in
         return model.decode(mean)[0]
     finally:
         model.train(was_training)
+
+
+class PriorsFileError(ValueError):
+    """A priors file is missing, unreadable or malformed; the message names the file."""
+
+
+def save_priors(path: str | Path, priors: Tensor, categories: Sequence[str]) -> None:
+    """Write ``{'categories': [names], 'priors': (C, P, 3) float32}`` atomically (weights_only-loadable)."""
+    from drpose.utils.io import atomic_path
+
+    if priors.dim() != 3 or priors.shape[0] != len(categories) or priors.shape[2] != 3:
+        raise ValueError(f"priors must be (C={len(categories)}, P, 3), got {tuple(priors.shape)}")
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save({"categories": list(categories), "priors": priors.detach().float().cpu().contiguous()}, tmp)
+
+
+def load_priors(path: str | Path, categories: Sequence[str] | None = None) -> tuple[Tensor, list[str]]:
+    """Read a priors file -> (priors (C, P, 3) float32, names), optionally reordered to ``categories``."""
+    path = Path(path)
+    if not path.is_file():
+        raise PriorsFileError(f"{path}: category priors not found (run the prior stage)")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise PriorsFileError(f"{path}: cannot read priors ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict) or "priors" not in data or "categories" not in data:
+        raise PriorsFileError(f"{path}: expected {{'categories': [...], 'priors': (C, P, 3)}}")
+    pri, cats = data["priors"], data["categories"]
+    if not isinstance(pri, Tensor) or pri.dim() != 3 or pri.shape[-1] != 3:
+        raise PriorsFileError(f"{path}: 'priors' must be a (C, P, 3) tensor")
+    if not isinstance(cats, (list, tuple)) or len(cats) != pri.shape[0] or not all(isinstance(c, str) for c in cats):
+        raise PriorsFileError(f"{path}: 'categories' must list {pri.shape[0]} names, got {cats!r}")
+    cats = list(cats)
+    if categories is not None:
+        missing = [c for c in categories if c not in cats]
+        if missing:
+            raise PriorsFileError(f"{path}: no prior for categories {missing} (file has {cats})")
+        pri, cats = pri[[cats.index(c) for c in categories]], list(categories)
+    return pri.float(), cats
+

@@ -27,6 +27,8 @@ import torch
 from torch import Tensor, nn
 
 from datagen.config import NOCS_CATEGORIES
+from drpose.models.prior import PriorsFileError
+from drpose.models.prior import load_priors as read_priors
 from drpose.data import InstanceDataset, collate_instances
 from drpose.models.common import deep_merge
 from drpose.utils.config import ConfigError, validate_config
@@ -240,20 +242,8 @@ def write_stage_json(ctx: StageContext, name: str, obj: Any) -> Path:
 
 def load_priors(path: Path, categories: Sequence[str], device: torch.device | str = "cpu") -> Tensor:
     """``priors.pt`` -> (C, P, 3) float32 in the order of ``categories``; errors name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise StageError(f"{path}: no priors (run the prior stage)")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
-        raise StageError(f"{path}: cannot read priors ({type(e).__name__}: {e})") from None
-    if not isinstance(obj, dict) or "categories" not in obj or "priors" not in obj:
-        raise StageError(f"{path}: not a priors file (expected keys 'categories' and 'priors')")
-    have = list(obj["categories"])
-    missing = [c for c in categories if c not in have]
-    if missing:
-        raise StageError(f"{path}: no prior for categories {missing} (file has {have})")
-    pri = obj["priors"]
-    if not isinstance(pri, Tensor) or pri.dim() != 3 or pri.shape[0] != len(have) or pri.shape[2] != 3:
-        raise StageError(f"{path}: 'priors' must be a (C={len(have)}, P, 3) tensor")
-    return pri[[have.index(c) for c in categories]].to(device=device, dtype=torch.float32)
+        pri, _ = read_priors(path, categories)
+    except PriorsFileError as e:
+        raise StageError(str(e)) from None
+    return pri.to(device=device)

@@ -26,7 +26,7 @@ from drpose.data.shards import resample_indices
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
 from drpose.models import ShapePriorAE, ShapePriorConfig, category_prior, prior_loss, save_checkpoint
-from drpose.utils.io import atomic_path
+from drpose.models.prior import save_priors
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
 from pipelines.stages import (StageError, category_names, data_dir, evenly_spaced, finalize_weights,
@@ -153,8 +153,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
 
     rng = np.random.default_rng([cfg.seed, 7])
     priors = torch.stack([category_prior(model, _stack(train_models[c], sec.points, rng)) for c in names]).float()
-    with atomic_path(ctx.stage_dir / "priors.pt", suffix=".pt") as tmp:
-        torch.save({"categories": list(names), "priors": priors.contiguous()}, tmp)
+    save_priors(ctx.stage_dir / "priors.pt", priors, names)
     save_checkpoint(ctx.stage_dir / "model.pt", model, net_cfg, "prior",
                     extra={"categories": list(names), "weights": which, "step": result.step})
 
