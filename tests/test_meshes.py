@@ -1,7 +1,6 @@
 """Mesh sources, loading, cleaning, normalisation and caching (datagen.sources / datagen.meshes)."""
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import os
 from pathlib import Path
@@ -428,9 +427,6 @@ def test_load_canonical_rejects_category_mismatch(tmp_path):
 
 # ----------------------------------------------------------------------------- procedural path
 
-HAVE_PROCEDURAL = importlib.util.find_spec("datagen.procedural") is not None
-
-
 def test_procedural_path_with_stub_generator(monkeypatch):
     """load_canonical's procedural branch against a stand-in for datagen.procedural."""
     import sys
@@ -457,7 +453,6 @@ def test_procedural_path_with_stub_generator(monkeypatch):
         load_canonical(spec(2), cat, MeshConfig())
 
 
-@pytest.mark.skipif(not HAVE_PROCEDURAL, reason="datagen/procedural.py has not landed yet")
 def test_procedural_models_load():
     cfg = DataConfig(seed=1, categories=[CategoryConfig(name="bottle", symmetry="y", models=2),
                                          CategoryConfig(name="mug", models=2)])
@@ -465,6 +460,8 @@ def test_procedural_models_load():
     for m in list_models(cfg):
         mesh = load_canonical(m, cats[m.category], cfg.meshes, cache_dir=None)
         assert np.abs(mesh.vertices).max() <= 0.5 + 1e-6 and len(mesh.faces) > 0
+        assert abs(np.linalg.norm(2 * np.abs(mesh.vertices).max(0)) - 1.0) < 1e-6  # unit NOCS size diagonal
+        assert mesh.is_watertight
         again = load_canonical(m, cats[m.category], cfg.meshes, cache_dir=None)
         np.testing.assert_array_equal(mesh.vertices, again.vertices)
 
