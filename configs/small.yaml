@@ -46,7 +46,10 @@ deformation:
 registration:
   full_points: 2000
   model: {preset: small}
-  train: {steps: 2000, batch_size: 4, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  # Adam 1e-3 instead of the Lepard SGD recipe (0.015, momentum 0.93): in a 600-step probe on CI-width
+  # nets it reached val NOCS error 0.22 vs 0.24 and 10deg5cm 16 % vs 0 % (docs/status.md).
+  train: {steps: 2000, batch_size: 4, optimizer: adam, lr: 1.0e-3, schedule: {kind: none},
+          checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
   val_max: 64
 
 evaluate:
