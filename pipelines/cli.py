@@ -9,6 +9,7 @@ process group is started first (docs/pipeline.md).
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Optional
 
@@ -45,6 +46,27 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from pipelines.training import NonFiniteLossError
 
     return (ValueError, FileNotFoundError, RunnerError, StageError, NonFiniteLossError)
+
+
+@contextmanager
+def _distributed_job(device: str):
+    """Set up DDP when launched by torchrun; yields whether this is the main process.
+
+    Input errors become one ``error:`` line (``DRPOSE_TRACEBACK=1`` shows the traceback).
+    """
+    from pipelines.training import cleanup_distributed, dist_info, setup_distributed
+
+    try:
+        setup_distributed(device, timeout_s=DIST_TIMEOUT_S)
+        yield dist_info().is_main
+    except typer.Exit:
+        raise
+    except _user_errors() as e:
+        if os.environ.get("DRPOSE_TRACEBACK"):
+            raise
+        _fail(str(e))
+    finally:
+        cleanup_distributed()
 
 
 def _load_run(config: Optional[Path], run: Optional[str], runs_root: Path) -> tuple[Any, Path, str]:
@@ -84,23 +106,14 @@ def _run(stages: list[str], config: Optional[Path], run: Optional[str], force: O
     """Load, start torch.distributed (torchrun), run ``stages``, report."""
     from pipelines.registry import build_registry
     from pipelines.runner import STAGES, run_stages, stage_status
-    from pipelines.training import cleanup_distributed, dist_info, setup_distributed
-
     try:
         cfg, run_dir, _ = _load_run(config, run, runs_root)
-        setup_distributed(cfg.device, timeout_s=DIST_TIMEOUT_S)
-        main = dist_info().is_main
+    except _user_errors() as e:
+        _fail(str(e))
+    with _distributed_job(cfg.device) as main:
         res = run_stages(cfg, run_dir, STAGES if stages == ["all"] else stages, _force_list(force),
                          registry=build_registry(workers=workers, progress=progress),
                          echo=typer.echo if main else None)
-    except typer.Exit:
-        raise
-    except _user_errors() as e:
-        if os.environ.get("DRPOSE_TRACEBACK"):
-            raise
-        _fail(str(e))
-    finally:
-        cleanup_distributed()
     if main:
         status = stage_status(run_dir, cfg)
         typer.echo(f"{run_dir}: " + ", ".join(f"{s} {res[s]}" for s in res)
@@ -277,22 +290,13 @@ def ablate(
 ) -> None:
     """Train ablation variants on the base run's data; write <runs-root>/<name>-ablate/ablation.{md,json}."""
     from pipelines.ablate import ablation_dir, run_ablation
-    from pipelines.training import cleanup_distributed, dist_info, setup_distributed
-
     try:
         cfg, _, _ = _load_run(config, None, runs_root)
-        setup_distributed(cfg.device, timeout_s=DIST_TIMEOUT_S)
-        main = dist_info().is_main
+    except _user_errors() as e:
+        _fail(str(e))
+    with _distributed_job(cfg.device) as main:
         run_ablation(cfg, runs_root, _names(variants), workers=workers, progress=progress,
                      echo=typer.echo if main else None)
-    except typer.Exit:
-        raise
-    except _user_errors() as e:
-        if os.environ.get("DRPOSE_TRACEBACK"):
-            raise
-        _fail(str(e))
-    finally:
-        cleanup_distributed()
     if main:
         out = ablation_dir(cfg, runs_root)
         typer.echo((out / "ablation.md").read_text())
