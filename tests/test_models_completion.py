@@ -16,6 +16,7 @@ from drpose.models import (
 )
 from drpose.models.completion import apply_rotary, rotary_tables
 from drpose.utils.config import ConfigError
+from netchecks import assert_gradients_reach, overfit
 from pointsets import box_surface
 
 
@@ -162,13 +163,7 @@ def test_gradients_reach_every_parameter():
     p_hat, c, d = normalize_points(partial)
     loss = completion_loss(net(p_hat), apply_normalization(full, c, d))["loss"]
     loss.backward()
-    params = list(net.named_parameters())
-    nonzero = 0
-    for name, p in params:
-        assert p.grad is not None, name
-        assert torch.isfinite(p.grad).all(), name
-        nonzero += bool(p.grad.abs().sum() > 0)
-    assert nonzero >= 0.9 * len(params)
+    assert_gradients_reach(net)
 
 
 def test_overfits_one_batch():
@@ -178,17 +173,8 @@ def test_overfits_one_batch():
     p_hat, c, d = normalize_points(partial)
     gt = apply_normalization(full, c, d)
     net = small_net()
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
-    first = None
-    for _ in range(300):
-        loss = completion_loss(net(p_hat), gt)["loss"]
-        first = loss.item() if first is None else first
-        if loss.item() < 0.1 * first:
-            break
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert loss.item() < 0.1 * first, (first, loss.item())
+    first, last = overfit(lambda: completion_loss(net(p_hat), gt)["loss"], net.parameters(), lr=1e-3)
+    assert last < 0.1 * first, (first, last)
 
 
 def test_paper_preset_forward():

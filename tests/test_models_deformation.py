@@ -18,6 +18,7 @@ from drpose.models import (
 )
 from drpose.models.pointnet2 import sample_farthest
 from drpose.utils.config import ConfigError
+from netchecks import assert_gradients_reach, overfit
 from pointsets import box_surface
 
 
@@ -200,13 +201,7 @@ def test_gradients_reach_every_parameter():
     gt = torch.stack([box_surface(80, [0.3, 0.8, 0.3], g), box_surface(80, [0.7, 0.3, 0.6], g)])
     loss = deformation_loss(net(pts, prior, torch.tensor([0, 1])), gt)["loss"]
     loss.backward()
-    nonzero = 0
-    params = list(net.named_parameters())
-    for name, p in params:
-        assert p.grad is not None, name
-        assert torch.isfinite(p.grad).all(), name
-        nonzero += bool(p.grad.abs().sum() > 0)
-    assert nonzero >= 0.9 * len(params)
+    assert_gradients_reach(net)
 
 
 def test_loss_definition():
@@ -234,18 +229,9 @@ def test_overfits_one_batch():
     # metric defaults to see more than the centre itself; the rest is the small preset.
     radii = tuple(tuple(4 * r for r in level) for level in PointNet2Config().sa_radii)
     net = small_net(num_categories=2, prior_encoder={"sa_radii": radii})
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     cat = torch.tensor([0, 1])
-    first = None
-    for _ in range(300):
-        loss = deformation_loss(net(pts, prior, cat), gt)["loss"]
-        first = loss.item() if first is None else first
-        if loss.item() < 0.1 * first:
-            break
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert loss.item() < 0.1 * first, (first, loss.item())
+    first, last = overfit(lambda: deformation_loss(net(pts, prior, cat), gt)["loss"], net.parameters(), lr=3e-3)
+    assert last < 0.1 * first, (first, last)
     with torch.no_grad():
         deformed = net(pts, prior, cat).deformed
     assert chamfer_distance(deformed, gt) < 0.2 * chamfer_distance(prior, gt)

@@ -6,6 +6,7 @@ import torch
 
 from drpose.models import PriorOutput, ShapePriorAE, ShapePriorConfig, category_prior, prior_loss
 from drpose.utils.config import ConfigError
+from netchecks import overfit
 from pointsets import box_surface
 
 
@@ -92,17 +93,8 @@ def test_overfits_one_batch():
         box_surface(128, [0.5, 0.5, 0.5], g),
     ])
     ae = small_ae(num_points=128)
-    opt = torch.optim.Adam(ae.parameters(), lr=1e-3)
-    first = None
-    for _ in range(300):
-        loss = prior_loss(ae(gt).points, gt)["loss"]
-        first = loss.item() if first is None else first
-        if loss.item() < 0.1 * first:
-            break
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert loss.item() < 0.1 * first, (first, loss.item())
+    first, last = overfit(lambda: prior_loss(ae(gt).points, gt)["loss"], ae.parameters(), lr=1e-3)
+    assert last < 0.1 * first, (first, last)
 
 
 def test_paper_preset_forward():

@@ -97,6 +97,17 @@ def _valid(sRT: np.ndarray, size: np.ndarray) -> np.ndarray:
     return np.isfinite(sRT).all(axis=(-1, -2)) & np.isfinite(size).all(axis=-1)
 
 
+def _flat_pairs(sRT1, size1, sRT2, size2, symmetric):
+    """Broadcast box pairs together and flatten: (P,4,4), (P,3), (P,4,4), (P,3), (P,) bool, shape."""
+    sRT1, sRT2 = np.asarray(sRT1, np.float64), np.asarray(sRT2, np.float64)
+    size1, size2 = np.asarray(size1, np.float64), np.asarray(size2, np.float64)
+    shape = np.broadcast_shapes(sRT1.shape[:-2], sRT2.shape[:-2], size1.shape[:-1], size2.shape[:-1],
+                                np.shape(symmetric))
+    return (np.broadcast_to(sRT1, shape + (4, 4)).reshape(-1, 4, 4), np.broadcast_to(size1, shape + (3,)).reshape(-1, 3),
+            np.broadcast_to(sRT2, shape + (4, 4)).reshape(-1, 4, 4), np.broadcast_to(size2, shape + (3,)).reshape(-1, 3),
+            np.broadcast_to(np.asarray(symmetric, bool), shape).reshape(-1), shape)
+
+
 def box_iou(sRT1: np.ndarray, size1: np.ndarray, sRT2: np.ndarray, size2: np.ndarray,
             convention: str = "legacy", symmetric: np.ndarray | bool = False,
             n_rotations: int = N_SYM_ROTATIONS) -> np.ndarray:
@@ -109,15 +120,7 @@ def box_iou(sRT1: np.ndarray, size1: np.ndarray, sRT2: np.ndarray, size2: np.nda
     """
     if convention == "oriented":
         return oriented_box_iou(sRT1, size1, sRT2, size2, symmetric=symmetric, n_rotations=n_rotations)
-    sRT1, sRT2 = np.asarray(sRT1, np.float64), np.asarray(sRT2, np.float64)
-    size1, size2 = np.asarray(size1, np.float64), np.asarray(size2, np.float64)
-    shape = np.broadcast_shapes(sRT1.shape[:-2], sRT2.shape[:-2], size1.shape[:-1], size2.shape[:-1],
-                                np.shape(symmetric))
-    sRT1 = np.broadcast_to(sRT1, shape + (4, 4)).reshape(-1, 4, 4)
-    sRT2 = np.broadcast_to(sRT2, shape + (4, 4)).reshape(-1, 4, 4)
-    size1 = np.broadcast_to(size1, shape + (3,)).reshape(-1, 3)
-    size2 = np.broadcast_to(size2, shape + (3,)).reshape(-1, 3)
-    sym = np.broadcast_to(np.asarray(symmetric, bool), shape).reshape(-1)
+    sRT1, size1, sRT2, size2, sym, shape = _flat_pairs(sRT1, size1, sRT2, size2, symmetric)
     out = pair_ious(sRT1, size1, sRT2, size2, sym, (convention,), n_rotations=n_rotations)[convention]
     return out.reshape(shape)
 
@@ -223,15 +226,7 @@ def oriented_box_iou(sRT1: np.ndarray, size1: np.ndarray, sRT2: np.ndarray, size
     Same arguments and symmetric handling as :func:`box_iou`. One scipy ConvexHull per pair
     and rotation: use for checks and small sets only.
     """
-    sRT1, sRT2 = np.asarray(sRT1, np.float64), np.asarray(sRT2, np.float64)
-    size1, size2 = np.asarray(size1, np.float64), np.asarray(size2, np.float64)
-    shape = np.broadcast_shapes(sRT1.shape[:-2], sRT2.shape[:-2], size1.shape[:-1], size2.shape[:-1],
-                                np.shape(symmetric))
-    a = np.broadcast_to(sRT1, shape + (4, 4)).reshape(-1, 4, 4)
-    b = np.broadcast_to(sRT2, shape + (4, 4)).reshape(-1, 4, 4)
-    sa = np.broadcast_to(size1, shape + (3,)).reshape(-1, 3)
-    sb = np.broadcast_to(size2, shape + (3,)).reshape(-1, 3)
-    sym = np.broadcast_to(np.asarray(symmetric, bool), shape).reshape(-1)
+    a, sa, b, sb, sym, shape = _flat_pairs(sRT1, size1, sRT2, size2, symmetric)
     ok = _valid(a, sa) & _valid(b, sb)
     rots = y_rotations(n_rotations)
     out = np.zeros(len(a))
