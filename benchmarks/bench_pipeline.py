@@ -1,7 +1,7 @@
 """Training pipeline end to end: wall time per stage, accuracy on held-out instances, ablations.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--configs ci,small] [--runs-root runs/bench]
-        [--no-ablate] [--max-minutes M] [--dry-run] [--write-readme]
+        [--no-ablate] [--max-minutes M] [--dry-run] [--write-readme] [--note TEXT]
 
 For each config (``configs/<name>.yaml``) it runs ``drpose-pipeline all`` (a fresh process; a
 finished run is reused, a partial one resumes) and, unless ``--no-ablate``, ``drpose-pipeline
@@ -83,22 +83,37 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
                          for conv, v in ((m.get("oracle") or {}).get("mean") or {}).items()}
         out["chamfer_mean"] = (m.get("chamfer") or {}).get("mean")
         out["instances"] = (m.get("estimator") or {}).get("instances")
+        out["per_class"] = {c: {conv: {k: v[conv][k] for k in ("10deg5cm", "3D50")} for conv in v}
+                            for c, v in (m.get("per_class") or {}).items()}
     if ablate and not first_only and rc == 0:
         arc, asecs, atimed = _invoke(["ablate", "--config", str(cfg_path), "--runs-root", str(runs_root),
                                       "--no-progress", "-j", str(workers)], deadline)
-        out["ablation_wall_s"], out["ablation_timed_out"] = asecs, atimed
         abl = runs_root / f"{cfg.name}-ablate"
+        out["ablation_wall_s"], out["ablation_timed_out"] = asecs, atimed
+        out["ablation_train_s"] = ablation_seconds(abl)
         if arc == 0:
             out["ablation_md"] = (abl / "ablation.md").read_text()
     return out
+
+
+def ablation_seconds(abl_dir: Path) -> float:
+    """Seconds the ablation's own stages took (DONE markers of real, not linked, stage folders),
+    so a re-run that only collects results still reports what the study cost."""
+    total = 0.0
+    for run in sorted(p for p in abl_dir.iterdir() if p.is_dir()) if abl_dir.is_dir() else []:
+        for s in STAGES:
+            d = run / s
+            if d.is_dir() and not d.is_symlink():
+                total += float((read_marker(d / "DONE.json") or {}).get("seconds") or 0.0)
+    return total
 
 
 def _fmt(v: Any, nd: int = 1) -> str:
     return "n/a" if v is None else f"{v:.{nd}f}"
 
 
-def render(results: list[dict[str, Any]]) -> str:
-    lines = [f"Machine: {machine_line()}.", ""]
+def render(results: list[dict[str, Any]], note: str = "") -> str:
+    lines = [f"Machine: {machine_line()}." + (f" {note}" if note else ""), ""]
     names = [r["config"] for r in results]
     lines += ["| stage | " + " | ".join(f"`{n}` (s)" for n in names) + " |", "|---|" + "---:|" * len(names)]
     for s in STAGES:
@@ -119,9 +134,17 @@ def render(results: list[dict[str, Any]]) -> str:
             lines.append(f"| `{r['config']}` | {conv} | " + " | ".join(_fmt(vals[k]) for k in HEADLINE)
                          + f" | {_fmt(orc)} | {_fmt(r.get('chamfer_mean'), 2)} |")
     for r in results:
+        per = r.get("per_class") or {}
+        if per and r["config"] != "ci":
+            lines += ["", f"`{r['config']}` per category (legacy IoU), 10deg5cm / 3D50:", "",
+                      "| " + " | ".join(per) + " |", "|" + "---:|" * len(per),
+                      "| " + " | ".join(f"{_fmt(v['legacy']['10deg5cm'])} / {_fmt(v['legacy']['3D50'])}"
+                                        for v in per.values()) + " |"]
+    for r in results:
         if r.get("ablation_md"):
             body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")
-            lines += ["", f"Ablations of `{r['config']}` ({_fmt(r.get('ablation_wall_s'), 0)} s):", "", body.strip()]
+            cost = _fmt(r.get("ablation_train_s") or r.get("ablation_wall_s"), 0)
+            lines += ["", f"Ablations of `{r['config']}` (training and evaluation {cost} s):", "", body.strip()]
     lines += ["", "`ci` only shows that every stage runs (a few steps each); `small` trains for real. "
               "Written by `benchmarks/bench_pipeline.py`."]
     return "\n".join(lines)
@@ -136,12 +159,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="ci fully, only the first stage of the others")
     ap.add_argument("--workers", type=int, default=2, help="rendering processes")
     ap.add_argument("--write-readme", action="store_true")
+    ap.add_argument("--note", default="", help="conditions of the measurement, printed after the machine line")
     args = ap.parse_args(argv)
 
     results = [run_config(n.strip(), args.runs_root, ablate=not args.no_ablate, max_minutes=args.max_minutes,
                           dry_run=args.dry_run, workers=args.workers)
                for n in args.configs.split(",") if n.strip()]
-    text = render(results)
+    text = render(results, args.note)
     print(text)
     print(json.dumps([{k: v for k, v in r.items() if k != "ablation_md"} for r in results], indent=1))
     bad = [r["config"] for r in results if r["exit_code"] not in (0,) and not r["timed_out"]]

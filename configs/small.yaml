@@ -47,7 +47,8 @@ registration:
   full_points: 2000
   model: {preset: small}
   # Adam 1e-3 instead of the Lepard SGD recipe (0.015, momentum 0.93): in a 600-step probe on CI-width
-  # nets it reached val NOCS error 0.22 vs 0.24 and 10deg5cm 16 % vs 0 % (docs/status.md).
+  # nets it reached val NOCS error 0.22 vs 0.24 and 10deg5cm 16 % vs 0 % (docs/status.md). The small
+  # preset also learns a logit scale for A (learn_temperature; docs/networks.md).
   train: {steps: 2000, batch_size: 4, optimizer: adam, lr: 1.0e-3, schedule: {kind: none},
           checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
   val_max: 64
@@ -57,3 +58,6 @@ evaluate:
 
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]
+  # Every row (the base too) trains completion/deformation/registration for a fifth of the steps
+  # above, so the study takes about as long as the run itself on 2 cores.
+  train_scale: 0.2

@@ -48,7 +48,7 @@ from pipelines.stages import deformation as deformation_stage
 from pipelines.training import barrier, dist_info
 from pipelines.stages import registration as registration_stage
 
-__all__ = ["VARIANT_LABELS", "POSE_KEYS", "variant_config", "ablation_dir", "link_shared_stages", "JointNet",
+__all__ = ["VARIANT_LABELS", "POSE_KEYS", "variant_config", "scaled_config", "ablation_dir", "link_shared_stages", "JointNet",
            "joint_deformation_stage", "joint_registration_stage", "collect_results", "render_ablation",
            "run_ablation"]
 
@@ -81,6 +81,37 @@ def variant_config(cfg: PipelineConfig, variant: str) -> PipelineConfig:
         c.deformation.completion_categories = list(names)
     elif variant == "no_scaling":
         c.registration.scaling_factors = False
+    return c
+
+
+SCALED_STAGES = ("completion", "deformation", "registration")
+
+
+def _scaled_train(train: Any, scale: float) -> Any:
+    """``train`` with steps (and the checkpoint/validation/log intervals) times ``scale``, >= 1."""
+    def mul(n: int) -> int:
+        return max(1, int(round(n * scale)))
+
+    upd = {"steps": mul(train.steps), "checkpoint_every": mul(train.checkpoint_every),
+           "log_every": mul(train.log_every)}
+    if train.val_every:
+        upd["val_every"] = mul(train.val_every)
+    return train.model_copy(update=upd)
+
+
+def scaled_config(cfg: PipelineConfig) -> PipelineConfig:
+    """The base config with the ablation's ``train_scale`` applied (named ``<name>-base``); the
+    config itself when the scale is 1. Data and prior are untouched, so they stay shared."""
+    scale = cfg.ablate.train_scale
+    if scale == 1.0:
+        return cfg
+    c = cfg.model_copy(deep=True)
+    c.name = f"{cfg.name}-base"
+    for s in SCALED_STAGES:
+        sec = getattr(c, s)
+        sec.train = _scaled_train(sec.train, scale)
+    joint = cfg.ablate.joint_train_config(cfg.deformation.train)
+    c.ablate.joint_train = _scaled_train(joint, scale).model_dump()
     return c
 
 
@@ -160,7 +191,7 @@ def joint_deformation_stage(ctx: StageContext, *, progress: bool = True) -> dict
     feed = deformation_stage.InstancePoints(completion, [names.index(c) for c in comp_cats]).to(dev)
     priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
     d_cfg, r_cfg = deformation_stage.network_config(cfg), registration_stage.network_config(cfg)
-    reg_loss_cfg = registration_stage.loss_config(rsec.scaling_factors)
+    reg_loss_cfg = registration_stage.loss_config(rsec.scaling_factors, rsec.loss)
     train_cfg = cfg.ablate.joint_train_config(dsec.train)
     min_points = max(MIN_POINTS, r_cfg.min_source_points)
     opts = dict(n_points=dsec.points, n_model_points=priors.shape[1], n_full_points=rsec.full_points,
@@ -261,6 +292,10 @@ def render_ablation(results: dict[str, Any]) -> str:
     lines = [f"# Ablations of `{results['base']}`", "",
              f"Same data for every variant (`{results['split']}` split). Variants differ from the base run in one "
              "place; stages they share with it are links to the base run's folders.", ""]
+    if results.get("train_scale", 1.0) < 1:
+        lines += [f"Every row trained completion, deformation and registration for {results['train_scale']:g} "
+                  "of the configured steps (`ablate.train_scale`), the base row included; compare rows with "
+                  "each other, not with the full run.", ""]
     lines += ["| variant | change |", "|---|---|"]
     for v, r in rows.items():
         note = r.get("changes") or ("—" if v == "base" else "")
@@ -316,12 +351,22 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
     base_dir = root / cfg.name
     out_dir = ablation_dir(cfg, root)
     say = echo or (lambda m: None)
-    say(f"== base run {base_dir}")
-    run_stages(cfg, base_dir, STAGES, registry=make(), echo=echo)
+    scale = cfg.ablate.train_scale
+    say(f"== base run {base_dir}" + (f" (data and prior; training steps x {scale:g} below)" if scale < 1 else ""))
+    run_stages(cfg, base_dir, STAGES if scale == 1.0 else ("data", "prior"), registry=make(), echo=echo)
+    if scale < 1:  # every row, the base included, trains on the shortened schedules
+        ref = scaled_config(cfg)
+        ref_dir = out_dir / "base"
+        if main:
+            linked = link_shared_stages(base_dir, ref_dir, cfg, ref)
+            say(f"== base x {scale:g} in {ref_dir} (shared with the base: {', '.join(linked) or 'nothing'})")
+        barrier()
+        run_stages(ref, ref_dir, STAGES, registry=make(), echo=echo)
+        cfg, base_dir = ref, ref_dir
     hb = stage_hashes(cfg)
     names = category_names(cfg)
-    rows: dict[str, Any] = {"base": {"label": VARIANT_LABELS["base"], "changes": "",
-                                     **collect_results(base_dir)}}
+    label = VARIANT_LABELS["base"] + (f", steps x {scale:g}" if scale < 1 else "")
+    rows: dict[str, Any] = {"base": {"label": label, "changes": "", **collect_results(base_dir)}}
     joint_bodies = {"deformation": partial(joint_deformation_stage, progress=progress),
                     "registration": joint_registration_stage}
     for v in variants:
@@ -339,7 +384,8 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
         barrier()
         run_stages(vcfg, vdir, STAGES, registry=make(joint_bodies if v == "joint" else None), echo=echo)
         rows[v] = {**row, **collect_results(vdir)}
-    result = {"base": cfg.name, "split": cfg.evaluate.split, "categories": names, "variants": rows}
+    result = {"base": cfg.name, "split": cfg.evaluate.split, "categories": names, "train_scale": scale,
+              "variants": rows}
     if main:
         write_json_atomic(out_dir / "ablation.json", result)
         write_text_atomic(out_dir / "ablation.md", render_ablation(result))

@@ -13,6 +13,7 @@ import torch
 from pydantic import Field, field_validator, model_validator
 
 from datagen.config import DataConfig
+from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
 
 __all__ = [
@@ -183,6 +184,8 @@ class RegistrationStage(_InstanceStage):
     model: ModelSpec = Field(default_factory=ModelSpec)
     full_points: int = Field(6000, ge=32)  # cap on the observed points of the registration source (spec 1.2)
     scaling_factors: bool = True
+    # loss weights (paper defaults); without scaling factors corr0/corr1 are forced to 1/0
+    loss: RegistrationLossConfig = Field(default_factory=RegistrationLossConfig)
 
 
 class EvaluateStage(StrictModel):
@@ -203,6 +206,10 @@ class AblateConfig(StrictModel):
         default_factory=lambda: list(ABLATION_VARIANTS))
     # TrainConfig keys merged over deformation.train (e.g. {steps: 400, batch_size: 8}).
     joint_train: dict[str, Any] = Field(default_factory=dict)
+    # < 1: a cheaper study. The completion, deformation, registration (and joint) step counts are
+    # multiplied by this for every row, the base included (retrained as runs/<name>-ablate/base);
+    # only data and prior come from the base run.
+    train_scale: float = Field(1.0, gt=0.0, le=1.0)
 
     def joint_train_config(self, deformation_train: TrainConfig, source: str = "<config>") -> TrainConfig:
         """The joint baseline's recipe: ``joint_train`` over the deformation stage's ``train``."""

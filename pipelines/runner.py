@@ -207,6 +207,28 @@ def _has_output(stage_dir: Path) -> bool:
     return any(p.name not in _BOOKKEEPING for p in stage_dir.iterdir())
 
 
+def prerendered_data(data_dir: Path, cfg: PipelineConfig) -> bool:
+    """Whether an unmarked ``data/`` folder holds splits rendered by ``drpose-data render`` from
+    this very data config (each split folder has a dataset.json whose recorded config equals
+    ``cfg.data``), so the data stage can adopt it and render only what is missing."""
+    found = False
+    for entry in data_dir.iterdir():
+        if entry.name in _BOOKKEEPING or entry.name.startswith("."):
+            continue
+        if not entry.is_dir() or entry.name not in cfg.data.frames:
+            return False
+        try:
+            index = json.loads((entry / "dataset.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return False
+        if not isinstance(index, dict) or index.get("split") != entry.name:
+            return False
+        if index.get("config") != cfg.data.model_dump(mode="json"):
+            return False
+        found = True
+    return found
+
+
 def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
     """Status of every stage: 'done' | 'stale' | 'partial' | 'missing'.
 
@@ -215,7 +237,8 @@ def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
     * stale: DONE.json (or partial output) from other inputs, or a dependency that is not
       done or was re-run since.
     * partial: no DONE.json, but STARTED.json with the current inputs and output beside it
-      (a checkpoint, shards): running it resumes.
+      (a checkpoint, shards): running it resumes. Also a ``data/`` folder without markers
+      rendered by ``drpose-data`` from the same data config (:func:`prerendered_data`).
     * missing: nothing usable.
     """
     run_dir = Path(run_dir)
@@ -239,6 +262,8 @@ def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
         if not _has_output(d):
             status[s] = "missing"
         elif started is not None and started.get("hash") == hashes[s] and upstream_ok(started):
+            status[s] = "partial"
+        elif started is None and s == "data" and prerendered_data(d, cfg):
             status[s] = "partial"
         else:
             status[s] = "stale"

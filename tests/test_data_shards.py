@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import shardfixture  # noqa: E402
 from drpose.data import FrameDataset, InstanceDataset, ShardFormatError, collate_instances  # noqa: E402
 from drpose.data import shards as shards_mod  # noqa: E402
+from drpose.data.symmetry import canonical_yaw_map  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -298,3 +299,52 @@ def test_rendered_dataset_reads_the_same_way(rendered_ds):
     fr = fd[1]
     k = int(fr["instances"]["index"][0])
     assert ((fr["mask"] == k) & (fr["depth"] > 0)).sum() == fr["instances"]["visible_pixels"][0]
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
+
+
+@pytest.mark.parametrize("tilt,yaw", [(0.0, 0.0), (0.7, 2.5), (-1.2, -3.0), (0.3, np.pi)])
+def test_canonical_yaw_map_removes_the_yaw(tilt, yaw):
+    R = _rx(tilt) @ _ry(yaw)
+    M = canonical_yaw_map(R)
+    assert np.allclose(M @ M.T, np.eye(3)) and np.isclose(np.linalg.det(M), 1.0)
+    assert np.allclose(M[1], [0, 1, 0]) and np.allclose(M[:, 1], [0, 1, 0])  # about y only
+    assert np.allclose(R @ M, _rx(tilt), atol=1e-9)  # every yaw of the same view maps to one pose
+    # the pose of a point is unchanged: s R x + t = s (R M) (x @ M) row-wise
+    x = np.random.default_rng(0).normal(size=(5, 3))
+    assert np.allclose(x @ R.T, (x @ M) @ (R @ M).T)
+
+
+def test_canonical_yaw_map_rejects_bad_shapes_and_degenerate_input():
+    with pytest.raises(ValueError, match=r"\(3, 3\)"):
+        canonical_yaw_map(np.eye(2))
+    flip = np.diag([1.0, -1.0, -1.0])  # upside down: every yaw gives the same xz trace
+    assert np.allclose(canonical_yaw_map(flip), np.eye(3))
+
+
+def test_symmetric_instances_are_canonicalised(fixture_ds):
+    root, _ = fixture_ds
+    on, off = InstanceDataset([root]), InstanceDataset([root], canonical_symmetry=False)
+    seen = 0
+    for i in range(len(on)):
+        a, b = on[i], off[i]
+        check_sample_geometry(a)  # still a valid pose of the same observation
+        assert torch.equal(a["points"], b["points"])
+        if bool(a["symmetric"]):
+            seen += 1
+            R = a["R"].double().numpy()
+            assert np.allclose(canonical_yaw_map(R), np.eye(3), atol=1e-6)  # already yaw-free
+            # the NOCS moved by a rotation about y: heights kept, radii kept
+            assert torch.allclose(a["nocs"][:, 1], b["nocs"][:, 1], atol=1e-6)
+            assert torch.allclose(a["nocs"][:, [0, 2]].norm(dim=1), b["nocs"][:, [0, 2]].norm(dim=1), atol=1e-5)
+        else:
+            assert torch.equal(a["nocs"], b["nocs"]) and torch.equal(a["R"], b["R"])
+    assert seen > 0

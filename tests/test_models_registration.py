@@ -16,6 +16,7 @@ from drpose.models.registration import (
     assignment_entropy,
     coarse_nocs_targets,
     correspondence_loss,
+    matching_loss,
     prepare_registration_batch,
     registration_loss,
 )
@@ -292,3 +293,42 @@ def test_checkpoint_roundtrip(tmp_path):
     state, other = net.state_dict(), loaded.state_dict()
     assert state.keys() == other.keys() and all(torch.equal(state[k], other[k]) for k in state)
     assert "backbone.encoder_blocks.0.KPConv.kernel_points" in state  # the kernel is saved
+
+
+def test_matching_loss_picks_the_nearest_target():
+    targets = torch.tensor([[[0.0, 0, 0], [0.3, 0, 0], [0.0, 0.3, 0], [9.0, 9, 9]]])
+    tmask = torch.tensor([[True, True, True, False]])  # the far point is padding
+    gt = torch.tensor([[[0.25, 0.02, 0.0], [0.01, 0.2, 0.0], [0.0, 8.0, 0.0]]])
+    a = torch.tensor([[[0.1, 0.7, 0.2, 0.0], [0.5, 0.1, 0.4, 0.0], [0.2, 0.3, 0.5, 0.0]]])
+    log_a = a.log()  # -inf on the padded column
+    mask = torch.tensor([[True, True, True]])
+    # nearest real targets: 1, 2 and (padding excluded) 2 for the far GT
+    expect = -(math.log(0.7) + math.log(0.4) + math.log(0.5)) / 3
+    assert matching_loss(log_a, targets, tmask, gt, mask).item() == pytest.approx(expect, rel=1e-6)
+    mask = torch.tensor([[True, True, False]])
+    expect = -(math.log(0.7) + math.log(0.4)) / 2
+    assert matching_loss(log_a, targets, tmask, gt, mask).item() == pytest.approx(expect, rel=1e-6)
+
+
+def test_match_weight_and_learnt_temperature(small_net):
+    assert small_net.config.learn_temperature and hasattr(small_net, "log_logit_scale")
+    paper = RegistrationNet(RegistrationConfig.preset("paper", d_model=24, first_feats_dim=16, global_dim=8,
+                                                      scale_hidden=[8]))
+    assert not hasattr(paper, "log_logit_scale")  # the reference has no temperature
+    obs = _observe(_shape(200, 13), 14)
+    target = _shape(128, 15)
+    out = small_net([obs[0]], [target])
+    gt = coarse_nocs_targets(out, [obs[1]])
+    plain = registration_loss(out, gt)
+    both = registration_loss(out, gt, RegistrationLossConfig(match_weight=0.5))
+    assert "match" not in plain and both["match"].item() > 0
+    m = matching_loss(out.log_assignment, out.target_points, out.target_mask, gt, out.source_mask)
+    assert both["loss"].item() == pytest.approx(plain["loss"].item() + 0.5 * m.item(), rel=1e-6)
+    # a larger logit scale sharpens A (lower entropy) without changing its argmax
+    with torch.no_grad():
+        small_net.log_logit_scale.fill_(2.0)
+        sharp = small_net([obs[0]], [target])
+        small_net.log_logit_scale.fill_(0.0)
+    ent = lambda o: assignment_entropy(o.log_assignment, o.source_mask).item()  # noqa: E731
+    assert ent(sharp) < ent(out)
+    assert torch.equal(sharp.assignment.argmax(-1), out.assignment.argmax(-1))

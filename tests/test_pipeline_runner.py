@@ -197,3 +197,34 @@ def test_lr_factor_kinds():
     exp = ScheduleConfig(kind="exp", gamma=0.5, every=0.5)
     assert lr_factor(25, exp, 100) == pytest.approx(0.5**0.5)
     assert lr_factor(7, ScheduleConfig(), 10) == 1.0
+
+
+def _prerender(run, cfg, split="train", **change):
+    d = run / "data" / split
+    d.mkdir(parents=True)
+    (d / "shard-00000.h5").write_bytes(b"x")
+    rec = cfg.data.model_dump(mode="json")
+    rec.update(change)
+    (d / "dataset.json").write_text(json.dumps({"split": split, "config": rec}))
+
+
+def test_prerendered_data_with_the_same_config_is_adopted(tmp_path):
+    cfg, rec = config(), Recorder()
+    _prerender(tmp_path / "run", cfg)
+    assert stage_status(tmp_path / "run", cfg)["data"] == "partial"
+    run_stages(cfg, tmp_path / "run", ["data"], registry=rec.registry())
+    assert rec.ctx["data"].resume and not (tmp_path / "run" / "data.prev").exists()
+    assert (tmp_path / "run" / "data" / "train" / "shard-00000.h5").exists()
+    # another config's rendering is not adopted: it is set aside and rendered anew
+    other, rec2 = config(), Recorder()
+    _prerender(tmp_path / "b", other, seed=99)
+    assert stage_status(tmp_path / "b", other)["data"] == "stale"
+    run_stages(other, tmp_path / "b", ["data"], registry=rec2.registry())
+    assert not rec2.ctx["data"].resume and (tmp_path / "b" / "data.prev" / "train" / "dataset.json").exists()
+    # an unknown folder or a split without its index is not a drpose-data rendering either
+    _prerender(tmp_path / "c", cfg)
+    (tmp_path / "c" / "data" / "notes").mkdir()
+    assert stage_status(tmp_path / "c", cfg)["data"] == "stale"
+    _prerender(tmp_path / "d", cfg)
+    (tmp_path / "d" / "data" / "train" / "dataset.json").unlink()
+    assert stage_status(tmp_path / "d", cfg)["data"] == "stale"

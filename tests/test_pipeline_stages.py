@@ -13,12 +13,12 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from drpose.utils.config import ConfigError
+from drpose.utils.config import ConfigError, validate_config
 from pipelines import ablate
 from pipelines.cli import app
 from pipelines.config import PipelineConfig, load_pipeline_config
 from pipelines.registry import build_registry
-from pipelines.runner import STAGES, read_marker, run_stages, stage_status
+from pipelines.runner import STAGES, read_marker, run_stages, stage_hashes, stage_status
 from pipelines.stages import evenly_spaced, model_config, select_categories, validate_pipeline
 from pipelines.stages import prior as prior_stage
 from pipelines.stages.deformation import completion_categories, instance_points
@@ -227,6 +227,42 @@ def test_ablation_variants_share_upstream_and_write_the_table(tiny, tmp_path):
     assert set(js["variants"]["no_scaling"]["chamfer"]["per_class"]) == {"bottle", "camera", "mug"}
 
 
+def test_scaled_ablation_config_shortens_training_only():
+    cfg = PipelineConfig.model_validate({"name": "x", "ablate": {"train_scale": 0.25},
+                                         "registration": {"train": {"steps": 400, "val_every": 100}}})
+    ref = ablate.scaled_config(cfg)
+    assert ref.name == "x-base" and ref.registration.train.steps == 100 and ref.registration.train.val_every == 25
+    assert ref.deformation.train.steps == cfg.deformation.train.steps // 4
+    assert ref.prior == cfg.prior and ref.data == cfg.data  # shared with the base run
+    assert ref.registration.train.optimizer == cfg.registration.train.optimizer
+    assert ref.ablate.joint_train_config(ref.deformation.train).steps == cfg.deformation.train.steps // 4
+    hb, hr = stage_hashes(cfg), stage_hashes(ref)
+    assert hb["data"] == hr["data"] and hb["prior"] == hr["prior"] and hb["registration"] != hr["registration"]
+    full = PipelineConfig.model_validate({"name": "x"})
+    assert ablate.scaled_config(full) is full
+    with pytest.raises(ConfigError, match="train_scale"):
+        validate_config(PipelineConfig, {"name": "x", "ablate": {"train_scale": 0}}, "x.yaml")
+
+
+@pytest.mark.slow
+def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path):
+    path, _, run = tiny
+    root = tmp_path / "runs"
+    shutil.copytree(run, root / "tiny")
+    cfg = load_pipeline_config(path)
+    cfg.ablate.train_scale = 0.5
+    res = ablate.run_ablation(cfg, root, ["no_scaling"], progress=False)
+    out = root / "tiny-ablate"
+    assert res["train_scale"] == 0.5 and set(res["variants"]) == {"base", "no_scaling"}
+    assert (out / "base" / "data").is_symlink() and (out / "base" / "prior").is_symlink()
+    assert not (out / "base" / "registration").is_symlink()
+    assert (out / "no_scaling" / "deformation").resolve() == (out / "base" / "deformation").resolve()
+    ref = ablate.scaled_config(cfg)
+    assert stage_status(out / "base", ref) == {s: "done" for s in STAGES}
+    table = (out / "ablation.md").read_text()
+    assert "steps x 0.5" in table and "0.5 of the configured steps" in table
+
+
 # ----------------------------------------------------------------------------- helpers
 def test_category_selection_and_model_config_rules():
     cfg = PipelineConfig.model_validate({"name": "x", "data": {"categories": [{"name": "mug"}, {"name": "bowl"}]}})
@@ -287,3 +323,23 @@ def test_variant_configs_change_one_thing():
     assert j.name == "x-joint" and j.deformation == cfg.deformation
     with pytest.raises(ValueError, match="unknown ablation variant"):
         ablate.variant_config(cfg, "nope")
+
+
+# ----------------------------------------------------------------------------- pre-rendered data
+def test_data_rendered_with_drpose_data_is_adopted(tmp_path):
+    from datagen.cli import app as data_app
+
+    path = write_config(tmp_path / "pre.yaml", tiny_config(NOCS_CATS))
+    cfg = load_pipeline_config(path)
+    run = tmp_path / "runs" / cfg.name
+    res = CliRunner().invoke(data_app, ["render", "--config", str(path), "--out", str(run / "data" / "train"),
+                                        "--split", "train", "--quiet"])
+    assert res.exit_code == 0, res.output
+    before = {p.name: p.stat().st_mtime_ns for p in (run / "data" / "train").glob("shard-*.h5")}
+    assert stage_status(run, cfg)["data"] == "partial"
+    run_stages(cfg, run, ["data"], registry=build_registry(progress=False))
+    summary = read_marker(run / "data" / "DONE.json")["summary"]
+    assert summary["train"]["shards_resumed"] == len(before) == 2 and summary["train"]["shards_written"] == 0
+    assert summary["val"]["shards_written"] == 1  # the missing split is rendered
+    assert {p.name: p.stat().st_mtime_ns for p in (run / "data" / "train").glob("shard-*.h5")} == before
+    assert not (run / "data.prev").exists()

@@ -29,6 +29,8 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from .symmetry import canonical_yaw_map
+
 __all__ = [
     "ShardFormatError",
     "DatasetIndex",
@@ -295,6 +297,10 @@ class InstanceDataset(Dataset):
         augment: SGPA-style augmentation (a global shift U(-0.01, 0.01) m per axis added to the
             observations and the translation; per-point jitter N(0, 0.001) clipped to ±0.005 m).
         seed: base of the per-sample RNG ``default_rng([seed, epoch, index])``.
+        canonical_symmetry: for instances that are symmetric about y (category symmetry ``y``,
+            or a mug whose handle is not visible) replace the pose by its yaw-free equivalent
+            and rotate the NOCS and model points with it (:mod:`.symmetry`; the reference's
+            training-time rule), so their NOCS targets are a function of the observation.
 
     Sample (torch tensors, float32 unless stated):
         points (n_points,3) metric camera frame; nocs (n_points,3) their GT NOCS;
@@ -318,6 +324,7 @@ class InstanceDataset(Dataset):
         min_points: int = 32,
         augment: bool = False,
         seed: int = 0,
+        canonical_symmetry: bool = True,
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -331,6 +338,7 @@ class InstanceDataset(Dataset):
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.n_points, self.n_full_points, self.n_model_points = int(n_points), int(n_full_points), int(n_model_points)
         self.min_points, self.augment, self.seed = int(min_points), bool(augment), int(seed)
+        self.canonical_symmetry = bool(canonical_symmetry)
         self.epoch = 0
 
         indices = [read_dataset(r) for r in roots]
@@ -454,6 +462,12 @@ class InstanceDataset(Dataset):
         full_nocs = nocs_img.reshape(-1, 3)[pix].astype(np.float64)
         if len(model) == 0:
             raise _shard_error(info.path, f"'models/{key}/points' is empty")
+
+        name = self.categories[int(self._index["cat"][i])]
+        symmetric = self.symmetry.get(name, "none") == "y" or (name == "mug" and not handle)
+        if symmetric and self.canonical_symmetry:
+            M = canonical_yaw_map(R)
+            R, full_nocs, model = R @ M, full_nocs @ M, model @ M
         model_pts = model[resample_indices(len(model), self.n_model_points, rng)]
 
         if self.augment:
@@ -468,8 +482,6 @@ class InstanceDataset(Dataset):
         complete = ((s * model_pts @ R.T + t) - c) / D
         sRT = np.eye(4)
         sRT[:3, :3], sRT[:3, 3] = s * R, t
-        name = self.categories[int(self._index["cat"][i])]
-        symmetric = self.symmetry.get(name, "none") == "y" or (name == "mug" and not handle)
         return {
             "points": _as_tensor(points),
             "nocs": _as_tensor(nocs),

@@ -57,6 +57,7 @@ __all__ = [
     "prepare_registration_batch",
     "coarse_nocs_targets",
     "correspondence_loss",
+    "matching_loss",
     "assignment_entropy",
     "registration_loss",
     "REGISTRATION_PRESETS",
@@ -79,6 +80,8 @@ REGISTRATION_PRESETS: dict[str, dict[str, Any]] = {
         num_heads=4,
         global_dim=128,
         scale_hidden=[64, 32],
+        # ⟨f_s, f_t⟩/d of 64-d features stays near uniform for long; a learnt scale sharpens A.
+        learn_temperature=True,
     ),
 }
 
@@ -112,6 +115,9 @@ class RegistrationConfig(PresetConfig):
     global_dim: int = Field(1024, ge=1)
     scale_hidden: list[int] = Field(default_factory=lambda: [512, 256])
     scale_clamp: float = Field(0.4, ge=0.0, lt=0.5, description="|gamma - 1| bound")
+    learn_temperature: bool = Field(
+        False, description="learn a global logit scale exp(tau), tau starting at 0 (the reference has none)"
+    )
     # inputs
     source_normalization: Literal["center_scale", "center", "none"] = "center_scale"
     min_source_points: int = Field(32, ge=1)
@@ -142,13 +148,18 @@ class RegistrationConfig(PresetConfig):
 
 
 class RegistrationLossConfig(StrictModel):
-    """Paper weights: L = w_corr (w0 L_corr0 + w1 L_corr1) + w_entropy L_entropy."""
+    """Paper weights: L = w_corr (w0 L_corr0 + w1 L_corr1) + w_entropy L_entropy (+ w_match L_match,
+    off in the paper)."""
 
     corr0_weight: float = Field(0.6, ge=0.0, description="lambda2: NOCS before the scaling factors")
     corr1_weight: float = Field(0.4, ge=0.0, description="lambda3: NOCS after the scaling factors")
     corr_weight: float = Field(1.0, ge=0.0, description="lambda4")
     entropy_weight: float = Field(1e-4, ge=0.0, description="lambda5")
     beta: float = Field(0.1, gt=0.0, description="quadratic/linear switch of the correspondence loss")
+    match_weight: float = Field(
+        0.0, ge=0.0, description="weight of the matching loss -log A_ij* (j* = target point nearest the GT "
+        "NOCS; not in the paper, Lepard-style supervision of A)"
+    )
 
 
 @dataclass(frozen=True)
@@ -406,6 +417,8 @@ class RegistrationNet(nn.Module):
         self.scale_net = _mlp([d + 2 * g, *cfg.scale_hidden, 1], final_relu=False)
         self.mlp_s = nn.Linear(d, d)
         self.mlp_t = nn.Linear(d, d)
+        if cfg.learn_temperature:
+            self.log_logit_scale = nn.Parameter(torch.zeros(()))
 
     def prepare(
         self,
@@ -480,7 +493,10 @@ class RegistrationNet(nn.Module):
 
         fs = self.mlp_s(src_f) / math.sqrt(d)
         ft = self.mlp_t(tgt_f) / math.sqrt(d)
-        logits = (fs @ ft.transpose(1, 2)).masked_fill(~tgt_mask[:, None, :], -math.inf)
+        logits = fs @ ft.transpose(1, 2)
+        if cfg.learn_temperature:
+            logits = logits * self.log_logit_scale.exp()
+        logits = logits.masked_fill(~tgt_mask[:, None, :], -math.inf)
         log_a = F.log_softmax(logits, dim=-1)
         a = log_a.exp()
         tgt_pts, _ = _pad(pts[ns:], tgt_len)
@@ -563,6 +579,24 @@ def correspondence_loss(pred: Tensor, gt: Tensor, mask: Tensor, beta: float = 0.
     return _instance_mean(per_point, mask)
 
 
+def matching_loss(log_assignment: Tensor, target_points: Tensor, target_mask: Tensor, gt: Tensor,
+                  mask: Tensor) -> Tensor:
+    """Cross-entropy of the assignment at the target point nearest each GT NOCS.
+
+    Args:
+        log_assignment: (B, N, M) log A (-inf on padded targets).
+        target_points: (B, M, 3) coarse target points, NOCS; target_mask: (B, M) bool.
+        gt: (B, N, 3) GT NOCS of the coarse source points; mask: (B, N) bool.
+
+    Returns:
+        Scalar: mean over an instance's points of -log A_ij*, then over instances.
+    """
+    d = torch.cdist(gt, target_points).masked_fill(~target_mask[:, None, :], math.inf)
+    j = d.argmin(-1, keepdim=True)  # (B, N, 1)
+    nll = -log_assignment.gather(-1, j).squeeze(-1)
+    return _instance_mean(nll.masked_fill(~mask, 0.0), mask)
+
+
 def assignment_entropy(log_assignment: Tensor, mask: Tensor) -> Tensor:
     """Mean row entropy -sum_j A_ij log A_ij of the soft assignment (log A may hold -inf)."""
     finite = torch.isfinite(log_assignment)
@@ -604,4 +638,8 @@ def registration_loss(
     corr = cfg.corr0_weight * corr0 + cfg.corr1_weight * corr1
     entropy = assignment_entropy(output.log_assignment, mask)
     total = cfg.corr_weight * corr + cfg.entropy_weight * entropy
-    return {"loss": total, "corr0": corr0, "corr1": corr1, "corr": corr, "entropy": entropy}
+    terms = {"corr0": corr0, "corr1": corr1, "corr": corr, "entropy": entropy}
+    if cfg.match_weight > 0:
+        terms["match"] = matching_loss(output.log_assignment, output.target_points, output.target_mask, gt, mask)
+        total = total + cfg.match_weight * terms["match"]
+    return {"loss": total, **terms}

@@ -9,7 +9,8 @@ Trained on the frozen deformation net's outputs (the paper's second stage): per 
 * ground truth = the per-pixel GT NOCS of the source points, carried to the coarse points
   through the same subsampling (:func:`~drpose.models.coarse_nocs_targets`).
 
-Loss: :func:`~drpose.models.registration_loss` (0.6 L_corr0 + 0.4 L_corr1 + 1e-4 entropy).
+Loss: :func:`~drpose.models.registration_loss` (0.6 L_corr0 + 0.4 L_corr1 + 1e-4 entropy, plus
+``registration.loss.match_weight`` times the matching loss when set).
 ``registration.scaling_factors: false`` is the paper's Table IV ablation: gamma is fixed at 1
 (the network's ``scale_clamp`` = 0) and the correspondence loss is L_corr0 alone.
 
@@ -41,10 +42,10 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> Registratio
     return model_config(RegistrationConfig, cfg.registration.model, "registration.model", forced, source)
 
 
-def loss_config(scaling_factors: bool) -> RegistrationLossConfig:
-    """The paper's weights; without scaling factors L_corr = L_corr0 (paper §4.4)."""
-    return RegistrationLossConfig() if scaling_factors else RegistrationLossConfig(corr0_weight=1.0,
-                                                                                   corr1_weight=0.0)
+def loss_config(scaling_factors: bool, base: RegistrationLossConfig | None = None) -> RegistrationLossConfig:
+    """``base`` (default: the paper's weights); without scaling factors L_corr = L_corr0 (paper §4.4)."""
+    base = base if base is not None else RegistrationLossConfig()
+    return base if scaling_factors else base.model_copy(update={"corr0_weight": 1.0, "corr1_weight": 0.0})
 
 
 def split_sources(batch: dict[str, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
@@ -110,7 +111,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     names = category_names(cfg)
     dev = ctx.device
     net_cfg = network_config(cfg)
-    loss_cfg = loss_config(sec.scaling_factors)
+    loss_cfg = loss_config(sec.scaling_factors, sec.loss)
 
     completion, _ = load_completion(ctx.inputs["completion"], dev)
     deform, dckpt = build_from_checkpoint(ctx.inputs["deformation"] / "model.pt", MODEL_REGISTRY, dev,
