@@ -15,9 +15,9 @@ Variants (``ablate.variants``):
   (Table IV).
 * ``joint``: single-stage baseline (Table I): the deformation and registration nets trained
   together, one optimiser on the summed losses (``ablate.joint_train`` over the deformation
-  stage's recipe, SGPA-style). The registration net takes the deformed prior as fixed geometry
-  (its neighbourhoods are built from detached points), so the coupling is that it trains on the
-  deformation net's current outputs instead of a finished first stage.
+  stage's recipe, SGPA-style). The registration loss reaches the deformation net through the
+  coarse target points of A @ P (barycentres of the deformed prior); the registration's
+  neighbourhoods are built from the detached prior, as neighbourhoods are discrete.
 
 A variant whose stage hashes all equal the base's (e.g. ``completion_all`` on a run that
 already completes every category) is reported as identical and not run. Results go to

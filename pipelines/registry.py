@@ -30,7 +30,7 @@ _OPTIONS: dict[str, tuple[str, ...]] = {
     "completion": ("progress",),
     "deformation": ("progress",),
     "registration": ("progress",),
-    "evaluate": (),
+    "evaluate": ("progress",),
 }
 
 
@@ -48,7 +48,7 @@ def build_registry(*, workers: int = 1, progress: bool = True,
 
     Args:
         workers: rendering processes of the data stage (the result does not depend on it).
-        progress: progress bars in rendering and training.
+        progress: progress bars in rendering, training and evaluation.
         overrides: stage -> body replacing the default one (e.g. the ablation's joint baseline).
     """
     given = {"workers": workers, "progress": progress}

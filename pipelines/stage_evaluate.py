@@ -257,7 +257,7 @@ def evaluate_split(
     return metrics
 
 
-def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
+def evaluate_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     """Runner body of ``evaluate``: see the module docstring. Returns the headline summary.
 
     Summary: ``frames``, ``instances``, ``status`` counts, ``legacy``/``correct`` mean
@@ -276,7 +276,7 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
         symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in cats]
     data_dir = ctx.run_dir / "data" / ev.split
     metrics = evaluate_split(estimator, data_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
-                             progress=ctx.is_main, log=ctx.log)
+                             progress=progress and ctx.is_main, log=ctx.log)
     summary: dict[str, Any] = {
         "frames": metrics["num_frames"],
         "instances": metrics["estimator"]["instances"],

@@ -332,3 +332,20 @@ def test_match_weight_and_learnt_temperature(small_net):
     ent = lambda o: assignment_entropy(o.log_assignment, o.source_mask).item()  # noqa: E731
     assert ent(sharp) < ent(out)
     assert torch.equal(sharp.assignment.argmax(-1), out.assignment.argmax(-1))
+
+
+def test_a_differentiable_target_gets_the_loss_gradient(small_net):
+    """Joint training: A @ P is differentiable in the deformed prior; the neighbourhoods are not."""
+    obs = [_observe(_shape(300, s), s + 70) for s in (0, 1)]
+    targets = [_shape(200, 80).requires_grad_(True), _shape(256, 81).requires_grad_(True)]
+    out = small_net([o[0] for o in obs], targets)
+    with torch.no_grad():
+        ref = small_net([o[0] for o in obs], [t.detach() for t in targets])
+    assert out.batch.target_raw is not None and ref.batch.target_raw is None
+    assert torch.allclose(out.nocs, ref.nocs, atol=1e-6) and torch.allclose(out.target_points, ref.target_points)
+    gt = coarse_nocs_targets(out, [o[1] for o in obs])
+    small_net.zero_grad()
+    registration_loss(out, gt)["loss"].backward()
+    for t in targets:
+        assert t.grad is not None and t.grad.abs().sum() > 0 and torch.isfinite(t.grad).all()
+    small_net.zero_grad()

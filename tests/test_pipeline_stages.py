@@ -227,6 +227,23 @@ def test_ablation_variants_share_upstream_and_write_the_table(tiny, tmp_path):
     assert set(js["variants"]["no_scaling"]["chamfer"]["per_class"]) == {"bottle", "camera", "mug"}
 
 
+def test_joint_baseline_backpropagates_registration_into_deformation():
+    from drpose.models import DeformationConfig, DeformationNet, RegistrationConfig, RegistrationNet
+    from drpose.models import coarse_nocs_targets, registration_loss
+
+    torch.manual_seed(0)
+    net = ablate.JointNet(DeformationNet(DeformationConfig.preset("small", num_categories=1)),
+                          RegistrationNet(RegistrationConfig.preset("small")))
+    g = torch.Generator().manual_seed(1)
+    pts = torch.rand(2, 128, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 0.7])
+    prior = torch.rand(2, 256, 3, generator=g) - 0.5
+    _, r = net(pts - pts.mean(1, keepdim=True), prior, torch.zeros(2, dtype=torch.long), list(pts))
+    loss = registration_loss(r, coarse_nocs_targets(r, list(torch.rand(2, 128, 3, generator=g) - 0.5)))["loss"]
+    loss.backward()
+    grads = [p.grad for p in net.deformation.parameters() if p.requires_grad]
+    assert sum(float(gr.abs().sum()) for gr in grads if gr is not None) > 0  # the coupling exists
+
+
 def test_scaled_ablation_config_shortens_training_only():
     cfg = PipelineConfig.model_validate({"name": "x", "ablate": {"train_scale": 0.25},
                                          "registration": {"train": {"steps": 400, "val_every": 100}}})

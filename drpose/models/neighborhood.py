@@ -176,7 +176,7 @@ def build_pyramid(
     )
 
 
-def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
+def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int, *, keep_grad: bool = False) -> Tensor:
     """Average per-point values of layer 0 through the same voxels as the points.
 
     Layer L+1 points are barycentres of the layer-L points in each voxel; this returns,
@@ -188,9 +188,10 @@ def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
         pyramid: the pyramid the points went through.
         values: (N_0, C) float, one row per layer-0 point.
         layer: target layer, 0 <= layer < pyramid.num_layers.
+        keep_grad: let gradients flow back to ``values`` (the averages are linear in them).
 
     Returns:
-        (N_layer, C) values at the layer's points (no gradient).
+        (N_layer, C) values at the layer's points (no gradient unless ``keep_grad``).
     """
     if not 0 <= layer < pyramid.num_layers:
         raise ValueError(f"layer must be in [0, {pyramid.num_layers}), got {layer}")
@@ -198,7 +199,7 @@ def carry_to_layer(pyramid: Pyramid, values: Tensor, layer: int) -> Tensor:
     if values.dim() != 2 or values.shape[0] != n0 or not values.is_floating_point():
         raise ValueError(f"values must be a float (N_0={n0}, C) tensor, got {tuple(values.shape)}")
     out_dtype = values.dtype
-    vals = values.detach()
+    vals = values if keep_grad else values.detach()
     for L in range(layer):
         vals = _voxel_mean(pyramid.points[L], pyramid.lengths[L], pyramid.grids[L], vals.to(pyramid.points[L].dtype))
         if vals.shape[0] != pyramid.points[L + 1].shape[0]:

@@ -174,6 +174,8 @@ class RegistrationBatch:
         source_lengths, target_lengths: (B,) long.
         source_center: (B, 3), source_scale: (B,): normalised = (raw - center) / scale.
         coarse_layer: pyramid layer of the coarse points.
+        target_raw: (sum Mt, 3) the targets as given when they require grad (joint training),
+            else None. The neighbourhoods never depend on it; the coarse targets in A @ P do.
     """
 
     pyramid: Pyramid
@@ -183,6 +185,7 @@ class RegistrationBatch:
     source_center: Tensor
     source_scale: Tensor
     coarse_layer: int
+    target_raw: Tensor | None = None
 
     @property
     def num_instances(self) -> int:
@@ -197,6 +200,7 @@ class RegistrationBatch:
             target_lengths=self.target_lengths.to(device),
             source_center=self.source_center.to(device),
             source_scale=self.source_scale.to(device),
+            target_raw=None if self.target_raw is None else self.target_raw.to(device),
         )
 
 
@@ -338,6 +342,7 @@ def prepare_registration_batch(
     if int(tl.min()) < 1:
         raise ValueError(f"every target cloud needs points, got lengths {tl.tolist()}")
     src = src.detach()
+    target_raw = tgt.to(src.dtype) if tgt.requires_grad else None  # a differentiable prior (joint training)
     tgt = tgt.detach().to(src.dtype)
     center, scale = _normalise_source(src, sl, config.source_normalization)
     seg = segment_ids(sl)
@@ -350,7 +355,7 @@ def prepare_registration_batch(
         max_neighbors=config.max_neighbors,
         upsample_from=config.coarse_layer,
     )
-    return RegistrationBatch(pyr, src, sl, tl, center, scale, config.coarse_layer)
+    return RegistrationBatch(pyr, src, sl, tl, center, scale, config.coarse_layer, target_raw)
 
 
 def _pad(flat: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
@@ -499,7 +504,12 @@ class RegistrationNet(nn.Module):
         logits = logits.masked_fill(~tgt_mask[:, None, :], -math.inf)
         log_a = F.log_softmax(logits, dim=-1)
         a = log_a.exp()
-        tgt_pts, _ = _pad(pts[ns:], tgt_len)
+        tgt_coarse = pts[ns:]
+        if batch.target_raw is not None:  # same barycentres, differentiable in the given targets
+            raw = batch.target_raw.to(dt)
+            full = torch.cat([raw.new_zeros(batch.source_raw.shape[0], 3), raw], 0)
+            tgt_coarse = carry_to_layer(pyr, full, cl, keep_grad=True)[ns:]
+        tgt_pts, _ = _pad(tgt_coarse, tgt_len)
         nocs0 = a @ tgt_pts
         nocs = gamma[..., None] * nocs0
 
