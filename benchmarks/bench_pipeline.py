@@ -141,7 +141,7 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
                       "| " + " | ".join(f"{_fmt(v['legacy']['10deg5cm'])} / {_fmt(v['legacy']['3D50'])}"
                                         for v in per.values()) + " |"]
     for r in results:
-        if r.get("ablation_md"):
+        if r.get("ablation_md") and r["config"] != "ci":  # ci's ablation only shows that the variants run
             body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")
             cost = _fmt(r.get("ablation_train_s") or r.get("ablation_wall_s"), 0)
             lines += ["", f"Ablations of `{r['config']}` (training and evaluation {cost} s):", "", body.strip()]
