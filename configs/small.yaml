@@ -5,7 +5,8 @@
 # Budget on a 2-core CPU (per-step times measured with the small presets, 2 threads): data
 # ~1.5 min (-j 2), prior ~9 min (0.53 s/step), completion ~16 min (0.47 s/step), deformation
 # ~25 min (~0.75 s/step incl. the frozen completion), registration ~35 min (~1 s/step), evaluate
-# a few minutes: about 1.5 hours.
+# a few minutes: about 1.5 hours. Measured: 113 min with 1 torch thread while the ablation ran on
+# the other core (README, bench:pipeline).
 # Deviation from the reference for CPU time: registration sources are capped at 2000
 # observed points (reference 6000).
 seed: 0
