@@ -211,7 +211,7 @@ def prerendered_data(data_dir: Path, cfg: PipelineConfig) -> bool:
     """Whether an unmarked ``data/`` folder holds splits rendered by ``drpose-data render`` from
     this very data config (each split folder has a dataset.json whose recorded config equals
     ``cfg.data``), so the data stage can adopt it and render only what is missing."""
-    found = False
+    found, record = False, cfg.data.model_dump(mode="json")
     for entry in data_dir.iterdir():
         if entry.name in _BOOKKEEPING or entry.name.startswith("."):
             continue
@@ -223,7 +223,7 @@ def prerendered_data(data_dir: Path, cfg: PipelineConfig) -> bool:
             return False
         if not isinstance(index, dict) or index.get("split") != entry.name:
             return False
-        if index.get("config") != cfg.data.model_dump(mode="json"):
+        if index.get("config") != record:
             return False
         found = True
     return found

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from drpose.models import (MODEL_REGISTRY, RegistrationConfig, RegistrationNet, build_from_checkpoint,
                            coarse_nocs_targets, registration_loss, save_checkpoint)
 from drpose.models.registration import RegistrationLossConfig
-from pipelines.config import PipelineConfig
+from pipelines.config import PipelineConfig, RegistrationStage
 from pipelines.runner import StageContext
 from pipelines.stages import (MIN_POINTS, category_names, evenly_spaced, finalize_weights, freeze, instance_dataset,
                               iterate_batches, load_priors, model_config, train_stage, write_stage_json)
@@ -42,10 +42,10 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> Registratio
     return model_config(RegistrationConfig, cfg.registration.model, "registration.model", forced, source)
 
 
-def loss_config(scaling_factors: bool, base: RegistrationLossConfig | None = None) -> RegistrationLossConfig:
-    """``base`` (default: the paper's weights); without scaling factors L_corr = L_corr0 (paper §4.4)."""
-    base = base if base is not None else RegistrationLossConfig()
-    return base if scaling_factors else base.model_copy(update={"corr0_weight": 1.0, "corr1_weight": 0.0})
+def loss_config(sec: RegistrationStage) -> RegistrationLossConfig:
+    """The section's ``loss`` weights; without scaling factors L_corr = L_corr0 (paper §4.4)."""
+    return sec.loss if sec.scaling_factors else sec.loss.model_copy(update={"corr0_weight": 1.0,
+                                                                            "corr1_weight": 0.0})
 
 
 def split_sources(batch: dict[str, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
@@ -111,7 +111,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     names = category_names(cfg)
     dev = ctx.device
     net_cfg = network_config(cfg)
-    loss_cfg = loss_config(sec.scaling_factors, sec.loss)
+    loss_cfg = loss_config(sec)
 
     completion, _ = load_completion(ctx.inputs["completion"], dev)
     deform, dckpt = build_from_checkpoint(ctx.inputs["deformation"] / "model.pt", MODEL_REGISTRY, dev,
