@@ -30,7 +30,10 @@ data:
 prior:
   points: 1024
   model: {preset: small}
-  train: {steps: 1000, batch_size: 32, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  # lr 1e-3, not SPD's 1e-4: at 1e-4 a short run leaves the AE at one mean blob for every category
+  # (docs/status.md); the SPD decay steps (fractions of `steps`) are kept.
+  train: {steps: 1200, batch_size: 32, lr: 1.0e-3, checkpoint_every: 250, val_every: 600, log_every: 50,
+          num_workers: 0}
 
 completion:
   points: 1024
@@ -41,7 +44,9 @@ completion:
 deformation:
   points: 1024
   model: {preset: small}
-  train: {steps: 2000, batch_size: 8, checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  # lr 1e-3 (SGPA: 1e-4, with the same 1 / 0.6 / 0.3 thirds): val CD after 500 steps 4.13e-3 vs 4.28e-3.
+  train: {steps: 1500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 250, val_every: 500, log_every: 50,
+          num_workers: 0}
   val_max: 128
 
 registration:
@@ -49,13 +54,21 @@ registration:
   model: {preset: small}
   # Adam 1e-3 instead of the Lepard SGD recipe (0.015, momentum 0.93): in a 600-step probe on CI-width
   # nets it reached val NOCS error 0.22 vs 0.24 and 10deg5cm 16 % vs 0 % (docs/status.md). The small
-  # preset also learns a logit scale for A (learn_temperature; docs/networks.md).
-  train: {steps: 2000, batch_size: 4, optimizer: adam, lr: 1.0e-3, schedule: {kind: none},
-          checkpoint_every: 250, val_every: 500, log_every: 50, num_workers: 0}
+  # preset also learns a logit scale for A (learn_temperature; docs/networks.md). The last 30 % of
+  # the steps run at lr 1e-4: 400 such steps after 4000 at 1e-3 lowered the val NOCS error from 0.100
+  # to 0.079 and raised 10deg5cm from 50 % to 58 % (docs/status.md).
+  train: {steps: 2400, batch_size: 4, optimizer: adam, lr: 1.0e-3,
+          schedule: {kind: step, milestones: [0.0, 0.7], factors: [1.0, 0.1]},
+          checkpoint_every: 250, val_every: 600, log_every: 50, num_workers: 0}
   val_max: 64
 
 evaluate:
   split: val
+  # Box size from the 99th percentile of |deformed prior| per axis, not its max (the reference's rule):
+  # a few stray points of the deformed prior set the max. On the previous small run's val split
+  # (chosen there, so not an independent test) legacy 3D50 went from 70.4 % to 82.2 %; rotation and
+  # translation are unaffected (docs/status.md).
+  size_quantile: 0.99
 
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]

@@ -102,7 +102,8 @@ class InstanceResult:
         sRT: (4, 4) float64 [[s R, t], [0, 1]], x_cam = s R x_nocs + t (metres); NaN
             unless status is 'ok'.
         scale: s (metres per NOCS unit; NaN unless ok). R: (3, 3), t: (3,) (NaN unless ok).
-        size: (3,) NOCS box extents, 2 max |deformed prior| per axis (spec 1.6); for
+        size: (3,) NOCS box extents, 2 max |deformed prior| per axis (spec 1.6; the estimator's
+            ``size_quantile`` < 1 takes that quantile of |deformed prior| instead of the max); for
             ``too_few_points`` the undeformed prior's extents (spec 1.2.4). Metric size = s * size.
         num_points: valid pixels (mask and depth > 0) before the 6000 cap.
         deformed_prior: (Np, 3) float32 NOCS, or None when the networks did not run.
@@ -159,10 +160,11 @@ class InstanceResult:
         }
 
 
-def prior_size(prior: Tensor | np.ndarray) -> np.ndarray:
-    """NOCS extents of a point set (P, 3): 2 max |p| per axis (the reference's size rule)."""
-    p = np.asarray(prior.detach().cpu() if isinstance(prior, Tensor) else prior, np.float64)
-    return 2.0 * np.abs(p).max(axis=0)
+def prior_size(prior: Tensor | np.ndarray, quantile: float = 1.0) -> np.ndarray:
+    """NOCS extents of a point set (P, 3): 2 max |p| per axis (the reference's size rule), or with
+    ``quantile`` < 1, 2 * that quantile of |p| per axis, which ignores a few stray points."""
+    p = np.abs(np.asarray(prior.detach().cpu() if isinstance(prior, Tensor) else prior, np.float64))
+    return 2.0 * (p.max(axis=0) if quantile >= 1.0 else np.quantile(p, quantile, axis=0))
 
 
 def extract_instance_points(
@@ -223,6 +225,9 @@ class PoseEstimator:
         ransac_sample_size: :func:`drpose.geometry.ransac_umeyama` settings (NOCS values).
         seed: base seed of the point sampling and RANSAC.
         keep_correspondences: store ``nocs``/``matched_points`` in the results.
+        size_quantile: 1 = the reference's size rule, 2 max |deformed prior| per axis; q < 1 =
+            2 * the q-quantile of |deformed prior| per axis, robust to the few stray points of a
+            deformed prior that the max picks up (docs/status.md).
     """
 
     def __init__(
@@ -247,6 +252,7 @@ class PoseEstimator:
         ransac_sample_size: int = 5,
         seed: int = 0,
         keep_correspondences: bool = True,
+        size_quantile: float = 1.0,
     ) -> None:
         self.device = resolve_device(device)
         pri = torch.as_tensor(priors).detach()
@@ -289,6 +295,9 @@ class PoseEstimator:
                            sample_size=int(ransac_sample_size))
         self.seed = int(seed)
         self.keep_correspondences = bool(keep_correspondences)
+        if not 0.5 <= float(size_quantile) <= 1.0:
+            raise EstimatorInputError(f"size_quantile must be in [0.5, 1], got {size_quantile}")
+        self.size_quantile = float(size_quantile)
         self._uses_completion = torch.tensor([c in self.completion_categories for c in self.categories])
         self.last_timings: dict[str, float] = {}
 
@@ -544,7 +553,7 @@ class PoseEstimator:
                  size: np.ndarray | None = None) -> InstanceResult:
         sRT, s, R, t = _nan_pose()
         if size is None:
-            size = prior_size(self.priors[int(cid) - 1])
+            size = prior_size(self.priors[int(cid) - 1], self.size_quantile)
         return InstanceResult(int(cid), self.categories[int(cid) - 1], float(score), status, sRT, s, R, t,
                               np.asarray(size, np.float64), int(count))
 
@@ -554,7 +563,8 @@ class PoseEstimator:
         dst = matched.detach().to("cpu", torch.float64)
         deformed_np = deformed.detach().float().cpu().numpy() if deformed is not None else None
         if size is None:
-            size = prior_size(deformed_np if deformed_np is not None else self.priors[int(cid) - 1])
+            size = prior_size(deformed_np if deformed_np is not None else self.priors[int(cid) - 1],
+                              self.size_quantile)
         keep = self.keep_correspondences and deformed is not None
         extra = dict(deformed_prior=deformed_np, nocs=src.float().numpy() if keep else None,
                      matched_points=dst.float().numpy() if keep else None)

@@ -192,6 +192,9 @@ class EvaluateStage(StrictModel):
     split: str = "val"  # data split evaluated
     masks: Union[Literal["gt"], Path] = "gt"  # 'gt' masks or a folder of detections
     symmetric: Optional[list[str]] = None  # None: categories with symmetry 'y' in the data config
+    # size = 2 * this quantile of |deformed prior| per axis; 1 = the reference's 2 max |S| (spec 1.6).
+    # Also used by `predict` on the run.
+    size_quantile: float = Field(1.0, ge=0.5, le=1.0)
 
 
 ABLATION_VARIANTS = ("no_completion", "completion_all", "no_scaling", "joint")

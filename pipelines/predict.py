@@ -33,7 +33,7 @@ from drpose.estimator import PoseEstimator
 from drpose.utils.io import atomic_path, write_text_atomic
 
 __all__ = ["PredictInputError", "predict_frame", "load_depth", "load_instance_mask", "load_color",
-           "parse_intrinsics", "intrinsics_from_run", "render_overlay"]
+           "parse_intrinsics", "intrinsics_from_run", "size_quantile_of_run", "render_overlay"]
 
 
 class PredictInputError(ValueError):
@@ -128,21 +128,33 @@ def parse_intrinsics(value: str | Sequence[Sequence[float]] | np.ndarray) -> np.
     return K
 
 
-def intrinsics_from_run(run_dir: str | Path) -> np.ndarray:
-    """(3, 3) camera of the run's data config (``config.yaml`` -> ``data.camera``)."""
+def _run_config(run_dir: str | Path, missing_hint: str) -> Any:
+    """The run's validated ``config.yaml`` (PipelineConfig)."""
     import yaml
 
     from pipelines.config import PipelineConfig
 
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
-        raise PredictInputError(f"{path}: not found; pass intrinsics 'fx,fy,cx,cy'")
+        raise PredictInputError(f"{path}: not found; {missing_hint}")
     try:
-        cfg = PipelineConfig.model_validate(yaml.safe_load(path.read_text()))
+        return PipelineConfig.model_validate(yaml.safe_load(path.read_text()))
     except Exception as e:  # noqa: BLE001
         raise PredictInputError(f"{path}: cannot read the run config ({type(e).__name__}: {e})") from None
-    c = cfg.data.camera
+
+
+def intrinsics_from_run(run_dir: str | Path) -> np.ndarray:
+    """(3, 3) camera of the run's data config (``config.yaml`` -> ``data.camera``)."""
+    c = _run_config(run_dir, "pass intrinsics 'fx,fy,cx,cy'").data.camera
     return np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+
+
+def size_quantile_of_run(run_dir: str | Path) -> float:
+    """The run's ``evaluate.size_quantile`` (1, the reference's rule, when the run has no config.yaml),
+    so that ``predict`` sizes boxes as the run's evaluation did."""
+    if not (Path(run_dir) / "config.yaml").is_file():
+        return 1.0
+    return float(_run_config(run_dir, "").evaluate.size_quantile)
 
 
 def render_overlay(base: np.ndarray, K: np.ndarray, instances: list[dict[str, Any]], results: list) -> np.ndarray:
@@ -204,7 +216,8 @@ def predict_frame(
     inst = load_instance_mask(masks_path, len(cats), depth.shape)
     color = load_color(color_path, depth.shape) if color_path is not None else None
     K = intrinsics_from_run(run_dir) if intrinsics is None else parse_intrinsics(intrinsics)
-    est = estimator if estimator is not None else PoseEstimator.from_run(run_dir, device=device, seed=seed)
+    est = estimator if estimator is not None else PoseEstimator.from_run(
+        run_dir, device=device, seed=seed, size_quantile=size_quantile_of_run(run_dir))
     unknown = [c for c in cats if c not in est.categories]
     if unknown:
         raise PredictInputError(f"categories {unknown} are not categories of the run {Path(run_dir)} "

@@ -268,7 +268,8 @@ def evaluate_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any
         return {}
     cfg = ctx.cfg
     ev = cfg.evaluate
-    estimator = PoseEstimator.from_run(ctx.run_dir, device=ctx.device, seed=cfg.seed)
+    estimator = PoseEstimator.from_run(ctx.run_dir, device=ctx.device, seed=cfg.seed,
+                                       size_quantile=ev.size_quantile)
     cats = estimator.categories
     if ev.symmetric is not None:
         symmetric = list(ev.symmetric)

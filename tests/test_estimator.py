@@ -121,6 +121,29 @@ def test_single_instance_shapes(est):
     assert set(est.last_timings) >= {"points", "completion", "deformation", "registration", "ransac", "total"}
 
 
+def test_prior_size_quantile_ignores_stray_points():
+    g = torch.Generator().manual_seed(0)
+    box = (torch.rand(1000, 3, generator=g) - 0.5) * torch.tensor([0.4, 0.8, 0.2])  # extents 0.4 x 0.8 x 0.2
+    stray = torch.cat([box, torch.tensor([[0.0, 0.9, 0.0], [0.7, 0.0, 0.0]])])  # two points far out
+    np.testing.assert_allclose(prior_size(stray), [1.4, 1.8, box[:, 2].abs().max() * 2], rtol=1e-6)
+    np.testing.assert_allclose(prior_size(stray, 0.99), [0.4, 0.8, 0.2], atol=0.02)
+    np.testing.assert_allclose(prior_size(box, 1.0), 2 * box.abs().amax(0).numpy(), rtol=1e-6)
+
+
+def test_size_quantile_sets_the_reported_size(run3, est):
+    robust = PoseEstimator.from_run(run3, device="cpu", n_full_points=1500, size_quantile=0.9)
+    depth, inst = synthetic_frame([(160, 120, 0.06, 0.7), (280, 30, 0.004, 0.9)])
+    r, tiny = robust.estimate(depth, inst, [2, 1], [0.9, 0.9], K_SMALL, seed=1)
+    (r_ref, _) = est.estimate(depth, inst, [2, 1], [0.9, 0.9], K_SMALL, seed=1)
+    np.testing.assert_allclose(r.size, prior_size(r.deformed_prior, 0.9), rtol=1e-6)
+    assert (r.size < r_ref.size).all()  # same networks, same points: only the size rule differs
+    np.testing.assert_allclose(r.sRT, r_ref.sRT, equal_nan=True)
+    np.testing.assert_allclose(tiny.size, prior_size(robust.priors[0], 0.9), rtol=1e-6)
+    for bad in (0.2, 1.5):
+        with pytest.raises(EstimatorInputError, match="size_quantile"):
+            PoseEstimator.from_run(run3, device="cpu", size_quantile=bad)
+
+
 def test_mixed_sizes_flags_and_batch_independence(est):
     # big (> n_full_points pixels), medium raw (mug: no completion), tiny (< 32 pixels)
     depth, inst = synthetic_frame([(100, 110, 0.09, 0.6), (230, 120, 0.05, 0.8), (280, 30, 0.004, 0.9)])

@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from test_estimator import K_SMALL, make_run, synthetic_frame  # noqa: E402
 
-from pipelines.predict import PredictInputError, parse_intrinsics, predict_frame  # noqa: E402
+from pipelines.predict import PredictInputError, parse_intrinsics, predict_frame, size_quantile_of_run  # noqa: E402
 
 CATS = ["can", "camera", "mug"]
 
@@ -107,3 +107,26 @@ def test_errors_name_the_bad_file(files, tmp_path):
     norun.mkdir()
     with pytest.raises(PredictInputError, match="config.yaml: not found"):
         predict_frame(norun, depth, masks, three, device="cpu")
+
+
+def test_predict_sizes_boxes_with_the_runs_size_quantile(files, tmp_path):
+    import shutil
+
+    import yaml
+
+    run = tmp_path / "robust"
+    shutil.copytree(files["run"], run)
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    assert size_quantile_of_run(run) == 1.0  # the default: the reference's 2 max |S|
+    cfg["evaluate"]["size_quantile"] = 0.9
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert size_quantile_of_run(run) == 0.9
+    res = predict_frame(run, files["depth"], files["masks"], ["can", "mug", "camera"], device="cpu")
+    ref = predict_frame(files["run"], files["depth"], files["masks"], ["can", "mug", "camera"], device="cpu")
+    for a, b in zip(res["instances"][:2], ref["instances"][:2]):
+        assert (np.array(a["size"]) < np.array(b["size"])).all()
+    assert size_quantile_of_run(tmp_path / "no_config") == 1.0
+    cfg["evaluate"]["size_quantile"] = 0.1
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(PredictInputError, match="size_quantile"):
+        size_quantile_of_run(run)
