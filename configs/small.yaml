@@ -44,8 +44,10 @@ completion:
 deformation:
   points: 1024
   model: {preset: small}
-  # lr 1e-3 (SGPA: 1e-4, with the same 1 / 0.6 / 0.3 thirds): val CD after 500 steps 4.13e-3 vs 4.28e-3.
-  train: {steps: 1500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 250, val_every: 500, log_every: 50,
+  # lr 1e-3 (SGPA: 1e-4, with the same 1 / 0.6 / 0.3 thirds): val CD after 500 steps 4.13e-3 vs 4.28e-3
+  # (blob priors). With the lr-1e-3 priors the val CD is flat after 100 steps (1.461e-3 at step 100,
+  # 1.465e-3 at 300 and at 1500), so 300 steps; the time goes to the registration.
+  train: {steps: 300, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, val_every: 100, log_every: 50,
           num_workers: 0}
   val_max: 128
 
@@ -57,7 +59,7 @@ registration:
   # preset also learns a logit scale for A (learn_temperature; docs/networks.md). The last 30 % of
   # the steps run at lr 1e-4: 400 such steps after 4000 at 1e-3 lowered the val NOCS error from 0.100
   # to 0.079 and raised 10deg5cm from 50 % to 58 % (docs/status.md).
-  train: {steps: 2400, batch_size: 4, optimizer: adam, lr: 1.0e-3,
+  train: {steps: 3600, batch_size: 4, optimizer: adam, lr: 1.0e-3,
           schedule: {kind: step, milestones: [0.0, 0.7], factors: [1.0, 0.1]},
           checkpoint_every: 250, val_every: 600, log_every: 50, num_workers: 0}
   val_max: 64
