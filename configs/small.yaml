@@ -77,3 +77,7 @@ ablate:
   # Every row (the base too) trains completion/deformation/registration for a fifth of the steps
   # above, so the study takes about as long as the run itself on 2 cores.
   train_scale: 0.2
+  # The joint baseline trains deformation + registration with one optimiser on the registration's
+  # recipe (steps, batch, lr 1e-3 and its decay), not the 300-step deformation one it would inherit.
+  joint_train: {steps: 3600, batch_size: 4, schedule: {kind: step, milestones: [0.0, 0.7], factors: [1.0, 0.1]},
+                val_every: 600, checkpoint_every: 250}

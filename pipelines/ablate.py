@@ -81,6 +81,10 @@ def variant_config(cfg: PipelineConfig, variant: str) -> PipelineConfig:
         c.deformation.completion_categories = list(names)
     elif variant == "no_scaling":
         c.registration.scaling_factors = False
+    elif variant == "joint":
+        # the joint row's deformation stage trains on ablate.joint_train: put the recipe where the
+        # stage hash sees it, so editing joint_train re-runs the row
+        c.deformation.train = cfg.ablate.joint_train_config(cfg.deformation.train)
     return c
 
 

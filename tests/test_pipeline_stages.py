@@ -337,7 +337,12 @@ def test_variant_configs_change_one_thing():
     allc = ablate.variant_config(cfg, "completion_all")
     assert allc.completion.enabled_categories == cfg.data.category_names() == allc.deformation.completion_categories
     j = ablate.variant_config(cfg, "joint")
-    assert j.name == "x-joint" and j.deformation == cfg.deformation
+    assert j.name == "x-joint" and j.deformation == cfg.deformation  # joint_train empty: the deformation recipe
+    cfg.ablate.joint_train = {"steps": 33, "lr": 1e-3}
+    j2 = ablate.variant_config(cfg, "joint")
+    assert (j2.deformation.train.steps, j2.deformation.train.lr) == (33, 1e-3)
+    assert j2.deformation.train == cfg.ablate.joint_train_config(cfg.deformation.train)
+    assert stage_hashes(j2)["deformation"] != stage_hashes(j)["deformation"]  # editing joint_train re-runs the row
     with pytest.raises(ValueError, match="unknown ablation variant"):
         ablate.variant_config(cfg, "nope")
 
