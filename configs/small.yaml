@@ -2,11 +2,9 @@
 # (`drpose-pipeline all --config configs/small.yaml -j 2`; a GPU takes minutes).
 # Networks: the `small` presets (docs/networks.md). Schedules: the reference recipes of each
 # stage (docs/pipeline.md), shortened; the fractions (decay points) are of these step counts.
-# Budget on a 2-core CPU (per-step times measured with the small presets, 2 threads): data
-# ~1.5 min (-j 2), prior ~9 min (0.53 s/step), completion ~16 min (0.47 s/step), deformation
-# ~25 min (~0.75 s/step incl. the frozen completion), registration ~35 min (~1 s/step), evaluate
-# a few minutes: about 1.5 hours. Measured: 113 min with 1 torch thread while the ablation ran on
-# the other core (README, bench:pipeline).
+# Measured on a 2-core CPU with 1 torch thread while the ablation ran on the other core (README,
+# bench:pipeline): data 68 s (-j 2), prior 801 s (1200 steps), completion 1109 s (2000), deformation
+# 342 s (300), registration 3672 s (3600, ~1 s/step), evaluate 47 s: 101 min in all.
 # Deviation from the reference for CPU time: registration sources are capped at 2000
 # observed points (reference 6000).
 seed: 0
@@ -66,11 +64,9 @@ registration:
 
 evaluate:
   split: val
-  # Box size from the 99th percentile of |deformed prior| per axis, not its max (the reference's rule):
-  # a few stray points of the deformed prior set the max. On the previous small run's val split
-  # (chosen there, so not an independent test) legacy 3D50 went from 70.4 % to 82.2 %; rotation and
-  # translation are unaffected (docs/status.md).
-  size_quantile: 0.99
+  # size_quantile stays 1 (the reference's 2 max |S|): with these priors the deformed prior has no
+  # stray points, and the 0.99 quantile scored lower in correct-IoU 3D50 (73.3 % vs 80.7 %; legacy
+  # 87.0 % both). It helped the blob priors of the lr-1e-4 prior stage (docs/status.md).
 
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]
