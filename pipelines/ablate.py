@@ -196,7 +196,7 @@ def joint_deformation_stage(ctx: StageContext, *, progress: bool = True) -> dict
     priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
     d_cfg, r_cfg = deformation_stage.network_config(cfg), registration_stage.network_config(cfg)
     reg_loss_cfg = registration_stage.loss_config(rsec)
-    train_cfg = cfg.ablate.joint_train_config(dsec.train)
+    train_cfg = dsec.train  # variant_config put the ablate.joint_train recipe here
     min_points = max(MIN_POINTS, r_cfg.min_source_points)
     opts = dict(n_points=dsec.points, n_model_points=priors.shape[1], n_full_points=rsec.full_points,
                 min_points=min_points)

@@ -128,33 +128,41 @@ def parse_intrinsics(value: str | Sequence[Sequence[float]] | np.ndarray) -> np.
     return K
 
 
-def _run_config(run_dir: str | Path, missing_hint: str) -> Any:
-    """The run's validated ``config.yaml`` (PipelineConfig)."""
+def _run_config(run_dir: str | Path) -> Any:
+    """The run's validated ``config.yaml`` (PipelineConfig), or None when the run has none."""
     import yaml
 
     from pipelines.config import PipelineConfig
 
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
-        raise PredictInputError(f"{path}: not found; {missing_hint}")
+        return None
     try:
         return PipelineConfig.model_validate(yaml.safe_load(path.read_text()))
     except Exception as e:  # noqa: BLE001
         raise PredictInputError(f"{path}: cannot read the run config ({type(e).__name__}: {e})") from None
 
 
+def _intrinsics_of(run_cfg: Any, run_dir: str | Path) -> np.ndarray:
+    if run_cfg is None:
+        raise PredictInputError(f"{Path(run_dir) / 'config.yaml'}: not found; pass intrinsics 'fx,fy,cx,cy'")
+    c = run_cfg.data.camera
+    return np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+
+
+def _size_quantile_of(run_cfg: Any) -> float:
+    return 1.0 if run_cfg is None else float(run_cfg.evaluate.size_quantile)
+
+
 def intrinsics_from_run(run_dir: str | Path) -> np.ndarray:
     """(3, 3) camera of the run's data config (``config.yaml`` -> ``data.camera``)."""
-    c = _run_config(run_dir, "pass intrinsics 'fx,fy,cx,cy'").data.camera
-    return np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+    return _intrinsics_of(_run_config(run_dir), run_dir)
 
 
 def size_quantile_of_run(run_dir: str | Path) -> float:
     """The run's ``evaluate.size_quantile`` (1, the reference's rule, when the run has no config.yaml),
     so that ``predict`` sizes boxes as the run's evaluation did."""
-    if not (Path(run_dir) / "config.yaml").is_file():
-        return 1.0
-    return float(_run_config(run_dir, "").evaluate.size_quantile)
+    return _size_quantile_of(_run_config(run_dir))
 
 
 def render_overlay(base: np.ndarray, K: np.ndarray, instances: list[dict[str, Any]], results: list) -> np.ndarray:
@@ -215,9 +223,10 @@ def predict_frame(
     depth = load_depth(depth_path, depth_scale)
     inst = load_instance_mask(masks_path, len(cats), depth.shape)
     color = load_color(color_path, depth.shape) if color_path is not None else None
-    K = intrinsics_from_run(run_dir) if intrinsics is None else parse_intrinsics(intrinsics)
+    run_cfg = _run_config(run_dir) if intrinsics is None or estimator is None else None  # read once
+    K = _intrinsics_of(run_cfg, run_dir) if intrinsics is None else parse_intrinsics(intrinsics)
     est = estimator if estimator is not None else PoseEstimator.from_run(
-        run_dir, device=device, seed=seed, size_quantile=size_quantile_of_run(run_dir))
+        run_dir, device=device, seed=seed, size_quantile=_size_quantile_of(run_cfg))
     unknown = [c for c in cats if c not in est.categories]
     if unknown:
         raise PredictInputError(f"categories {unknown} are not categories of the run {Path(run_dir)} "
