@@ -184,6 +184,10 @@ class RegistrationStage(_InstanceStage):
     model: ModelSpec = Field(default_factory=ModelSpec)
     full_points: int = Field(6000, ge=32)  # cap on the observed points of the registration source (spec 1.2)
     scaling_factors: bool = True
+    # True: each training instance's target (the frozen first stage's deformed prior) is computed
+    # once, from its un-augmented epoch-0 points, and reused; saves the completion + deformation
+    # forward of every step (~20 % of a CPU step) for ~12 KB per instance of memory.
+    cache_targets: bool = False
     # loss weights (paper defaults); without scaling factors corr0/corr1 are forced to 1/0
     loss: RegistrationLossConfig = Field(default_factory=RegistrationLossConfig)
 

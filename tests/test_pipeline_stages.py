@@ -330,6 +330,48 @@ def test_instance_points_completes_only_the_completion_categories():
     assert instance_points(pts, torch.tensor([0, 0, 0]), center, scale, Fake(), torch.tensor([1])) is pts
 
 
+def test_cached_targets_are_computed_once_per_sample_from_unaugmented_points(tiny):
+    from drpose.data import InstanceDataset, collate_instances
+    from pipelines.stages.registration import CachedTargets
+
+    _, _, run = tiny
+    opts = dict(categories=["bottle", "camera", "mug"], n_points=64, n_model_points=16, n_full_points=128)
+    plain = InstanceDataset([run / "data" / "train"], augment=False, **opts)
+    augmented = InstanceDataset([run / "data" / "train"], augment=True, **opts)
+    augmented.set_epoch(3)  # later epoch: other resampling and jitter than the cache's source
+
+    class Upstream(torch.nn.Module):  # stands in for completion + deformation: a function of the points
+        calls = 0
+
+        def forward(self, batch):
+            Upstream.calls += len(batch["sample"])
+            return batch["points"][:, :8] * 2.0
+
+    cached = CachedTargets(Upstream(), plain, batch_size=2)
+    idx = [2, 0, 3]
+    first = cached(collate_instances([augmented[i] for i in idx]))
+    expect = Upstream()(collate_instances([plain[i] for i in idx]))
+    assert torch.equal(first, expect) and Upstream.calls == 6  # 3 computed (+3 for `expect`)
+    again = cached(collate_instances([augmented[i] for i in (3, 2, 1)]))
+    assert Upstream.calls == 7  # only sample 1 was new
+    assert torch.equal(again[0], first[2]) and torch.equal(again[1], first[0])
+    assert not torch.equal(collate_instances([augmented[0]])["points"][:, :8] * 2.0, first[1:2])
+
+
+def test_registration_stage_trains_with_cached_targets(tiny, tmp_path):
+    path, _, run = tiny
+    root = tmp_path / "runs"
+    shutil.copytree(run, root / "tiny")
+    raw = yaml.safe_load(path.read_text())
+    raw["registration"]["cache_targets"] = True
+    cfg = load_pipeline_config(write_config(tmp_path / "cached.yaml", raw))
+    done = run_stages(cfg, root / "tiny", ["completion", "deformation", "registration"],
+                      registry=build_registry(progress=False))
+    assert done["registration"] == "ran"
+    metrics = json.loads((root / "tiny" / "registration" / "metrics.json").read_text())
+    assert metrics["train"]["step"] == 3 and np.isfinite(metrics["val"]["nocs_error"])
+
+
 def test_variant_configs_change_one_thing():
     cfg = PipelineConfig.model_validate({"name": "x"})
     assert ablate.variant_config(cfg, "no_completion").deformation.completion_categories == []

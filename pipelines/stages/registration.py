@@ -9,6 +9,9 @@ Trained on the frozen deformation net's outputs (the paper's second stage): per 
 * ground truth = the per-pixel GT NOCS of the source points, carried to the coarse points
   through the same subsampling (:func:`~drpose.models.coarse_nocs_targets`).
 
+With ``registration.cache_targets`` the target of each training instance is computed once
+(:class:`CachedTargets`) instead of every step.
+
 Loss: :func:`~drpose.models.registration_loss` (0.6 L_corr0 + 0.4 L_corr1 + 1e-4 entropy, plus
 ``registration.loss.match_weight`` times the matching loss when set).
 ``registration.scaling_factors: false`` is the paper's Table IV ablation: gamma is fixed at 1
@@ -24,6 +27,7 @@ from typing import Any, Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from drpose.data import collate_instances
 from drpose.models import (MODEL_REGISTRY, RegistrationConfig, RegistrationNet, build_from_checkpoint,
                            coarse_nocs_targets, registration_loss, save_checkpoint)
 from drpose.models.registration import RegistrationLossConfig
@@ -33,7 +37,8 @@ from pipelines.stages import (MIN_POINTS, category_names, evenly_spaced, finaliz
                               iterate_batches, load_priors, model_config, train_stage, write_stage_json)
 from pipelines.stages.deformation import InstancePoints, load_completion
 
-__all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "Upstream"]
+__all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "Upstream",
+           "CachedTargets"]
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> RegistrationConfig:
@@ -88,6 +93,34 @@ class Upstream(nn.Module):
         return self.deform(self.feed(batch), self.priors[cat], cat).deformed
 
 
+class CachedTargets(nn.Module):
+    """:class:`Upstream` computed once per training sample (``registration.cache_targets``).
+
+    The target of sample i is the upstream output for ``dataset[i]`` of an un-augmented,
+    never-advanced (epoch 0) copy of the training set, so it is a function of i alone:
+    a resumed run fills the same values as an uninterrupted one. Missing samples of a batch
+    are computed together on first use. ``forward(batch) -> (B, P, 3)``.
+    """
+
+    def __init__(self, upstream: Upstream, dataset: Any, batch_size: int):
+        super().__init__()
+        self.upstream, self.dataset, self.batch_size = upstream, dataset, max(1, int(batch_size))
+        self.cache: dict[int, Tensor] = {}
+
+    @torch.no_grad()
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        samples = [int(i) for i in batch["sample"].tolist()]
+        missing = sorted(set(samples) - set(self.cache))
+        dev = batch["points"].device
+        for lo in range(0, len(missing), self.batch_size):
+            part = missing[lo:lo + self.batch_size]
+            b = collate_instances([self.dataset[i] for i in part])
+            out = self.upstream({k: v.to(dev) for k, v in b.items()})
+            for i, t in zip(part, out):
+                self.cache[i] = t.clone()
+        return torch.stack([self.cache[i] for i in samples])
+
+
 def _val_fn(ds: Any, idx: Sequence[int], batch_size: int, target: Callable[[nn.Module, dict], Tensor],
             loss_cfg: RegistrationLossConfig, pick: Callable[[nn.Module], nn.Module] = lambda m: m):
     """Validation over ``ds[idx]``: mean of every loss term (per-instance weighted)."""
@@ -125,6 +158,10 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     opts = dict(n_points=cfg.deformation.points, n_model_points=16, n_full_points=sec.full_points,
                 min_points=min_points)
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
+    target: nn.Module = upstream
+    if sec.cache_targets:
+        target = CachedTargets(upstream, instance_dataset(ctx, sec.split, augment=False, **opts),
+                               sec.train.batch_size)
     val_fn = None
     if sec.val_split is not None:
         val_ds = instance_dataset(ctx, sec.val_split, augment=False, **opts)
@@ -136,7 +173,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     model = RegistrationNet(net_cfg)
 
     def loss_fn(net, batch):
-        terms = registration_terms(net, batch, upstream(batch), loss_cfg)
+        terms = registration_terms(net, batch, target(batch), loss_cfg)
         return terms.pop("loss"), terms
 
     result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, progress=progress)
