@@ -11,8 +11,10 @@ instances never seen in training), the GT-NOCS oracle (the same pose fitting fed
 coordinates: ~100 means the fitting is right), the mean Chamfer distance, and the ablation table.
 
 ``small`` takes about two hours on 2 CPU cores (the ablation several more). ``--max-minutes``
-stops a config after that long (the run resumes next time); ``--dry-run`` runs ``ci`` and
-only the first stage of the others, and writes nothing to the README. ``--write-readme`` puts
+stops a config after that long (the run resumes next time); ``--no-ablate`` reports the last
+study of ``runs/<name>-ablate`` if there is one, naming the rows the current config would
+re-train. ``--dry-run`` runs ``ci`` and only the first stage of the others, and writes nothing
+to the README. ``--write-readme`` puts
 the result between the ``<!-- bench:pipeline -->`` markers of README.md.
 """
 from __future__ import annotations
@@ -85,15 +87,30 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
         out["instances"] = (m.get("estimator") or {}).get("instances")
         out["per_class"] = {c: {conv: {k: v[conv][k] for k in ("10deg5cm", "3D50")} for conv in v}
                             for c, v in (m.get("per_class") or {}).items()}
+    abl = runs_root / f"{cfg.name}-ablate"
     if ablate and not first_only and rc == 0:
         arc, asecs, atimed = _invoke(["ablate", "--config", str(cfg_path), "--runs-root", str(runs_root),
                                       "--no-progress", "-j", str(workers)], deadline)
-        abl = runs_root / f"{cfg.name}-ablate"
         out["ablation_wall_s"], out["ablation_timed_out"] = asecs, atimed
         out["ablation_train_s"] = ablation_seconds(abl)
         if arc == 0:
             out["ablation_md"] = (abl / "ablation.md").read_text()
+    elif not ablate and (abl / "ablation.md").is_file():  # report the last study, saying if it is out of date
+        out["ablation_train_s"] = ablation_seconds(abl)
+        out["ablation_md"] = (abl / "ablation.md").read_text()
+        out["ablation_stale"] = stale_ablation_rows(cfg, abl)
     return out
+
+
+def stale_ablation_rows(cfg: Any, abl_dir: Path) -> list[str]:
+    """Rows of the study in ``abl_dir`` that the current ``cfg`` would re-train (not done under it)."""
+    from pipelines import ablate
+
+    ref = ablate.scaled_config(cfg)
+    rows = {"base": (abl_dir / "base" if cfg.ablate.train_scale < 1 else abl_dir.parent / cfg.name, ref)}
+    rows.update({v: (abl_dir / v, ablate.variant_config(ref, v)) for v in cfg.ablate.variants})
+    return [name for name, (d, c) in rows.items()
+            if not d.is_dir() or any(st != "done" for st in stage_status(d, c).values())]
 
 
 def ablation_seconds(abl_dir: Path) -> float:
@@ -144,7 +161,12 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
         if r.get("ablation_md") and r["config"] != "ci":  # ci's ablation only shows that the variants run
             body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")
             cost = _fmt(r.get("ablation_train_s") or r.get("ablation_wall_s"), 0)
-            lines += ["", f"Ablations of `{r['config']}` (training and evaluation {cost} s):", "", body.strip()]
+            stale = r.get("ablation_stale")
+            when = (f" — **not re-run with the current config** (stale rows: {', '.join(stale)}); the rows were "
+                    "trained on an earlier `configs/" + r["config"] + ".yaml`, all on the same recipe"
+                    if stale else "")
+            lines += ["", f"Ablations of `{r['config']}` (training and evaluation {cost} s){when}:", "",
+                      body.strip()]
     lines += ["", "`ci` only shows that every stage runs (a few steps each); `small` trains for real. "
               "Written by `benchmarks/bench_pipeline.py`."]
     return "\n".join(lines)
