@@ -2,9 +2,12 @@
 # (`drpose-pipeline all --config configs/small.yaml -j 2`; a GPU takes minutes).
 # Networks: the `small` presets (docs/networks.md). Schedules: the reference recipes of each
 # stage (docs/pipeline.md), shortened; the fractions (decay points) are of these step counts.
-# Measured on a 2-core CPU with 1 torch thread while the ablation ran on the other core (README,
-# bench:pipeline): data 68 s (-j 2), prior 801 s (1200 steps), completion 1109 s (2000), deformation
-# 342 s (300), registration 3672 s (3600, ~1 s/step), evaluate 47 s: 101 min in all.
+# Measured on a 2-core CPU (README, bench:pipeline): data 68 s (-j 2), prior 801 s (1200 steps),
+# completion 1109 s (2000), deformation 342 s (300) -- these three with 1 torch thread beside the
+# ablation -- registration 4983 s (6800 steps, 2 threads, ~1.8 steps/s with its target cache full;
+# its first epoch was slowed by a concurrent probe), evaluate 37 s: 122 min as measured. At the
+# 2-thread rates of the ablation's rows (completion 0.46 s/step, deformation 11 samples/s) and
+# without the probe it is about 111 min (docs/status.md).
 # Deviation from the reference for CPU time: registration sources are capped at 2000
 # observed points (reference 6000).
 seed: 0
@@ -74,9 +77,9 @@ evaluate:
 
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]
-  # Every row (the base too) trains completion/deformation/registration for a fifth of the steps
-  # above, so the study takes about as long as the run itself on 2 cores.
-  train_scale: 0.2
+  # Every row (the base too) trains completion/deformation/registration for a tenth of the steps
+  # above (680 registration steps), so the five rows take about 50 min on 2 cores.
+  train_scale: 0.1
   # The joint baseline trains deformation + registration with one optimiser on the registration's
   # recipe (steps, batch, lr 1e-3 and its decay), not the 300-step deformation one it would inherit.
   joint_train: {steps: 6800, batch_size: 4, schedule: {kind: step, milestones: [0.0, 0.7], factors: [1.0, 0.1]},
