@@ -98,19 +98,17 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
     elif not ablate and (abl / "ablation.md").is_file():  # report the last study, saying if it is out of date
         out["ablation_train_s"] = ablation_seconds(abl)
         out["ablation_md"] = (abl / "ablation.md").read_text()
-        out["ablation_stale"] = stale_ablation_rows(cfg, abl)
+        out["ablation_stale"] = stale_ablation_rows(cfg, runs_root)
     return out
 
 
-def stale_ablation_rows(cfg: Any, abl_dir: Path) -> list[str]:
-    """Rows of the study in ``abl_dir`` that the current ``cfg`` would re-train (not done under it)."""
+def stale_ablation_rows(cfg: Any, runs_root: Path) -> list[str]:
+    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would re-train
+    (a stage not done under it)."""
     from pipelines import ablate
 
-    ref = ablate.scaled_config(cfg)
-    rows = {"base": (abl_dir / "base" if cfg.ablate.train_scale < 1 else abl_dir.parent / cfg.name, ref)}
-    rows.update({v: (abl_dir / v, ablate.variant_config(ref, v)) for v in cfg.ablate.variants})
-    return [name for name, (d, c) in rows.items()
-            if not d.is_dir() or any(st != "done" for st in stage_status(d, c).values())]
+    return [r.name for r in ablate.study_rows(cfg, runs_root)
+            if not r.run_dir.is_dir() or any(st != "done" for st in stage_status(r.run_dir, r.cfg).values())]
 
 
 def ablation_seconds(abl_dir: Path) -> float:
@@ -163,7 +161,7 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
             cost = _fmt(r.get("ablation_train_s") or r.get("ablation_wall_s"), 0)
             stale = r.get("ablation_stale")
             when = (f" — **not re-run with the current config** (stale rows: {', '.join(stale)}); the rows were "
-                    "trained on an earlier `configs/" + r["config"] + ".yaml`, all on the same recipe"
+                    "trained on an earlier `configs/" + r["config"] + ".yaml` or base run, all on the same recipe"
                     if stale else "")
             lines += ["", f"Ablations of `{r['config']}` (training and evaluation {cost} s){when}:", "",
                       body.strip()]

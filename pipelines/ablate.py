@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
@@ -48,7 +49,8 @@ from pipelines.stages import deformation as deformation_stage
 from pipelines.training import barrier, dist_info
 from pipelines.stages import registration as registration_stage
 
-__all__ = ["VARIANT_LABELS", "POSE_KEYS", "variant_config", "scaled_config", "ablation_dir", "link_shared_stages", "JointNet",
+__all__ = ["VARIANT_LABELS", "POSE_KEYS", "variant_config", "scaled_config", "ablation_dir", "StudyRow",
+           "study_rows", "link_shared_stages", "JointNet",
            "joint_deformation_stage", "joint_registration_stage", "collect_results", "render_ablation",
            "run_ablation"]
 
@@ -117,6 +119,42 @@ def scaled_config(cfg: PipelineConfig) -> PipelineConfig:
     joint = cfg.ablate.joint_train_config(cfg.deformation.train)
     c.ablate.joint_train = _scaled_train(joint, scale).model_dump()
     return c
+
+
+@dataclass(frozen=True)
+class StudyRow:
+    """One row of an ablation study: its config and the run folder its stages live in."""
+    name: str  # "base" or a variant
+    cfg: PipelineConfig
+    run_dir: Path
+    identical: bool = False  # a variant whose stage hashes equal the base row's: not run, reported from it
+
+
+def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
+               variants: Optional[Sequence[str]] = None) -> list[StudyRow]:
+    """The rows of ``cfg``'s ablation, base row first, as :func:`run_ablation` runs them.
+
+    The base row is ``runs_root/<name>`` itself, or ``<name>-ablate/base`` on the shortened
+    schedules when ``ablate.train_scale`` < 1; the variants are derived from the base row's
+    config and live in ``<name>-ablate/<variant>``.
+    """
+    variants = list(cfg.ablate.variants if variants is None else variants)
+    for v in variants:
+        if v not in ABLATION_VARIANTS:
+            raise ValueError(f"unknown ablation variant '{v}' (choose from {', '.join(ABLATION_VARIANTS)})")
+    root = Path(runs_root)
+    out_dir = ablation_dir(cfg, root)
+    if cfg.ablate.train_scale < 1:
+        base = StudyRow("base", scaled_config(cfg), out_dir / "base")
+    else:
+        base = StudyRow("base", cfg, root / cfg.name)
+    hb = stage_hashes(base.cfg)
+    rows = [base]
+    for v in variants:
+        vcfg = variant_config(base.cfg, v)
+        same = v != "joint" and stage_hashes(vcfg) == hb
+        rows.append(StudyRow(v, vcfg, base.run_dir if same else out_dir / v, identical=same))
+    return rows
 
 
 def _changes(variant: str, cfg: PipelineConfig) -> str:
@@ -346,49 +384,43 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
     def make(overrides=None):
         return build_registry(workers=workers, progress=progress, overrides=overrides)
 
-    variants = list(cfg.ablate.variants if variants is None else variants)
-    for v in variants:
-        if v not in ABLATION_VARIANTS:
-            raise ValueError(f"unknown ablation variant '{v}' (choose from {', '.join(ABLATION_VARIANTS)})")
-    main = dist_info().is_main
     root = Path(runs_root)
-    base_dir = root / cfg.name
+    study = study_rows(cfg, root, variants)
+    base = study[0]
     out_dir = ablation_dir(cfg, root)
+    main = dist_info().is_main
     say = echo or (lambda m: None)
     scale = cfg.ablate.train_scale
-    say(f"== base run {base_dir}" + (f" (data and prior; training steps x {scale:g} below)" if scale < 1 else ""))
-    run_stages(cfg, base_dir, STAGES if scale == 1.0 else ("data", "prior"), registry=make(), echo=echo)
+    run_dir = root / cfg.name
+    say(f"== base run {run_dir}" + (f" (data and prior; training steps x {scale:g} below)" if scale < 1 else ""))
+    run_stages(cfg, run_dir, STAGES if scale == 1.0 else ("data", "prior"), registry=make(), echo=echo)
     if scale < 1:  # every row, the base included, trains on the shortened schedules
-        ref = scaled_config(cfg)
-        ref_dir = out_dir / "base"
         if main:
-            linked = link_shared_stages(base_dir, ref_dir, cfg, ref)
-            say(f"== base x {scale:g} in {ref_dir} (shared with the base: {', '.join(linked) or 'nothing'})")
+            linked = link_shared_stages(run_dir, base.run_dir, cfg, base.cfg)
+            say(f"== base x {scale:g} in {base.run_dir} (shared with the base: {', '.join(linked) or 'nothing'})")
         barrier()
-        run_stages(ref, ref_dir, STAGES, registry=make(), echo=echo)
-        cfg, base_dir = ref, ref_dir
-    hb = stage_hashes(cfg)
-    names = category_names(cfg)
+        run_stages(base.cfg, base.run_dir, STAGES, registry=make(), echo=echo)
+    ref = base.cfg
+    names = category_names(ref)
     label = VARIANT_LABELS["base"] + (f", steps x {scale:g}" if scale < 1 else "")
-    rows: dict[str, Any] = {"base": {"label": label, "changes": "", **collect_results(base_dir)}}
+    rows: dict[str, Any] = {"base": {"label": label, "changes": "", **collect_results(base.run_dir)}}
     joint_bodies = {"deformation": partial(joint_deformation_stage, progress=progress),
                     "registration": joint_registration_stage}
-    for v in variants:
-        vcfg = variant_config(cfg, v)
-        vdir = out_dir / v
-        row: dict[str, Any] = {"label": VARIANT_LABELS[v], "changes": _changes(v, cfg)}
-        if v != "joint" and stage_hashes(vcfg) == hb:
-            rows[v] = {**row, "identical_to_base": True, **collect_results(base_dir)}
-            say(f"== {v}: identical to the base run, not run")
+    for r in study[1:]:
+        row: dict[str, Any] = {"label": VARIANT_LABELS[r.name], "changes": _changes(r.name, ref)}
+        if r.identical:
+            rows[r.name] = {**row, "identical_to_base": True, **collect_results(base.run_dir)}
+            say(f"== {r.name}: identical to the base run, not run")
             continue
-        own = ("deformation", "registration", "evaluate") if v == "joint" else ()
+        joint = r.name == "joint"
         if main:
-            linked = link_shared_stages(base_dir, vdir, cfg, vcfg, own=own)
-            say(f"== variant {v} in {vdir} (shared with the base: {', '.join(linked) or 'nothing'})")
+            own = ("deformation", "registration", "evaluate") if joint else ()
+            linked = link_shared_stages(base.run_dir, r.run_dir, ref, r.cfg, own=own)
+            say(f"== variant {r.name} in {r.run_dir} (shared with the base: {', '.join(linked) or 'nothing'})")
         barrier()
-        run_stages(vcfg, vdir, STAGES, registry=make(joint_bodies if v == "joint" else None), echo=echo)
-        rows[v] = {**row, **collect_results(vdir)}
-    result = {"base": cfg.name, "split": cfg.evaluate.split, "categories": names, "train_scale": scale,
+        run_stages(r.cfg, r.run_dir, STAGES, registry=make(joint_bodies if joint else None), echo=echo)
+        rows[r.name] = {**row, **collect_results(r.run_dir)}
+    result = {"base": ref.name, "split": ref.evaluate.split, "categories": names, "train_scale": scale,
               "variants": rows}
     if main:
         write_json_atomic(out_dir / "ablation.json", result)

@@ -270,6 +270,27 @@ def test_scaled_ablation_config_shortens_training_only():
         validate_config(PipelineConfig, {"name": "x", "ablate": {"train_scale": 0}}, "x.yaml")
 
 
+def test_study_rows_place_each_row_where_the_study_runs_it(tmp_path):
+    cats = [{"name": "bottle"}, {"name": "mug"}]
+    cfg = PipelineConfig.model_validate({"name": "x", "data": {"categories": cats},
+                                         "ablate": {"train_scale": 0.5, "variants": ["no_scaling", "joint"]}})
+    rows = ablate.study_rows(cfg, tmp_path)
+    assert [r.name for r in rows] == ["base", "no_scaling", "joint"]
+    assert rows[0].run_dir == tmp_path / "x-ablate" / "base" and rows[0].cfg == ablate.scaled_config(cfg)
+    assert rows[1].run_dir == tmp_path / "x-ablate" / "no_scaling" and rows[1].cfg.registration.scaling_factors is False
+    assert rows[1].cfg.registration.train.steps == rows[0].cfg.registration.train.steps  # derived from the short base
+    assert not any(r.identical for r in rows)
+    full = cfg.model_copy(deep=True)
+    full.ablate.train_scale = 1.0
+    full.completion.enabled_categories = full.deformation.completion_categories = ["bottle", "mug"]
+    rows = ablate.study_rows(full, tmp_path, ["completion_all", "joint"])
+    assert rows[0].run_dir == tmp_path / "x" and rows[0].cfg is full
+    assert rows[1].identical and rows[1].run_dir == tmp_path / "x"  # nothing to change: reported from the base
+    assert not rows[2].identical  # the joint row always trains
+    with pytest.raises(ValueError, match="unknown ablation variant 'no_prior'"):
+        ablate.study_rows(full, tmp_path, ["no_prior"])
+
+
 @pytest.mark.slow
 def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path):
     path, _, run = tiny
