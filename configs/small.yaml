@@ -2,12 +2,10 @@
 # (`drpose-pipeline all --config configs/small.yaml -j 2`; a GPU takes minutes).
 # Networks: the `small` presets (docs/networks.md). Schedules: the reference recipes of each
 # stage (docs/pipeline.md), shortened; the fractions (decay points) are of these step counts.
-# Measured on a 2-core CPU (README, bench:pipeline): data 68 s (-j 2), prior 801 s (1200 steps),
-# completion 1109 s (2000), deformation 342 s (300) -- these three with 1 torch thread beside the
-# ablation -- registration 4983 s (6800 steps, 2 threads, ~1.8 steps/s with its target cache full;
-# its first epoch was slowed by a concurrent probe), evaluate 37 s: 122 min as measured. At the
-# 2-thread rates of the ablation's rows (completion 0.46 s/step, deformation 11 samples/s) and
-# without the probe it is about 111 min (docs/status.md).
+# Measured on a 2-core CPU (README, bench:pipeline), every stage from scratch, 2 torch threads,
+# nothing else running: data 57 s (-j 2), prior 443 s (1200 steps), completion 728 s (2000),
+# deformation 233 s (300), registration 4061 s (6800 steps, 1.67 steps/s with its target cache),
+# evaluate 39 s: 92.7 min in all.
 # Deviation from the reference for CPU time: registration sources are capped at 2000
 # observed points (reference 6000).
 seed: 0
@@ -60,7 +58,7 @@ registration:
   # preset also learns a logit scale for A (learn_temperature; docs/networks.md). The last 30 % of
   # the steps run at lr 1e-4: 400 such steps after 4000 at 1e-3 lowered the val NOCS error from 0.100
   # to 0.079 and raised 10deg5cm from 50 % to 58 % (docs/status.md).
-  # Steps: what is left of the 2-hour budget. The model underfits rather than overfits (the
+  # Steps: 6800 fit the 2-hour budget with about 27 min spare (measured). The model underfits rather than overfits (the
   # 3600-step model scored 65 % 10deg5cm on its own training split, 59.5 % on val), so the time
   # goes to steps; cache_targets drops the frozen first stage's per-step forward (~20 % of a step).
   cache_targets: true
