@@ -139,9 +139,6 @@ def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
     config and live in ``<name>-ablate/<variant>``.
     """
     variants = list(cfg.ablate.variants if variants is None else variants)
-    for v in variants:
-        if v not in ABLATION_VARIANTS:
-            raise ValueError(f"unknown ablation variant '{v}' (choose from {', '.join(ABLATION_VARIANTS)})")
     root = Path(runs_root)
     out_dir = ablation_dir(cfg, root)
     if cfg.ablate.train_scale < 1:
@@ -151,7 +148,7 @@ def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
     hb = stage_hashes(base.cfg)
     rows = [base]
     for v in variants:
-        vcfg = variant_config(base.cfg, v)
+        vcfg = variant_config(base.cfg, v)  # raises on an unknown variant
         same = v != "joint" and stage_hashes(vcfg) == hb
         rows.append(StudyRow(v, vcfg, base.run_dir if same else out_dir / v, identical=same))
     return rows
