@@ -10,7 +10,7 @@ ablate``. It reports the wall time of every stage (from the stages' DONE markers
 instances never seen in training), the GT-NOCS oracle (the same pose fitting fed ground-truth
 coordinates: ~100 means the fitting is right), the mean Chamfer distance, and the ablation table.
 
-``small`` takes about two hours on 2 CPU cores (its ablation about one more). ``--max-minutes``
+``small`` takes about 95 min on 2 CPU cores (its ablation about 70 more). ``--max-minutes``
 stops a config after that long (the run resumes next time); ``--no-ablate`` reports the last
 study of ``runs/<name>-ablate`` if there is one, naming the rows the current config would
 re-train. ``--dry-run`` runs ``ci`` and only the first stage of the others, and writes nothing

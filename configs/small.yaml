@@ -58,9 +58,10 @@ registration:
   # preset also learns a logit scale for A (learn_temperature; docs/networks.md). The last 30 % of
   # the steps run at lr 1e-4: 400 such steps after 4000 at 1e-3 lowered the val NOCS error from 0.100
   # to 0.079 and raised 10deg5cm from 50 % to 58 % (docs/status.md).
-  # Steps: 6800 fit the 2-hour budget with about 27 min spare (measured). The model underfits rather than overfits (the
-  # 3600-step model scored 65 % 10deg5cm on its own training split, 59.5 % on val), so the time
-  # goes to steps; cache_targets drops the frozen first stage's per-step forward (~20 % of a step).
+  # Steps: 6800 fit the 2-hour budget with about 27 min spare (measured). The model underfits
+  # rather than overfits (the 3600-step model scored 65 % 10deg5cm on its own training split,
+  # 59.5 % on val), so the time goes to steps; cache_targets drops the frozen first stage's
+  # per-step forward (~20 % of a step).
   cache_targets: true
   train: {steps: 6800, batch_size: 4, optimizer: adam, lr: 1.0e-3,
           schedule: {kind: step, milestones: [0.0, 0.7], factors: [1.0, 0.1]},
@@ -76,7 +77,7 @@ evaluate:
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]
   # Every row (the base too) trains completion/deformation/registration for a tenth of the steps
-  # above (680 registration steps), so the five rows take about 50 min on 2 cores.
+  # above (680 registration steps); the five rows took 67 min on 2 cores (README).
   train_scale: 0.1
   # The joint baseline trains deformation + registration with one optimiser on the registration's
   # recipe (steps, batch, lr 1e-3 and its decay), not the 300-step deformation one it would inherit.

@@ -132,8 +132,8 @@ def test_shipped_configs_validate(name):
     """Every config in configs/ loads, resolves its categories and passes the pipeline checks."""
     cfg = load_pipeline_config(CI.parent / f"{name}.yaml")
     validate_pipeline(cfg, f"configs/{name}.yaml")
-    for v in cfg.ablate.variants:  # the study's rows are valid configs too
-        validate_pipeline(ablate.variant_config(ablate.scaled_config(cfg), v), f"configs/{name}.yaml")
+    for row in ablate.study_rows(cfg):  # the study's rows are valid configs too
+        validate_pipeline(row.cfg, f"configs/{name}.yaml")
 
 
 def test_misspelled_keys_fail_naming_key_and_file(tmp_path):
