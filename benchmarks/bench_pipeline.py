@@ -77,7 +77,10 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
         rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers)], deadline)
     out: dict[str, Any] = {"config": name, "run_dir": str(run_dir), "exit_code": rc, "wall_s": secs,
                            "timed_out": timed_out, "status": stage_status(run_dir, cfg)}
-    out["stage_s"] = {s: (read_marker(run_dir / s / "DONE.json") or {}).get("seconds") for s in STAGES}
+    done = {s: read_marker(run_dir / s / "DONE.json") or {} for s in STAGES}
+    # every invocation of a stage that was killed (deadline) and resumed counts
+    out["stage_s"] = {s: d.get("seconds_total", d.get("seconds")) for s, d in done.items()}
+    out["stage_threads"] = {s: d.get("threads") for s, d in done.items()}
     m = _json(run_dir / "evaluate" / "metrics.json")
     if m is not None:
         out["metrics"] = {conv: {k: m["mean"][conv][k] for k in HEADLINE} for conv in m["iou_conventions"]}
@@ -119,7 +122,8 @@ def ablation_seconds(abl_dir: Path) -> float:
         for s in STAGES:
             d = run / s
             if d.is_dir() and not d.is_symlink():
-                total += float((read_marker(d / "DONE.json") or {}).get("seconds") or 0.0)
+                m = read_marker(d / "DONE.json") or {}
+                total += float(m.get("seconds_total", m.get("seconds")) or 0.0)
     return total
 
 
@@ -140,6 +144,9 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
                                   + (", stopped by --max-minutes" if r["timed_out"] else "") + ")")
 
     lines.append("| **total** | " + " | ".join(total(r) for r in results) + " |")
+    lines.append("| torch threads | " + " | ".join(
+        "/".join(sorted({str(t) for t in r.get("stage_threads", {}).values() if t is not None})) or "n/a"
+        for r in results) + " |")
     lines += ["", "Accuracy on the `val` split (held-out mesh instances), GT masks, percent:", "",
               "| config | convention | " + " | ".join(HEADLINE) + " | oracle 10deg5cm | CD mean (×10⁻³) |",
               "|---|---|" + "---:|" * (len(HEADLINE) + 2)]

@@ -1,8 +1,13 @@
-"""``drpose-data``: render, inspect and validate synthetic datasets (thin CLI)."""
+"""``drpose-data``: render, inspect and validate synthetic datasets (thin CLI).
+
+An error of the inputs or of the disk (read-only, full, permissions) prints one line
+``error: <path>: <what>`` and exits 2 (``DRPOSE_TRACEBACK=1`` shows the traceback).
+"""
 from __future__ import annotations
 
+import os
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
@@ -15,6 +20,34 @@ app = typer.Typer(help="CAMERA-style synthetic data: render HDF5 shards, inspect
 def _fail(msg: str, code: int = 2):
     typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
+
+
+def _errors() -> tuple[type[BaseException], ...]:
+    """Errors of the inputs (ConfigError is a ValueError) or the disk: one line, no traceback."""
+    from datagen.meshes import BadMeshError
+
+    return (ValueError, OSError, BadMeshError)
+
+
+def _report(e: BaseException):
+    from drpose.utils.errors import error_message
+
+    if os.environ.get("DRPOSE_TRACEBACK"):
+        raise e
+    _fail(error_message(e))
+
+
+def _override(model: Any, key: str, value: Any, option: str, given: Any) -> None:
+    """``model.key = value`` for a command-line ``option``; a value the config model rejects is a
+    ConfigError naming the option (``--frames -3: split 'train': frame count must be >= 0``)."""
+    from pydantic import ValidationError
+
+    from drpose.utils.config import validation_problems
+
+    try:
+        setattr(model, key, value)
+    except ValidationError as e:
+        raise ConfigError("\n".join(f"{option} {given}: {msg}" for _, msg in validation_problems(e))) from None
 
 
 @app.command()
@@ -34,21 +67,20 @@ def render(
     """Render a split into HDF5 shards (deterministic, resumable, partitionable)."""
     from datagen.config import load_data_config
     from datagen.generate import render_split
-    from datagen.meshes import BadMeshError
 
     try:
         cfg = load_data_config(config)
         if platform is not None:
-            cfg.render.platform = platform
+            _override(cfg.render, "platform", platform, "--platform", platform)
         if seed is not None:
-            cfg.seed = seed
+            _override(cfg, "seed", seed, "--seed", seed)
         if frames is not None:
-            cfg.frames = {**cfg.frames, split: frames}
+            _override(cfg, "frames", {**cfg.frames, split: frames}, "--frames", frames)
         summary = render_split(cfg, out, split, shard_index=shard_index, num_shards=num_shards,
                                workers=workers, strict=strict, progress=not quiet,
                                log=lambda m: typer.echo(m, err=True))
-    except (ConfigError, ValueError, FileNotFoundError, BadMeshError) as e:
-        _fail(str(e))
+    except _errors() as e:  # finished shards stay; a rerun resumes after them
+        _report(e)
     fps = summary.frames / summary.seconds if summary.seconds > 0 and summary.shards_written else 0.0
     typer.echo(
         f"{summary.out}: split {summary.split}, {summary.shards_written} shard(s) written, "
@@ -70,8 +102,8 @@ def inspect(
 
     try:
         report = inspect_dataset(root, out=out, max_frames=max_frames)
-    except (FileNotFoundError, ValueError, OSError) as e:
-        _fail(str(e))
+    except _errors() as e:
+        _report(e)
     typer.echo(report.summary())
 
 
@@ -84,8 +116,8 @@ def validate(
 
     try:
         report = validate_dataset(root)
-    except (FileNotFoundError, ValueError, OSError) as e:
-        _fail(str(e))
+    except _errors() as e:
+        _report(e)
     typer.echo(report.summary())
     if not report.ok:
         for line in report.failures[:200]:
@@ -111,8 +143,8 @@ def import_nocs_cmd(
     try:
         summary = import_nocs(root, split, out, trust_pickles=trust_pickles, gt_dir=gt_dir, max_frames=max_frames,
                               overwrite=overwrite, progress=not quiet, log=lambda m: typer.echo(m, err=True))
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        _fail(str(e))
+    except _errors() as e:
+        _report(e)
     typer.echo(summary.summary())
     if summary.frames_converted == 0:
         raise typer.Exit(1)
@@ -131,8 +163,8 @@ def export_nocs_cmd(
     try:
         summary = export_nocs(root, out, overwrite=overwrite, progress=not quiet,
                               log=lambda m: typer.echo(m, err=True))
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        _fail(str(e))
+    except _errors() as e:
+        _report(e)
     typer.echo(summary.summary())
 
 

@@ -21,7 +21,7 @@ from datagen.nocs import handle_pixels, mug_body_radius, nocs_map, visible_pixel
 from datagen.noise import add_depth_noise
 from datagen.scene import ModelGeometry, object_pose_in_camera, sample_scene
 from datagen.shards import (
-    FrameRecord, remove_leftovers, shard_name, write_dataset_index, write_shard,
+    FrameRecord, check_shard_file, remove_leftovers, set_aside, shard_name, write_dataset_index, write_shard,
 )
 
 SPLIT_IDS = {"train": 1, "val": 2, "test": 3}
@@ -137,7 +137,9 @@ class FrameRenderer:
         from datagen.render import SceneRenderer
 
         # torch's OpenMP workers spin after each op and starve llvmpipe's raster threads;
-        # the per-frame tensor work here is small, so one thread is faster overall.
+        # the per-frame tensor work here is small, so one thread is faster overall. close()
+        # restores the caller's count: the training stages of the same process must not inherit it.
+        self._torch_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         self.cfg, self.split = cfg, split
         self.K = intrinsics(cfg)
@@ -231,7 +233,10 @@ class FrameRenderer:
         return digest
 
     def close(self):
+        import torch
+
         self.renderer.close()
+        torch.set_num_threads(self._torch_threads)
 
 
 def _background_files(folder: Path | None) -> list[Path]:
@@ -273,19 +278,47 @@ def _worker_init(cfg_json: str, split: str, models: list[Model], queue, raster_t
     _WORKER["queue"] = queue
 
 
-def _worker_shard(args) -> tuple[int, dict]:
+def _worker_shard(args) -> tuple[int, dict, str]:
+    """Render one shard in a worker: (shard, its step timings, sha256 of the file written)."""
     shard, out = args
     r: FrameRenderer = _WORKER["renderer"]
     q = _WORKER["queue"]
     r.timings = {}
-    r.shard(shard, Path(out), progress=lambda n: q.put(n))
-    return shard, dict(r.timings)
+    digest = r.shard(shard, Path(out), progress=lambda n: q.put(n))
+    return shard, dict(r.timings), digest
+
+
+def _check_existing(out: Path, shards: list[int], cfg: DataConfig, n: int, log) -> dict[int, str]:
+    """Digests of the shards of ``shards`` already in ``out`` that are whole; the rest are set aside.
+
+    A file that exists is not trusted: a truncated copy, a changed byte or a shard of another
+    format version is renamed to ``<name>.bad-<k>`` (one log line) and rendered again.
+    """
+    done: dict[int, str] = {}
+    for i in shards:
+        p = out / shard_name(i)
+        if not p.exists():
+            continue
+        first = i * cfg.frames_per_shard
+        digest, why = check_shard_file(p, first_frame=first, frames=min(cfg.frames_per_shard, n - first))
+        if digest is None:
+            log(f"{p.name}: {why}; moved to {set_aside(p).name}, rendering it again")
+        else:
+            done[i] = digest
+    return done
 
 
 def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_index: int = 0, num_shards: int = 1,
                  workers: int = 1, strict: bool | None = None, progress: bool = True,
                  log=print) -> RenderSummary:
-    """Render (or resume rendering) ``split`` of ``cfg`` into ``out``."""
+    """Render (or resume rendering) ``split`` of ``cfg`` into ``out``.
+
+    On resume each existing shard of this partition must match its sidecar digest and open as a
+    shard of the current format with the expected frames; any other is set aside as
+    ``<name>.bad-<k>`` (one ``log`` line) and rendered again, so the result equals an
+    uninterrupted render. Raises OSError (``filename`` = the shard) when a shard cannot be
+    written, e.g. on a full disk; the shards finished before stay and a rerun resumes.
+    """
     if split not in cfg.frames:
         raise ValueError(f"split '{split}' has no frame count in the config (frames: {cfg.frames})")
     if not 0 <= shard_index < num_shards:
@@ -303,7 +336,8 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
     n = cfg.frames[split]
     n_shards = math.ceil(n / cfg.frames_per_shard)
     mine = [i for i in range(n_shards) if i % num_shards == shard_index]
-    todo = [i for i in mine if not (out / shard_name(i)).exists()]
+    verified = _check_existing(out, mine, cfg, n, log)  # shard -> sha256, of every shard this run vouches for
+    todo = [i for i in mine if i not in verified]
     frames_todo = sum(min(cfg.frames_per_shard, n - i * cfg.frames_per_shard) for i in todo)
     timings: dict[str, float] = {}
 
@@ -322,7 +356,7 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
             r = FrameRenderer(cfg, split, models)
             try:
                 for i in todo:
-                    r.shard(i, out, progress=(lambda k: bar.update(k)) if bar else None)
+                    verified[i] = r.shard(i, out, progress=(lambda k: bar.update(k)) if bar else None)
             finally:
                 r.close()
             timings = r.timings
@@ -338,7 +372,8 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
                 it = iter(pending)
                 while done < len(todo):
                     try:
-                        _, t = it.next(timeout=0.2)
+                        i, t, digest = it.next(timeout=0.2)
+                        verified[i] = digest
                         done += 1
                         for k, v in t.items():
                             timings[k] = timings.get(k, 0.0) + v
@@ -361,6 +396,7 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
         image_size=(cfg.camera.width, cfg.camera.height), num_frames=n, frames_per_shard=cfg.frames_per_shard,
         expected_shards=n_shards, skipped=skipped,
         models={m.key: {"category": m.category, "source": m.source, "split": m.split} for m in models},
+        verified=verified, log=log,
     )
     return RenderSummary(out=out, split=split, frames=n, shards_total=n_shards, shards_written=len(todo),
                          shards_skipped=len(mine) - len(todo), complete=index["complete"],

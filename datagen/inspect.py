@@ -1,6 +1,7 @@
 """``drpose-data inspect``: statistics and picture montages of a rendered dataset.
 
-Statistics come from the per-instance tables of every shard (cheap: no images read);
+Each shard's sha256 is compared with dataset.json's before it is opened, so a changed file
+is named instead of drawn. Statistics come from the per-instance tables of every shard;
 montages are drawn for up to ``max_frames`` frames spread evenly over the dataset, one
 PNG per frame: colour | depth | mask | NOCS | colour with 3D boxes and axes.
 """
@@ -145,7 +146,8 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
         InspectReport with the statistics (also in summary.json) and montage paths.
 
     Raises:
-        DatasetError: dataset.json missing/invalid, or a shard cannot be read (run
+        DatasetError: dataset.json missing/invalid, a shard whose sha256 differs from
+            dataset.json's (checked before it is opened), or a shard that cannot be read (run
             ``drpose-data validate`` for a full diagnosis).
         ValueError: max_frames < 0.
     """
@@ -153,6 +155,7 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
     from PIL import Image
     from tqdm import tqdm
 
+    from drpose.data.format import sha256_file
     from drpose.utils.io import atomic_path, write_json_atomic
 
     root = Path(root)
@@ -178,6 +181,10 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
         for entry in shards:
             name = entry["file"]
             try:
+                # Pictures of a changed file would look plausible: compare the digest first.
+                if sha256_file(root / name) != entry.get("sha256"):
+                    raise DatasetError(f"{root / name}: sha256 does not match dataset.json (the file changed after "
+                                       "it was written); run drpose-data validate and re-render it")
                 with h5py.File(root / name, "r") as h:
                     tab = _read_tables(h)
                     first, n = int(entry["first_frame"]), int(entry["frames"])
@@ -202,13 +209,22 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
                             (int(tab["index"][j]), float(tab["s"][j]), tab["R"][j], tab["t"][j], tab["size"][j])
                             for j in rows
                         ]
-                        nocs = h["nocs"][i].astype(np.float32)
-                        img = frame_montage(h["color"][i], h["depth"][i], h["mask"][i], nocs, K, poses)
+                        px = {}
+                        for key in ("color", "depth", "mask", "nocs"):
+                            try:
+                                px[key] = h[key][i]
+                            except OSError as e:  # format 2: a chunk failed its fletcher32 checksum
+                                raise DatasetError(f"{root / name}: cannot read '{key}' of frame {i} ({e}); run "
+                                                   "drpose-data validate and re-render it") from None
+                        img = frame_montage(px["color"], px["depth"], px["mask"], px["nocs"].astype(np.float32), K,
+                                            poses)
                         path = out / f"frame-{g:06d}.png"
                         with atomic_path(path, suffix=".png") as tmp:
                             Image.fromarray(img).save(tmp, format="PNG")
                         montages.append(path)
                         bar.update(1)
+            except DatasetError:
+                raise
             except (OSError, KeyError, ValueError, IndexError) as e:
                 raise DatasetError(f"{root / name}: cannot read ({type(e).__name__}: {e}); run drpose-data validate") from None
     finally:

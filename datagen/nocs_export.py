@@ -180,7 +180,7 @@ def _export_shard(path: Path, entry: dict, split: str, cam: Path, class_map: dic
                     "mask.png": encode_mask(ours_to_nocs_ids(mask)),
                     "coord.png": encode_coord(f["nocs"][i].astype(np.float32), mask),
                 }
-            except ValueError as e:
+            except (ValueError, OSError) as e:  # OSError: a chunk failed its checksum (format 2)
                 summary.frame_errors.append({"path": where, "reason": str(e)})
                 log(f"not exported: {where}: {e}")
                 continue
@@ -225,14 +225,14 @@ def export_nocs(
         FileNotFoundError / ValueError: not a readable drpose-shards dataset; FileExistsError.
     """
     from datagen.shards import read_dataset_index
-    from datagen.validate import SUPPORTED_FORMAT_VERSIONS
+    from drpose.data.format import FORMAT_NAME, SUPPORTED_FORMAT_VERSIONS
 
     t0 = time.perf_counter()
     log = log or (lambda msg: None)
     dataset_dir, out = Path(dataset_dir), Path(out)
     meta = read_dataset_index(dataset_dir)
-    if meta.get("format") != "drpose-shards" or meta.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
-        raise ValueError(f"{dataset_dir}/dataset.json: not a supported drpose-shards dataset "
+    if meta.get("format") != FORMAT_NAME or meta.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
+        raise ValueError(f"{dataset_dir}/dataset.json: not a supported {FORMAT_NAME} dataset "
                          f"(format {meta.get('format')!r}, version {meta.get('format_version')!r})")
     split = split or meta["split"]
     if not split or "/" in split or split.startswith("."):

@@ -20,7 +20,6 @@ from __future__ import annotations
 import io
 import math
 import os
-import pickle
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from typing import Optional
 import numpy as np
 
 from datagen.config import NOCS_CATEGORIES
+from drpose.utils.safe_pickle import PICKLE_ERRORS, load_restricted
 
 NOCS_CLASSES = NOCS_CATEGORIES  # class_id 1..6: bottle, bowl, camera, can, laptop, mug
 NOCS_SYMMETRIC = ("bottle", "bowl", "can")
@@ -446,23 +446,6 @@ def read_bbox_txt(path: str | Path) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- pickles
 
-# What a NOCS/SPD pickle may reference: numpy arrays and scalars, nothing that runs code.
-_PICKLE_ALLOWED = {
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-    ("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"),
-}  # fmt: skip
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str):
-        if (module, name) not in _PICKLE_ALLOWED:
-            raise pickle.UnpicklingError(f"refers to {module}.{name}, which is not a numpy array type")
-        if module.startswith("numpy.core"):
-            module = module.replace("numpy.core", "numpy._core" if hasattr(np, "_core") else "numpy.core", 1)
-        return super().find_class(module, name)
-
-
 def load_trusted_pickle(path: str | Path, *, trust_pickles: bool):
     """Load a NOCS/SPD pickle (dicts/lists of numpy arrays) only when ``trust_pickles``.
 
@@ -477,11 +460,10 @@ def load_trusted_pickle(path: str | Path, *, trust_pickles: bool):
             "(--trust-pickles) only for files from a source you trust"
         )
     try:
-        with open(path, "rb") as f:
-            return _RestrictedUnpickler(f, encoding="latin1").load()
+        return load_restricted(path)
     except FileNotFoundError:
         raise NocsFormatError(path, "file not found") from None
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as e:
+    except PICKLE_ERRORS as e:
         raise NocsFormatError(path, f"unusable pickle ({type(e).__name__}: {e})") from None
 
 

@@ -555,13 +555,15 @@ def _intrinsics(root: Path, kind: str, sub: str, intrinsics) -> tuple[np.ndarray
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
-    from datagen.shards import SHARD_GLOB, remove_leftovers
+    from datagen.shards import remove_leftovers
+    from drpose.data.format import SHARD_GLOB, sidecar_path
 
     out.mkdir(parents=True, exist_ok=True)
-    existing = sorted(out.glob(SHARD_GLOB)) + [p for p in (out / "dataset.json", out / PROVENANCE_FILE) if p.exists()]
+    shards = sorted(out.glob(SHARD_GLOB))
+    existing = shards + [p for p in (out / "dataset.json", out / PROVENANCE_FILE) if p.exists()]
     if existing and not overwrite:
         raise FileExistsError(f"{out} already holds a dataset ({existing[0].name}); pass overwrite=True to replace it")
-    for p in existing + sorted(out.glob("shard-*.h5.sha256")):
+    for p in existing + [sidecar_path(p) for p in shards]:
         p.unlink(missing_ok=True)
     remove_leftovers(out)
 
@@ -662,6 +664,7 @@ def import_nocs(
     all_models: dict[str, NocsModel] = {}
     image_size: Optional[tuple[int, int]] = None
     n_done, n_shards = 0, 0
+    digests: dict[int, str] = {}  # shard -> sha256 of the bytes written, for dataset.json
     prov_tmp = out / f".tmp-{PROVENANCE_FILE}.{os.getpid()}"
     prov_f = open(prov_tmp, "w")
 
@@ -670,7 +673,7 @@ def import_nocs(
         if not buffer:
             return
         W, H = image_size
-        write_shard(out / shard_name(n_shards), buffer,
+        digests[n_shards] = write_shard(out / shard_name(n_shards), buffer,
                     {k: {"points": m.points, "category": m.category, "source": m.source} for k, m in sorted(used.items())},
                     {"K": K, "width": W, "height": H, "split": our_split, "first_frame": n_shards * frames_per_shard,
                      "source": f"nocs:{split}"})
@@ -756,6 +759,7 @@ def import_nocs(
         num_frames=n_done, frames_per_shard=frames_per_shard, expected_shards=math.ceil(n_done / frames_per_shard),
         skipped=summary.skipped_models,
         models={k: {"category": m.category, "source": m.source, "split": our_split} for k, m in sorted(all_models.items())},
+        verified=digests, log=log,
     )
     summary.frames_converted, summary.shards, summary.models = n_done, n_shards, len(all_models)
     summary.seconds = time.perf_counter() - t_start

@@ -1,26 +1,33 @@
-"""HDF5 shard writing and the dataset index (``dataset.json``). Schema: docs/shard-format.md.
+"""HDF5 shard writing, checking and the dataset index (``dataset.json``). Schema: docs/shard-format.md.
 
-A shard is written under a temporary name and renamed when complete, so a shard file
-that exists is whole; its SHA-256 sits beside it in ``<shard>.sha256``.
+A shard is built in memory, hashed, and written under a temporary name that is renamed when
+complete; its SHA-256 sits beside it in ``<shard>.sha256``. A shard file that exists can still
+be truncated or changed afterwards (a full disk, a copy gone wrong): :func:`check_shard_file`
+tells, and resume sets such a shard aside and renders it again.
 """
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Optional
 
 import h5py
 import numpy as np
 
-from datagen import FORMAT_VERSION, __version__
+from datagen import __version__
+from drpose.data.format import (
+    FORMAT_NAME, FORMAT_VERSION, SHARD_DATASETS, SHARD_GLOB, read_sidecar, sha256_file, shard_name, sidecar_path,
+)
 from drpose.utils.io import atomic_path, write_json_atomic, write_text_atomic
 
-SHARD_GLOB = "shard-*.h5"
-
-
-def shard_name(index: int) -> str:
-    return f"shard-{index:05d}.h5"
+__all__ = [
+    "SHARD_GLOB", "FrameRecord", "shard_name", "build_shard_image", "fill_shard", "write_shard", "check_shard_file",
+    "set_aside", "remove_leftovers", "write_dataset_index", "read_dataset_index",
+]
 
 
 @dataclass
@@ -36,85 +43,216 @@ class FrameRecord:
     instances: list[dict] = field(default_factory=list)  # keys: index category model R t s size handle_visible visible_pixels
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
-
-
 def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
     return (1,) + tuple(shape[1:])  # one frame per chunk: random access per frame
 
 
+_IMAGE_NAMES = itertools.count()
+
+
+def build_shard_image(frames: list[FrameRecord], models: dict[str, dict], attrs: dict) -> bytes:
+    """The bytes of a shard file (format version 2), built in memory.
+
+    Every dataset gets Fletcher-32 chunk checksums. Building in memory (HDF5 core driver, no
+    backing store) keeps HDF5 away from the disk: a full disk then fails in plain Python I/O,
+    not inside the library (which crashed there). The image is byte-identical to the same
+    file written by HDF5 to disk.
+    """
+    # The name only labels the in-memory file; unique so HDF5 never sees two open files as one.
+    # block_size: the buffer grows in 16 MiB steps (HDF5's default 64 KiB makes many reallocs).
+    f = h5py.File(f"drpose-shard-{os.getpid()}-{next(_IMAGE_NAMES)}.h5", "w", driver="core", backing_store=False,
+                  block_size=16 << 20, track_order=True)
+    try:
+        fill_shard(f, frames, models, attrs)
+        f.flush()
+        return f.id.get_file_image()
+    finally:
+        f.close()
+
+
+def fill_shard(f: h5py.File, frames: list[FrameRecord], models: dict[str, dict], attrs: dict) -> None:
+    """Write a shard's attributes and datasets into the open, empty file ``f`` (``track_order=True``)."""
+    n = len(frames)
+    for k, v in attrs.items():
+        f.attrs[k] = v
+    f.attrs["format_version"] = FORMAT_VERSION
+    f.attrs["num_frames"] = n
+    f.attrs["depth_unit"] = 0.001
+
+    def stack(name, arrs, dtype):
+        a = np.stack(arrs).astype(dtype, copy=False)
+        f.create_dataset(name, data=a, chunks=_chunks(a.shape), compression="lzf", shuffle=a.itemsize > 1,
+                         fletcher32=True)
+
+    stack("color", [fr.color for fr in frames], np.uint8)
+    stack("depth", [fr.depth_mm for fr in frames], np.uint16)
+    stack("mask", [fr.mask for fr in frames], np.uint8)
+    stack("nocs", [fr.nocs for fr in frames], np.float16)
+    _small(f, "frame_index", np.array([fr.frame_index for fr in frames], np.int64))
+    _small(f, "camera_pose", np.stack([fr.camera_pose for fr in frames]).astype(np.float64))
+
+    rows = [(i, inst) for i, fr in enumerate(frames) for inst in fr.instances]
+    g = f.create_group("instances")
+    col = lambda key, dtype, shape=(): np.array(  # noqa: E731
+        [r[1][key] for r in rows], dtype=dtype).reshape((len(rows),) + shape)
+    _small(g, "frame", np.array([r[0] for r in rows], np.int32))
+    _small(g, "index", col("index", np.uint8))
+    _small(g, "category", col("category", np.int32))
+    _string_dataset(g, "model", [r[1]["model"] for r in rows])
+    _small(g, "R", col("R", np.float64, (3, 3)))
+    _small(g, "t", col("t", np.float64, (3,)))
+    _small(g, "s", col("s", np.float64))
+    _small(g, "size", col("size", np.float64, (3,)))
+    _small(g, "handle_visible", col("handle_visible", bool))
+    _small(g, "visible_pixels", col("visible_pixels", np.int32))
+
+    mg = f.create_group("models")
+    for key in sorted(models):
+        m = models[key]
+        d = mg.create_group(key)
+        _small(d, "points", np.asarray(m["points"], np.float32))
+        d.attrs["category"] = m["category"]
+        d.attrs["source"] = m["source"]
+
+
+def _one_chunk(shape: tuple[int, ...]) -> tuple[int, ...] | bool:
+    # Checksums need a chunked layout. One chunk holding the whole (small) dataset: h5py's
+    # guessed chunks can overhang the data (2048x3 points got 1024x2 chunks, a third padding).
+    # An empty dataset (no instances) cannot have a chunk larger than itself: h5py guesses one.
+    return tuple(shape) if all(shape) else True
+
+
+def _small(g: h5py.Group, name: str, a: np.ndarray) -> None:
+    """A small dataset: uncompressed, one chunk, with a Fletcher-32 checksum."""
+    g.create_dataset(name, data=a, chunks=_one_chunk(a.shape), fletcher32=True)
+
+
+def _string_dataset(g: h5py.Group, name: str, values: list[str]) -> None:
+    """(M,) fixed-length UTF-8 strings with checksums (HDF5 cannot filter variable-length ones)."""
+    raw = [v.encode("utf-8") for v in values]
+    width = max([len(b) for b in raw] + [1])
+    ds = g.create_dataset(name, shape=(len(raw),), dtype=h5py.string_dtype("utf-8", width),
+                          chunks=_one_chunk((len(raw),)), fletcher32=True)
+    if raw:  # h5py has no numpy-bytes -> UTF-8 conversion: write the bytes with the file's own type
+        ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, np.array(raw, dtype=f"S{width}"), mtype=ds.id.get_type())
+
+
 def write_shard(path: Path, frames: list[FrameRecord], models: dict[str, dict], attrs: dict) -> str:
-    """Write a shard atomically; returns its SHA-256 (also stored in ``<path>.sha256``).
+    """Write a shard atomically; returns the SHA-256 of the bytes written (also in ``<path>.sha256``).
 
     models: key -> {"points": (P,3) float32, "category": str, "source": str}.
     attrs: shard attributes (K, width, height, split, first_frame ...).
+
+    Raises:
+        OSError: the disk is full or not writable (``errno`` kept, ``filename`` = the file). No
+            partial file is left behind and shards already written are untouched.
     """
-    n = len(frames)
-    with atomic_path(path, suffix=".h5") as tmp:
-        with h5py.File(tmp, "w", track_order=True) as f:
-            for k, v in attrs.items():
-                f.attrs[k] = v
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["num_frames"] = n
-            f.attrs["depth_unit"] = 0.001
-
-            def stack(name, arrs, dtype):
-                a = np.stack(arrs).astype(dtype, copy=False)
-                f.create_dataset(name, data=a, chunks=_chunks(a.shape), compression="lzf", shuffle=a.itemsize > 1)
-
-            stack("color", [fr.color for fr in frames], np.uint8)
-            stack("depth", [fr.depth_mm for fr in frames], np.uint16)
-            stack("mask", [fr.mask for fr in frames], np.uint8)
-            stack("nocs", [fr.nocs for fr in frames], np.float16)
-            f.create_dataset("frame_index", data=np.array([fr.frame_index for fr in frames], np.int64))
-            f.create_dataset("camera_pose", data=np.stack([fr.camera_pose for fr in frames]).astype(np.float64))
-
-            rows = [(i, inst) for i, fr in enumerate(frames) for inst in fr.instances]
-            g = f.create_group("instances")
-            col = lambda key, dtype, shape=(): np.array(  # noqa: E731
-                [r[1][key] for r in rows], dtype=dtype).reshape((len(rows),) + shape)
-            g.create_dataset("frame", data=np.array([r[0] for r in rows], np.int32))
-            g.create_dataset("index", data=col("index", np.uint8))
-            g.create_dataset("category", data=col("category", np.int32))
-            g.create_dataset("model", data=np.array([r[1]["model"] for r in rows], dtype=object),
-                             dtype=h5py.string_dtype("utf-8"))
-            g.create_dataset("R", data=col("R", np.float64, (3, 3)))
-            g.create_dataset("t", data=col("t", np.float64, (3,)))
-            g.create_dataset("s", data=col("s", np.float64))
-            g.create_dataset("size", data=col("size", np.float64, (3,)))
-            g.create_dataset("handle_visible", data=col("handle_visible", bool))
-            g.create_dataset("visible_pixels", data=col("visible_pixels", np.int32))
-
-            mg = f.create_group("models")
-            for key in sorted(models):
-                m = models[key]
-                d = mg.create_group(key)
-                d.create_dataset("points", data=np.asarray(m["points"], np.float32))
-                d.attrs["category"] = m["category"]
-                d.attrs["source"] = m["source"]
-        digest = sha256_file(tmp)
-    write_text_atomic(Path(str(path) + ".sha256"), digest + "\n")
+    path = Path(path)
+    image = build_shard_image(frames, models, attrs)
+    digest = hashlib.sha256(image).hexdigest()
+    side = sidecar_path(path)
+    try:
+        # A sidecar of an earlier file of this name must not outlive the shard it describes.
+        side.unlink(missing_ok=True)
+        with atomic_path(path, suffix=".h5") as tmp:
+            _write_all(tmp, image)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+    try:
+        write_text_atomic(side, digest + "\n")
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(side)) from None
     return digest
 
 
-def shard_checksum(path: Path) -> str:
-    """The shard's SHA-256, from its sidecar when present (else computed and cached)."""
-    side = Path(str(path) + ".sha256")
-    if side.exists():
-        text = side.read_text().strip()
-        if len(text) == 64:
-            return text
+def _write_all(path: Path, data: bytes) -> None:
+    """Write ``data`` into the existing file ``path`` with plain ``os.write`` calls (short writes continued)."""
+    fd = os.open(path, os.O_WRONLY | os.O_TRUNC)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
+def _structure_problem(path: Path, first_frame: Optional[int], frames: Optional[int], full: bool) -> Optional[str]:
+    """Why ``path`` is not a current-version shard with these frames (None: it is one).
+
+    full: also read every dataset, so Fletcher-32 checks each chunk (decompresses the shard).
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            version = f.attrs.get("format_version")
+            if version != FORMAT_VERSION:
+                shown = version.tolist() if isinstance(version, np.generic) else version  # 1, not np.int64(1)
+                return f"format_version {shown!r}, this generator writes {FORMAT_VERSION}"
+            for key in SHARD_DATASETS:
+                if key not in f:
+                    return f"missing dataset '{key}'"
+            n, listed = f["depth"].shape[0], int(f.attrs.get("num_frames", -1))
+            if listed != n:
+                return f"holds {n} frames, its num_frames attribute says {listed}"
+            if frames is not None and n != frames:
+                return f"holds {n} frames, expected {frames}"
+            if first_frame is not None and int(f.attrs.get("first_frame", -1)) != first_frame:
+                return f"first_frame {f.attrs.get('first_frame')!r}, expected {first_frame}"
+            if full:
+                bad: list[str] = []
+
+                def read(name, obj):
+                    if isinstance(obj, h5py.Dataset) and not bad:
+                        try:
+                            obj[()]
+                        except OSError as e:
+                            bad.append(f"'{name}' unreadable ({e})")
+
+                f.visititems(read)
+                if bad:
+                    return bad[0]
+    except Exception as e:  # truncated or garbage files raise assorted h5py errors
+        return f"cannot be read as HDF5 ({type(e).__name__}: {e})"
+    return None
+
+
+def check_shard_file(path: Path, *, first_frame: Optional[int] = None,
+                     frames: Optional[int] = None) -> tuple[Optional[str], str]:
+    """Whether an existing shard is the whole file its writer wrote: ``(sha256, "")`` or ``(None, why)``.
+
+    With a sidecar the file's digest must equal it (the file is not opened when it does not:
+    HDF5 can crash on arbitrary corruption), and the file must be a current-version shard with
+    the expected frames. Without a readable sidecar the file must open and every chunk must pass
+    its checksum; then its digest is computed and the sidecar rewritten.
+    """
+    path = Path(path)
+    want = read_sidecar(path)
+    if want is not None:
+        try:
+            digest = sha256_file(path)
+        except OSError as e:
+            return None, f"cannot be read ({e.strerror or e})"
+        if digest != want:
+            return None, f"sha256 differs from {sidecar_path(path).name} (truncated or changed after writing)"
+        why = _structure_problem(path, first_frame, frames, full=False)
+        return (None, why) if why else (digest, "")
+    why = _structure_problem(path, first_frame, frames, full=True)
+    if why:
+        return None, why + f" (and no valid {sidecar_path(path).name})"
     digest = sha256_file(path)
-    write_text_atomic(side, digest + "\n")
-    return digest
+    write_text_atomic(sidecar_path(path), digest + "\n")
+    return digest, ""
+
+
+def set_aside(path: Path) -> Path:
+    """Rename a damaged shard to ``<name>.bad-<n>`` (outside the shard glob) and drop its sidecar."""
+    path = Path(path)
+    for n in itertools.count(1):
+        dest = path.with_name(f"{path.name}.bad-{n}")
+        if not dest.exists():
+            break
+    os.replace(path, dest)
+    sidecar_path(path).unlink(missing_ok=True)
+    return dest
 
 
 def remove_leftovers(root: Path) -> list[Path]:
@@ -128,17 +266,29 @@ def remove_leftovers(root: Path) -> list[Path]:
 
 def write_dataset_index(root: Path, *, split: str, seed: int, config: dict, categories: list[dict],
                         K: np.ndarray, image_size: tuple[int, int], num_frames: int, frames_per_shard: int,
-                        expected_shards: int, skipped: list[dict], models: dict[str, dict]) -> dict:
-    """(Re)write dataset.json from the shards present in ``root``. Returns the index."""
+                        expected_shards: int, skipped: list[dict], models: dict[str, dict],
+                        verified: Optional[dict[int, str]] = None, log: Callable[[str], None] = print) -> dict:
+    """(Re)write dataset.json from the shards present in ``root``. Returns the index.
+
+    verified: shard number -> sha256 of shards this run wrote or checked. Every other shard
+    present (e.g. another partition's) is checked here with :func:`check_shard_file`; one that
+    fails is left out of the index (one ``log`` line) and the index is not complete.
+    """
+    verified = verified or {}
     shards = []
     for i in range(expected_shards):
         p = root / shard_name(i)
-        if p.exists():
-            first = i * frames_per_shard
-            shards.append({"file": p.name, "first_frame": first,
-                           "frames": min(frames_per_shard, num_frames - first), "sha256": shard_checksum(p)})
+        first = i * frames_per_shard
+        frames = min(frames_per_shard, num_frames - first)
+        digest = verified.get(i)
+        if digest is None and p.exists():
+            digest, why = check_shard_file(p, first_frame=first, frames=frames)
+            if digest is None:
+                log(f"{p.name}: {why}; not listed in dataset.json (resuming its partition renders it again)")
+        if digest is not None:
+            shards.append({"file": p.name, "first_frame": first, "frames": frames, "sha256": digest})
     index = {
-        "format": "drpose-shards",
+        "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "generator": f"drpose-data {__version__}",
         "split": split,

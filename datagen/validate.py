@@ -4,8 +4,9 @@ Three layers, each reported as plain failure lines that name shard, frame and in
 
 1. Files: ``dataset.json`` parses and has the documented keys; every listed shard exists
    and matches its sha256; no unlisted ``shard-*.h5`` lies beside them.
-2. Structure (every shard): attributes, required keys with their shapes and dtypes, and
-   the per-instance tables (ids in range, models present, rotations orthonormal, ...).
+2. Structure (every shard): attributes, required keys with their shapes and dtypes (from
+   format version 2 each with fletcher32 chunk checksums), and the per-instance tables (ids
+   in range, models present, rotations orthonormal, ...).
 3. Content (every frame, or those picked by ``frames``): mask => depth, NOCS zero outside
    the mask and inside [-0.5, 0.5], ``visible_pixels`` equals the mask count, and three
    geometric checks per instance:
@@ -26,7 +27,6 @@ CLI turns a non-empty list into a non-zero exit). Bad *arguments* (a malformed
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
@@ -37,9 +37,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-SUPPORTED_FORMAT_VERSIONS = (1,)
-FORMAT_NAME = "drpose-shards"
-SHARD_RE = re.compile(r"^shard-\d{5,}\.h5$")
+from drpose.data.format import (  # noqa: F401  (re-exported: the names validate has always had)
+    CHECKSUM_VERSION, FORMAT_NAME, SHARD_GLOB, SHARD_RE, SUPPORTED_FORMAT_VERSIONS, sha256_file, sidecar_path,
+)
+
 MIN_MODEL_POINTS = 2048
 
 __all__ = [
@@ -146,15 +147,6 @@ class ValidationReport:
 
 
 # ----------------------------------------------------------------------- manifest
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, streamed in ``chunk``-byte reads."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def load_manifest(root: Path) -> dict[str, Any]:
     """Read ``root/dataset.json``.
 
@@ -645,6 +637,17 @@ def _check_structure(h, name: str, entry: dict, meta: dict, rep: ValidationRepor
         if not _attr_equal(got, want):
             shown = got.tolist() if isinstance(got, np.generic | np.ndarray) else got
             rep.fail(f"{name}: attribute {key} = {shown!r}, expected {want!r} (from dataset.json)")
+    if _is_int(meta["format_version"]) and meta["format_version"] >= CHECKSUM_VERSION:
+        unchecked: list[str] = []
+
+        def no_checksum(key, obj) -> None:  # visititems stops at the first non-None return
+            if isinstance(obj, h5py.Dataset) and not obj.fletcher32:
+                unchecked.append(key)
+
+        h.visititems(no_checksum)
+        if unchecked:
+            rep.fail(f"{name}: format_version {meta['format_version']} needs fletcher32 chunk checksums on every "
+                     f"dataset; {len(unchecked)} have none, e.g. '{unchecked[0]}'")
     K = None
     try:
         K = np.asarray(attrs["K"], np.float64)
@@ -838,7 +841,7 @@ def validate_dataset(
         )
 
     listed = {s["file"] for s in shards}
-    for p in sorted(root.glob("shard-*.h5")):
+    for p in sorted(root.glob(SHARD_GLOB)):
         if p.name not in listed:
             rep.fail(f"{p.name}: shard file not listed in dataset.json")
     tmp = sorted(p.name for p in root.glob(".tmp-*"))
@@ -862,7 +865,7 @@ def validate_dataset(
             except OSError as e:
                 rep.fail(f"{name}: cannot read: {e}")
                 continue
-            side = path.with_name(path.name + ".sha256")  # the writer's cache of the digest
+            side = sidecar_path(path)  # the writer's record of the digest
             if side.is_file():
                 try:
                     side_digest = side.read_text().strip()

@@ -57,6 +57,7 @@ from drpose.models import (
 )
 from drpose.models.points import denormalize_points, normalize_points
 from drpose.models.prior import PriorsFileError, load_priors
+from drpose.utils.errors import strip_torch_advice
 
 __all__ = [
     "InstanceResult",
@@ -319,8 +320,8 @@ class PoseEstimator:
         dev = resolve_device(device)
         try:
             priors, categories = load_priors(run / "prior" / "priors.pt")
-        except PriorsFileError as e:
-            raise EstimatorInputError(str(e)) from None
+        except PriorsFileError as e:  # without torch's weights_only advice (wrong for a corrupt file)
+            raise EstimatorInputError(strip_torch_advice(str(e))) from None
         deformation, dckpt = build_from_checkpoint(run / "deformation" / "model.pt", MODEL_REGISTRY, dev,
                                                    kind="deformation")
         registration, rckpt = build_from_checkpoint(run / "registration" / "model.pt", MODEL_REGISTRY, dev,

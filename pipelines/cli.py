@@ -4,7 +4,8 @@ Run commands (``all``, ``data``, ``prior``, ``completion``, ``deformation``, ``r
 ``evaluate --config/--run``) take the run from ``--config X`` (``runs/<name>/``) or ``--run RUN``
 (a run folder or a name under ``--runs-root``, using its recorded ``config.yaml``), skip what is
 done, and accept ``--force STAGE`` (repeatable; ``all`` = every stage). Under torchrun the
-process group is started first (docs/pipeline.md).
+process group is started first (docs/pipeline.md). An error of the inputs or of the disk
+(read-only, full, permissions) prints one line ``error: <path>: <what>`` and exits 2.
 """
 from __future__ import annotations
 
@@ -40,12 +41,23 @@ def _fail(msg: str, code: int = 2):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    """Errors caused by the inputs (config, data, checkpoints): reported without a traceback."""
+    """Errors caused by the inputs (config, data, checkpoints) or the disk (read-only, full,
+    permissions: any OSError): reported as one line without a traceback."""
+    from datagen.meshes import BadMeshError
     from pipelines.runner import RunnerError
     from pipelines.stages import StageError
     from pipelines.training import NonFiniteLossError
 
-    return (ValueError, FileNotFoundError, RunnerError, StageError, NonFiniteLossError)
+    return (ValueError, OSError, RunnerError, StageError, NonFiniteLossError, BadMeshError)
+
+
+def _report(e: BaseException):
+    """``error: <path>: <what>`` and exit 2 (``DRPOSE_TRACEBACK=1``: the traceback instead)."""
+    from drpose.utils.errors import error_message
+
+    if os.environ.get("DRPOSE_TRACEBACK"):
+        raise e
+    _fail(error_message(e))
 
 
 @contextmanager
@@ -62,9 +74,7 @@ def _distributed_job(device: str):
     except typer.Exit:
         raise
     except _user_errors() as e:
-        if os.environ.get("DRPOSE_TRACEBACK"):
-            raise
-        _fail(str(e))
+        _report(e)
     finally:
         cleanup_distributed()
 
@@ -109,7 +119,7 @@ def _run(stages: list[str], config: Optional[Path], run: Optional[str], force: O
     try:
         cfg, run_dir, _ = _load_run(config, run, runs_root)
     except _user_errors() as e:
-        _fail(str(e))
+        _report(e)
     with _distributed_job(cfg.device) as main:
         res = run_stages(cfg, run_dir, STAGES if stages == ["all"] else stages, _force_list(force),
                          registry=build_registry(workers=workers, progress=progress),
@@ -193,8 +203,8 @@ def evaluate(
     iou_conventions: str = typer.Option("legacy,correct", help="IoU conventions: legacy, correct, oriented (slow)."),
     pickles: Optional[Path] = typer.Option(None, "--pickles", help="Folder of NOCS/SPD results_*.pkl instead of "
                                            "--predictions (needs --trust-pickles)."),
-    trust_pickles: bool = typer.Option(False, "--trust-pickles", help="Allow unpickling --pickles files "
-                                       "(pickle can run arbitrary code)."),
+    trust_pickles: bool = typer.Option(False, "--trust-pickles", help="Allow reading --pickles files (only "
+                                       "numpy arrays and scalars are unpickled; a file never runs code)."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write AP-curve PNGs."),
     full_pose_grid: bool = typer.Option(False, help="Also compute and store pose AP on the full degree x cm grid."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Run the evaluate stage of this pipeline "
@@ -222,15 +232,21 @@ def evaluate(
     if out is None:
         _fail("evaluate: --out DIR is required with --predictions / --pickles")
 
-    from drpose.eval.predictions import UntrustedPickleError
     from pipelines.evaluate import run_evaluate
 
     try:
         m = run_evaluate(predictions, out, _names(categories), _names(symmetric), tuple(_names(iou_conventions) or ()),
                          handle_symmetric=_names(handle_symmetric), pickles=pickles, trust_pickles=trust_pickles,
                          plots=plots, full_pose_grid=full_pose_grid)
-    except (ValueError, UntrustedPickleError) as e:
-        _fail(str(e))
+    except _user_errors() as e:  # UntrustedPickleError is a PermissionError
+        _report(e)
+    # Still exit 0: the input is valid (e.g. a detector that saw no frame) and the n/a
+    # metrics.json was written; the warning says why every number is n/a.
+    if not m.get("num_frames"):
+        typer.echo(f"warning: {predictions or pickles}: no predictions; every metric is n/a", err=True)
+    elif all(v is None for conv in m["iou_conventions"] for v in m["mean"][conv].values()):
+        typer.echo(f"warning: {predictions or pickles}: no ground-truth instance of the categories; every metric "
+                   "is n/a", err=True)
     for conv in m["iou_conventions"]:
         vals = "  ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}" for k, v in m["mean"][conv].items())
         typer.echo(f"{conv:>8}: {vals}")
@@ -253,7 +269,7 @@ def status(
     except typer.Exit:
         raise
     except _user_errors() as e:
-        _fail(str(e))
+        _report(e)
     typer.echo(f"{run_dir} ({cfg.name})")
     for s in STAGES:
         extra = ""
@@ -275,7 +291,7 @@ def _checkpoint_step(path: Path) -> Optional[int]:
         from pipelines.training import load_training_checkpoint
 
         return int(load_training_checkpoint(path)["state"]["step"])
-    except (ValueError, KeyError, FileNotFoundError):
+    except (ValueError, KeyError, OSError):
         return None
 
 
@@ -293,7 +309,7 @@ def ablate(
     try:
         cfg, _, _ = _load_run(config, None, runs_root)
     except _user_errors() as e:
-        _fail(str(e))
+        _report(e)
     with _distributed_job(cfg.device) as main:
         run_ablation(cfg, runs_root, _names(variants), workers=workers, progress=progress,
                      echo=typer.echo if main else None)
@@ -327,7 +343,7 @@ def predict(
         res = predict_frame(run_dir, depth, masks, _names(categories) or [], color, intrinsics, depth_scale, out, png,
                             device=device)
     except _user_errors() as e:
-        _fail(str(e))
+        _report(e)
     for inst in res.get("instances", []):
         t = inst.get("t") or [None] * 3
         pos = ", ".join("n/a" if v is None else f"{v:.3f}" for v in t)

@@ -6,6 +6,7 @@ one exists (see docs/pipeline.md for the table and what is ours).
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
 
@@ -31,6 +32,7 @@ __all__ = [
     "load_pipeline_config",
     "resolve_config_paths",
     "resolve_device",
+    "resolve_threads",
     "lr_factor",
 ]
 
@@ -228,6 +230,13 @@ class PipelineConfig(StrictModel):
     name: str = Field(..., min_length=1, pattern=r"^[A-Za-z0-9._-]+$")  # run directory name
     seed: int = Field(0, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    # torch intra-op threads of every stage (pipelines.runner sets them before each stage and
+    # records them in its DONE.json); 0: all usable cores, shared among torchrun's local ranks.
+    # Not part of any stage hash, but float results depend on it: resume with the same value.
+    threads: int = Field(0, ge=0)
+    # Check each shard's SHA-256 against dataset.json the first time a process of the run opens
+    # its split (docs/pipeline.md); false skips the check for datasets too large to hash.
+    verify_shards: bool = True
     data: DataConfig = Field(default_factory=DataConfig)
     prior: PriorStage = Field(default_factory=PriorStage)
     completion: CompletionStage = Field(default_factory=CompletionStage)
@@ -290,3 +299,15 @@ def resolve_device(spec: str) -> torch.device:
     if spec not in ("cpu", "cuda"):
         raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {spec!r}")
     return torch.device(spec)
+
+
+def resolve_threads(threads: int) -> int:
+    """torch intra-op threads for one process: ``threads``, or for 0 the cores this process may
+    use divided among torchrun's local ranks (``LOCAL_WORLD_SIZE``), at least 1."""
+    if threads > 0:
+        return threads
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(int(os.environ.get("LOCAL_WORLD_SIZE", "1")), 1))

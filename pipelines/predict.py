@@ -130,17 +130,16 @@ def parse_intrinsics(value: str | Sequence[Sequence[float]] | np.ndarray) -> np.
 
 def _run_config(run_dir: str | Path) -> Any:
     """The run's validated ``config.yaml`` (PipelineConfig), or None when the run has none."""
-    import yaml
-
+    from drpose.utils.config import ConfigError, read_yaml, validate_config
     from pipelines.config import PipelineConfig
 
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
         return None
-    try:
-        return PipelineConfig.model_validate(yaml.safe_load(path.read_text()))
-    except Exception as e:  # noqa: BLE001
-        raise PredictInputError(f"{path}: cannot read the run config ({type(e).__name__}: {e})") from None
+    try:  # errors name the file and the key, one line each
+        return validate_config(PipelineConfig, read_yaml(path), str(path))
+    except ConfigError as e:
+        raise PredictInputError(str(e)) from None
 
 
 def _intrinsics_of(run_cfg: Any, run_dir: str | Path) -> np.ndarray:

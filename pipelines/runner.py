@@ -5,11 +5,20 @@
 of the input hashes of the stages it depends on, so any upstream config change makes every
 downstream stage stale. Markers inside a stage folder:
 
-* ``STARTED.json`` — written when the stage starts: input hash and the upstream run ids.
+* ``STARTED.json`` — written when the stage starts: input hash, the upstream run ids, the
+  torch thread count, and ``invocations`` (start time and seconds of each earlier invocation
+  of a resumed stage).
 * ``DONE.json`` — written only after the stage body returned: ``{stage, hash, run_id,
-  started_at, finished_at, seconds, summary, upstream}``. ``upstream`` maps each dependency to
-  the ``run_id`` of the marker it was built on, so re-running an upstream stage (``--force``)
-  also makes its dependants stale even when no config changed.
+  started_at, finished_at, seconds, seconds_total, invocations, threads, summary, upstream}``.
+  ``seconds`` is the last invocation's, ``seconds_total`` the sum over all invocations (a
+  killed one counts up to its last write in the stage folder). ``upstream`` maps each
+  dependency to the ``run_id`` of the marker it was built on, so re-running an upstream stage
+  (``--force``) also makes its dependants stale even when no config changed.
+
+Before each stage body the runner sets torch's intra-op thread count from the config's
+``threads`` (:func:`pipelines.config.resolve_threads`) — the one place that decides it — so a
+stage computes the same floats whether it runs after the data stage in one ``all`` process or
+alone after a restart; the caller's count is restored when :func:`run_stages` returns.
 
 The bodies of the stages live elsewhere and are passed in as a registry
 ``{stage: callable(StageContext) -> dict | None}``; the returned dict is the marker's summary.
@@ -17,6 +26,7 @@ The bodies of the stages live elsewhere and are passed in as a registry
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 import uuid
@@ -30,7 +40,7 @@ import yaml
 
 from drpose.utils.config import config_hash
 from drpose.utils.io import write_json_atomic, write_text_atomic
-from pipelines.config import PipelineConfig, resolve_device
+from pipelines.config import PipelineConfig, resolve_device, resolve_threads
 
 __all__ = [
     "STAGES",
@@ -297,12 +307,32 @@ def _move_aside(stage_dir: Path) -> Optional[Path]:
 
 
 def _device_for(cfg: PipelineConfig) -> torch.device:
-    import os
-
     dev = resolve_device(cfg.device)
     if dev.type == "cuda" and "LOCAL_RANK" in os.environ:
         return torch.device("cuda", int(os.environ["LOCAL_RANK"]))
     return dev
+
+
+def _last_write(stage_dir: Path) -> Optional[float]:
+    """The newest modification time (unix s) of anything in ``stage_dir``, or None."""
+    times = [p.stat().st_mtime for p in stage_dir.rglob("*") if p.is_file()] if stage_dir.is_dir() else []
+    return max(times) if times else None
+
+
+def _earlier_invocations(started: Optional[dict], stage_dir: Path) -> list[dict]:
+    """``{started_at, seconds}`` of every earlier invocation of a stage being resumed.
+
+    An invocation that failed recorded its seconds; one that was killed is counted from its
+    start to the last write in the stage folder (its checkpoint or log line).
+    """
+    if not started:
+        return []
+    runs = [dict(r) for r in started.get("invocations", []) if isinstance(r, dict)]
+    last = {"started_at": started.get("started_at"), "seconds": started.get("seconds")}
+    if last["seconds"] is None:
+        t0, t1 = started.get("started_unix"), _last_write(stage_dir)
+        last["seconds"] = round(max(t1 - t0, 0.0), 3) if isinstance(t0, (int, float)) and t1 else 0.0
+    return runs + [last]
 
 
 def run_stages(
@@ -349,58 +379,81 @@ def run_stages(
 
     hashes = stage_hashes(cfg)
     result: dict[str, str] = {}
-    for s in order:
-        _barrier()  # every rank decides on the same state of the markers
-        status = stage_status(run_dir, cfg)
-        if status[s] == "done" and s not in force:
-            result[s] = "skipped"
-            if echo:
-                echo(f"[{s}] done (inputs unchanged), skipped")
-            continue
-        if s not in registry:
-            raise RunnerError(f"no implementation registered for stage '{s}'")
-        for dep in DEPENDENCIES[s]:
-            if status[dep] != "done":
-                raise RunnerError(f"stage '{s}' needs '{dep}', which is {status[dep]}: "
-                                  f"run '{dep}' first (or run all stages)")
-        stage_dir = run_dir / s
-        fresh = s in force or status[s] == "stale"
-        if status[s] == "missing":
-            started = read_marker(stage_dir / STARTED)
-            fresh = started is not None and started.get("hash") != hashes[s]
-        resume = status[s] == "partial" and not fresh
-        markers = {d: read_marker(run_dir / d / DONE) or {} for d in DEPENDENCIES[s]}
-        upstream = {d: m.get("run_id") for d, m in markers.items()}
-        started_at = _now()
-        if main:
-            if fresh:
-                _move_aside(stage_dir)
-            stage_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(stage_dir / STARTED, {"stage": s, "hash": hashes[s], "started_at": started_at,
-                                                    "upstream": upstream,
-                                                    "section": getattr(cfg, s).model_dump(mode="json")})
-        _barrier()
-        log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None)
-        ctx = StageContext(stage=s, run_dir=run_dir, stage_dir=stage_dir, cfg=cfg, device=device, log=log,
-                           inputs={u: run_dir / u for u in upstream_of(s)}, resume=resume, rank=rank)
-        log("start", hash=hashes[s], resume=resume, fresh=fresh)
-        t0 = time.perf_counter()
-        try:
-            summary = registry[s](ctx)
-        except BaseException as e:
-            log("failed", error=f"{type(e).__name__}: {e}", seconds=time.perf_counter() - t0)
-            raise
-        seconds = time.perf_counter() - t0
-        if summary is not None and not isinstance(summary, Mapping):
-            raise RunnerError(f"stage '{s}' returned {type(summary).__name__}; expected a dict summary or None")
-        summary = json.loads(json.dumps(dict(summary or {}), default=_jsonable))
-        _barrier()
-        if main:
-            write_json_atomic(stage_dir / DONE, {
-                "stage": s, "hash": hashes[s], "run_id": uuid.uuid4().hex, "started_at": started_at,
-                "finished_at": _now(), "seconds": round(seconds, 3), "summary": summary, "upstream": upstream,
-            })
-        log("done", seconds=seconds)
-        result[s] = "ran"
+    threads, caller_threads = resolve_threads(cfg.threads), torch.get_num_threads()
+    try:
+        for s in order:
+            ran = _run_one(s, cfg, run_dir, registry, force, hashes, threads, rank, main, device, echo)
+            result[s] = "ran" if ran else "skipped"
+    finally:
+        torch.set_num_threads(caller_threads)
     _barrier()
     return result
+
+
+def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, StageFn], force: set[str],
+             hashes: dict[str, str], threads: int, rank: int, main: bool, device: torch.device,
+             echo: Optional[Callable[[str], None]]) -> bool:
+    """Run stage ``s`` unless it is done (then False); see :func:`run_stages`."""
+    _barrier()  # every rank decides on the same state of the markers
+    status = stage_status(run_dir, cfg)
+    if status[s] == "done" and s not in force:
+        if echo:
+            echo(f"[{s}] done (inputs unchanged), skipped")
+        return False
+    if s not in registry:
+        raise RunnerError(f"no implementation registered for stage '{s}'")
+    for dep in DEPENDENCIES[s]:
+        if status[dep] != "done":
+            raise RunnerError(f"stage '{s}' needs '{dep}', which is {status[dep]}: "
+                              f"run '{dep}' first (or run all stages)")
+    stage_dir = run_dir / s
+    fresh = s in force or status[s] == "stale"
+    if status[s] == "missing":
+        started = read_marker(stage_dir / STARTED)
+        fresh = started is not None and started.get("hash") != hashes[s]
+    resume = status[s] == "partial" and not fresh
+    markers = {d: read_marker(run_dir / d / DONE) or {} for d in DEPENDENCIES[s]}
+    upstream = {d: m.get("run_id") for d, m in markers.items()}
+    earlier = _earlier_invocations(read_marker(stage_dir / STARTED), stage_dir) if resume else []
+    started_at, started_unix = _now(), time.time()
+    started = {"stage": s, "hash": hashes[s], "started_at": started_at, "started_unix": started_unix,
+               "threads": threads, "invocations": earlier, "upstream": upstream,
+               "section": getattr(cfg, s).model_dump(mode="json")}
+    if main:
+        if fresh:
+            _move_aside(stage_dir)
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(stage_dir / STARTED, started)
+    _barrier()
+    log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None)
+    ctx = StageContext(stage=s, run_dir=run_dir, stage_dir=stage_dir, cfg=cfg, device=device, log=log,
+                       inputs={u: run_dir / u for u in upstream_of(s)}, resume=resume, rank=rank)
+    torch.set_num_threads(threads)  # after the previous stage: rendering and bodies may change it
+    log("start", hash=hashes[s], resume=resume, fresh=fresh, threads=threads)
+    t0 = time.perf_counter()
+    try:
+        summary = registry[s](ctx)
+    except BaseException as e:
+        seconds = time.perf_counter() - t0
+        try:  # the next invocation adds this one's time to the stage's total
+            log("failed", error=f"{type(e).__name__}: {e}", seconds=seconds)
+            if main:
+                write_json_atomic(stage_dir / STARTED, {**started, "seconds": round(seconds, 3)})
+        except OSError:
+            pass  # e.g. the disk is full: the original error is the one to report
+        raise
+    seconds = time.perf_counter() - t0
+    if summary is not None and not isinstance(summary, Mapping):
+        raise RunnerError(f"stage '{s}' returned {type(summary).__name__}; expected a dict summary or None")
+    summary = json.loads(json.dumps(dict(summary or {}), default=_jsonable))
+    _barrier()
+    invocations = earlier + [{"started_at": started_at, "seconds": round(seconds, 3)}]
+    if main:
+        write_json_atomic(stage_dir / DONE, {
+            "stage": s, "hash": hashes[s], "run_id": uuid.uuid4().hex, "started_at": started_at,
+            "finished_at": _now(), "seconds": round(seconds, 3),
+            "seconds_total": round(sum(float(r["seconds"]) for r in invocations), 3),
+            "invocations": invocations, "threads": threads, "summary": summary, "upstream": upstream,
+        })
+    log("done", seconds=seconds)
+    return True

@@ -52,6 +52,7 @@ from drpose.geometry import chamfer_distance
 from drpose.utils.io import write_json_atomic
 from pipelines.evaluate import run_evaluate
 from pipelines.runner import StageContext
+from pipelines.stages import data_dir
 
 __all__ = ["evaluate_stage", "DetectionError", "load_detections", "evaluate_split"]
 
@@ -268,6 +269,7 @@ def evaluate_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any
         return {}
     cfg = ctx.cfg
     ev = cfg.evaluate
+    split_dir = data_dir(ctx, ev.split)  # the stages' one check of the rendered split, before loading nets
     estimator = PoseEstimator.from_run(ctx.run_dir, device=ctx.device, seed=cfg.seed,
                                        size_quantile=ev.size_quantile)
     cats = estimator.categories
@@ -275,8 +277,7 @@ def evaluate_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any
         symmetric = list(ev.symmetric)
     else:
         symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in cats]
-    data_dir = ctx.run_dir / "data" / ev.split
-    metrics = evaluate_split(estimator, data_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
+    metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
                              progress=progress and ctx.is_main, log=ctx.log)
     summary: dict[str, Any] = {
         "frames": metrics["num_frames"],

@@ -27,7 +27,8 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from drpose.utils.io import atomic_path
+from drpose.utils.errors import torch_load_reason
+from drpose.utils.io import torch_save_atomic
 from pipelines.config import TrainConfig, lr_factor
 
 __all__ = [
@@ -204,8 +205,7 @@ def _unwrap(model: nn.Module) -> nn.Module:
 
 
 def _save(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    torch_save_atomic(path, obj)  # a full disk is OSError(ENOSPC) naming the file; last.pt stays whole
 
 
 def load_training_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
@@ -216,7 +216,7 @@ def load_training_checkpoint(path: str | Path, map_location: str | torch.device 
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated/corrupt zip, or objects a weights-only load refuses
-        raise ValueError(f"{path}: not a readable training checkpoint ({type(e).__name__}: {e})") from None
+        raise ValueError(f"{path}: not a readable training checkpoint ({torch_load_reason(e)})") from None
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a drpose training checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__})")
     return ck

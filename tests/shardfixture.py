@@ -12,7 +12,6 @@ Helpers to corrupt a dataset on purpose (``edit_shard``, ``flip_byte``,
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from contextlib import contextmanager
@@ -23,7 +22,8 @@ from typing import Iterator
 import h5py
 import numpy as np
 
-FORMAT_VERSION = 1
+from drpose.data.format import FORMAT_NAME, FORMAT_VERSION, sha256_file
+
 CATEGORIES = [
     {"id": 1, "name": "can", "symmetry": "y"},
     {"id": 2, "name": "camera", "symmetry": "none"},
@@ -369,14 +369,6 @@ def sample_scene(rng: np.random.Generator, shapes: dict[str, Shape]):
 
 
 # ------------------------------------------------------------------------ writing
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 @dataclass
 class FixtureInfo:
     root: Path
@@ -400,8 +392,12 @@ def make_dataset(
     split: str = "train",
     depth_noise: float = 0.0,
     dropout: float = 0.0,
+    format_version: int = FORMAT_VERSION,
 ) -> FixtureInfo:
     """Write a complete fixture dataset into ``root`` (created) and describe it.
+
+    format_version 1 writes the old layout: no fletcher32 checksums, a variable-length
+    ``instances/model``; 2 (the current) checksums every dataset.
 
     depth_noise > 0 mimics the generator's sensor noise: Gaussian noise of std
     ``depth_noise`` (1 + 1.9 z^2 scaled, metres) on the stored depth and a fraction
@@ -423,7 +419,7 @@ def make_dataset(
             for fr in frames:
                 _add_noise(fr, rng, depth_noise, dropout)
         name = f"shard-{si:05d}.h5"
-        _write_shard(root / name, frames, first, K, width, height, split, shapes, points, nocs_dtype)
+        _write_shard(root / name, frames, first, K, width, height, split, shapes, points, nocs_dtype, format_version)
         shards.append({"file": name, "first_frame": first, "frames": n, "sha256": sha256_file(root / name)})
         for fi, fr in enumerate(frames):
             for inst in fr.instances:
@@ -435,8 +431,8 @@ def make_dataset(
                     }
                 )
     meta = {
-        "format": "drpose-shards",
-        "format_version": FORMAT_VERSION,
+        "format": FORMAT_NAME,
+        "format_version": format_version,
         "generator": "drpose-data test-fixture",
         "split": split,
         "seed": seed,
@@ -465,12 +461,13 @@ def _add_noise(fr: Frame, rng: np.random.Generator, sigma: float, dropout: float
         inst["visible_pixels"] = int(np.sum((fr.mask == inst["index"]) & (fr.depth > 0)))
 
 
-def _write_shard(path, frames, first, K, width, height, split, shapes, points, nocs_dtype) -> None:
+def _write_shard(path, frames, first, K, width, height, split, shapes, points, nocs_dtype, version) -> None:
     n = len(frames)
     chunk = lambda shape: (1,) + tuple(shape[1:])  # noqa: E731
+    ck = {"fletcher32": version >= 2}
     with h5py.File(path, "w") as h:
         h.attrs.update(
-            format_version=FORMAT_VERSION, split=split, first_frame=first, num_frames=n, K=K,
+            format_version=version, split=split, first_frame=first, num_frames=n, K=K,
             depth_unit=0.001, width=width, height=height,
         )  # fmt: skip
         for key, arr in (
@@ -479,25 +476,32 @@ def _write_shard(path, frames, first, K, width, height, split, shapes, points, n
             ("mask", np.stack([f.mask for f in frames])),
             ("nocs", np.stack([f.nocs for f in frames]).astype(nocs_dtype)),
         ):
-            h.create_dataset(key, data=arr, chunks=chunk(arr.shape), compression="lzf")
-        h.create_dataset("frame_index", data=np.arange(first, first + n, dtype=np.int64))
-        h.create_dataset("camera_pose", data=np.stack([f.camera_pose for f in frames]).astype(np.float64))
+            h.create_dataset(key, data=arr, chunks=chunk(arr.shape), compression="lzf", **ck)
+        h.create_dataset("frame_index", data=np.arange(first, first + n, dtype=np.int64), **ck)
+        h.create_dataset("camera_pose", data=np.stack([f.camera_pose for f in frames]).astype(np.float64), **ck)
         rows = [(fi, inst) for fi, fr in enumerate(frames) for inst in fr.instances]
         g = h.create_group("instances")
-        g.create_dataset("frame", data=np.array([fi for fi, _ in rows], np.int32))
-        g.create_dataset("index", data=np.array([i["index"] for _, i in rows], np.uint8))
-        g.create_dataset("category", data=np.array([i["category"] for _, i in rows], np.int32))
-        g.create_dataset("model", data=[i["model"] for _, i in rows], dtype=h5py.string_dtype())
-        g.create_dataset("R", data=np.array([i["R"] for _, i in rows], np.float64).reshape(-1, 3, 3))
-        g.create_dataset("t", data=np.array([i["t"] for _, i in rows], np.float64).reshape(-1, 3))
-        g.create_dataset("s", data=np.array([i["s"] for _, i in rows], np.float64))
-        g.create_dataset("size", data=np.array([i["size"] for _, i in rows], np.float64).reshape(-1, 3))
-        g.create_dataset("handle_visible", data=np.array([i["handle_visible"] for _, i in rows], bool))
-        g.create_dataset("visible_pixels", data=np.array([i["visible_pixels"] for _, i in rows], np.int32))
+        g.create_dataset("frame", data=np.array([fi for fi, _ in rows], np.int32), **ck)
+        g.create_dataset("index", data=np.array([i["index"] for _, i in rows], np.uint8), **ck)
+        g.create_dataset("category", data=np.array([i["category"] for _, i in rows], np.int32), **ck)
+        if version >= 2:  # fixed-length UTF-8: HDF5 cannot checksum variable-length strings
+            raw = [i["model"].encode() for _, i in rows]
+            w = max([len(b) for b in raw] + [1])
+            ds = g.create_dataset("model", shape=(len(raw),), dtype=h5py.string_dtype("utf-8", w), **ck)
+            if raw:
+                ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, np.array(raw, f"S{w}"), mtype=ds.id.get_type())
+        else:
+            g.create_dataset("model", data=[i["model"] for _, i in rows], dtype=h5py.string_dtype())
+        g.create_dataset("R", data=np.array([i["R"] for _, i in rows], np.float64).reshape(-1, 3, 3), **ck)
+        g.create_dataset("t", data=np.array([i["t"] for _, i in rows], np.float64).reshape(-1, 3), **ck)
+        g.create_dataset("s", data=np.array([i["s"] for _, i in rows], np.float64), **ck)
+        g.create_dataset("size", data=np.array([i["size"] for _, i in rows], np.float64).reshape(-1, 3), **ck)
+        g.create_dataset("handle_visible", data=np.array([i["handle_visible"] for _, i in rows], bool), **ck)
+        g.create_dataset("visible_pixels", data=np.array([i["visible_pixels"] for _, i in rows], np.int32), **ck)
         m = h.create_group("models")
         for key in sorted({i["model"] for _, i in rows}):
             mg = m.create_group(key)
-            mg.create_dataset("points", data=points[key])
+            mg.create_dataset("points", data=points[key], **ck)
             mg.attrs["category"] = shapes[key].category
             mg.attrs["source"] = "analytic"
 
@@ -526,3 +530,17 @@ def flip_byte(path: Path, offset: int | None = None) -> int:
     data[offset] ^= 0xFF
     Path(path).write_bytes(bytes(data))
     return offset
+
+
+def flip_chunk(path: Path, key: str, chunk: int = 0, nbytes: int = 48) -> int:
+    """XOR ``nbytes`` bytes in the middle of chunk ``chunk`` of dataset ``key`` (its stored,
+    compressed data, not the file's metadata) with 0xFF; returns the first offset flipped."""
+    with h5py.File(path, "r") as h:
+        info = h[key].id.get_chunk_info(chunk)
+    nbytes = min(nbytes, info.size)
+    start = info.byte_offset + (info.size - nbytes) // 2
+    data = bytearray(Path(path).read_bytes())
+    for i in range(start, start + nbytes):
+        data[i] ^= 0xFF
+    Path(path).write_bytes(bytes(data))
+    return start

@@ -145,3 +145,59 @@ def test_overwrite_is_atomic_replacement(tmp_path):
     save_checkpoint(path, net, net.config, "prior", extra={"epoch": 2})
     assert load_checkpoint(path)["extra"]["epoch"] == 2
     assert [p.name for p in tmp_path.iterdir()] == ["p.pt"]
+
+
+class _Foreign:
+    pass
+
+
+def _runs_code():
+    import os
+
+    class RunsCode:
+        def __reduce__(self):
+            return (os.system, ("true",))
+
+    return RunsCode()
+
+
+def test_corrupt_checkpoint_errors_name_the_file_without_torch_advice(tmp_path):
+    """torch's 'retry with weights_only=False' is wrong for a corrupt file and unsafe for a foreign one."""
+    _, net = _nets()[0]
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, net, net.config, "prior")
+    cases = {
+        "garbage.pt": (lambda p: p.write_bytes(b"not a checkpoint at all"), "Unsupported operand"),
+        "trunc.pt": (lambda p: p.write_bytes(good.read_bytes()[:300]), "failed finding central directory"),
+        "empty.pt": (lambda p: p.write_bytes(b""), "unexpected end of file"),
+        "foreign.pt": (lambda p: torch.save({"x": _Foreign()}, p), "_Foreign"),
+        "code.pt": (lambda p: torch.save({"x": _runs_code()}, p), "system"),
+    }
+    for name, (make, reason) in cases.items():
+        path = tmp_path / name
+        make(path)
+        with pytest.raises(CheckpointError) as ei:
+            load_checkpoint(path)
+        msg = str(ei.value)
+        assert msg.startswith(f"{path}: cannot read checkpoint") and reason in msg, msg
+        assert "\n" not in msg and "weights_only" not in msg and "Please" not in msg, msg
+
+
+def test_disk_full_while_saving_is_an_oserror_naming_the_file(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    _, net = _nets()[0]
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, net, net.config, "prior", extra={"epoch": 1})
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError) as ei:
+        save_checkpoint(path, net, net.config, "prior", extra={"epoch": 2})
+    assert ei.value.errno == errno.ENOSPC and ei.value.filename == str(path)
+    monkeypatch.undo()
+    assert load_checkpoint(path)["extra"]["epoch"] == 1  # the finished checkpoint is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["model.pt"]  # no temporary file left

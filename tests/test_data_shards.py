@@ -63,6 +63,14 @@ def gt_points(sample: dict, which: str = "nocs") -> torch.Tensor:
     return sample["s"].double() * x @ sample["R"].double().T + sample["t"].double()
 
 
+def rows_are_members(P: torch.Tensor, F: torch.Tensor) -> bool:
+    """Whether every row of P (N,3) equals some row of F (M,3) bit for bit.
+
+    Membership is exact by construction (resampling picks rows), so it is tested with equality:
+    a distance through cdist's matrix-multiply path rounds differently per BLAS kernel."""
+    return bool((P[:, None, :] == F[None, :, :]).all(-1).any(1).all())
+
+
 def check_sample_geometry(s: dict, tol: float = 2e-3) -> None:
     P = s["points"].double()
     assert P.shape == (1024, 3) and s["nocs"].shape == (1024, 3)
@@ -70,9 +78,7 @@ def check_sample_geometry(s: dict, tol: float = 2e-3) -> None:
     F = s["full_points"].double()
     assert F.shape[0] <= 6000 and s["full_nocs"].shape == F.shape
     assert (gt_points(s, "full_nocs") - F).norm(dim=1).max() < tol
-    # the resampled set is drawn from the full set (same coordinates)
-    d = torch.cdist(P, F).min(dim=1).values
-    assert d.max() < 1e-9
+    assert rows_are_members(P, F)  # the resampled set is drawn from the full set
     assert s["model_points"].shape == (1024, 3) and s["model_points"].abs().max() <= 0.5 + 1e-6
     c, D = s["norm_center"].double(), s["norm_scale"].double()
     assert torch.allclose(c, P.mean(0), atol=1e-6)
@@ -130,7 +136,7 @@ def test_resampling_wrap_padding_and_full_cap(fixture_ds):
     capped = InstanceDataset([root], n_full_points=50, n_points=20)
     c = capped[small]
     assert c["full_points"].shape == (50, 3) and c["points"].shape == (20, 3)
-    assert torch.cdist(c["points"].double(), c["full_points"].double()).min(1).values.max() < 1e-9
+    assert rows_are_members(c["points"], c["full_points"])
     i = shards_mod.resample_indices(10, 4, np.random.default_rng(0))
     assert len(set(i.tolist())) == 4 and list(i) == sorted(i)
     assert shards_mod.resample_indices(3, 7, np.random.default_rng(0)).tolist() == [0, 1, 2, 0, 1, 2, 0]

@@ -76,3 +76,50 @@ def test_cli_config_errors(tmp_path):
     assert "bad.yaml: data.frames_per_shrd: unknown key" in r.output
     r = CliRunner().invoke(app, ["render", "--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "missing.yaml" in r.output
+
+
+def _one_error_line(r, expected):
+    assert r.exit_code == 2, r.output
+    assert r.stderr.strip().splitlines() == [f"error: {expected}"], r.stderr
+    assert "Traceback" not in r.output
+
+
+def test_cli_bad_option_values_are_one_line_like_config_errors(tmp_path):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(CONFIG)
+    base = ["render", "--config", str(cfg), "--out", str(tmp_path / "x"), "-q"]
+    r = CliRunner().invoke(app, base + ["--frames", "-3"])
+    _one_error_line(r, "--frames -3: split 'train': frame count must be >= 0")
+    r = CliRunner().invoke(app, base + ["--frames", "2", "--split", "tset"])
+    _one_error_line(r, "--frames 2: split 'tset': splits are train, val, test")
+    r = CliRunner().invoke(app, base + ["--platform", "vulkan"])
+    _one_error_line(r, "--platform vulkan: Input should be 'egl' or 'osmesa'")
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_binary_config_and_os_errors(tmp_path, monkeypatch):
+    import errno
+
+    binary = tmp_path / "cfg.yaml"
+    binary.write_bytes(b"data:\n  seed: 1\n\xff\xd8\xff\xe0 JFIF")
+    r = CliRunner().invoke(app, ["render", "--config", str(binary), "--out", str(tmp_path / "x")])
+    _one_error_line(r, f"{binary}: not a text file (line 3, byte 0xff is not UTF-8)")
+    r = CliRunner().invoke(app, ["render", "--config", str(tmp_path), "--out", str(tmp_path / "x")])
+    _one_error_line(r, f"{tmp_path}: cannot read config: is a directory")
+
+    binary.write_text(CONFIG)
+    shard = tmp_path / "x" / "shard-00001.h5"
+
+    def full(*a, **k):  # what datagen.shards raises when the disk fills during a shard
+        raise OSError(errno.ENOSPC, "No space left on device", str(shard))
+
+    monkeypatch.setattr("datagen.generate.render_split", full)
+    r = CliRunner().invoke(app, ["render", "--config", str(binary), "--out", str(tmp_path / "x"), "-q"])
+    _one_error_line(r, f"{shard}: no space left on device")
+
+    def denied(root):
+        raise PermissionError(errno.EACCES, "Permission denied", str(root))
+
+    monkeypatch.setattr("datagen.validate.validate_dataset", denied)
+    r = CliRunner().invoke(app, ["validate", str(tmp_path / "x")])
+    _one_error_line(r, f"{tmp_path / 'x'}: permission denied")

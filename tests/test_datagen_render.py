@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import sys
 from pathlib import Path
 
 import h5py
@@ -12,11 +14,14 @@ import torch
 import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+sys.path.insert(0, str(Path(__file__).parent))  # shardfixture, also when imported from a subprocess
 
 from datagen.config import DataConfig, load_data_config  # noqa: E402
 from datagen.generate import render_split  # noqa: E402
 from datagen.meshes import BadMeshError  # noqa: E402
 from datagen.shards import read_dataset_index  # noqa: E402
+from datagen.validate import validate_dataset  # noqa: E402
+import shardfixture as sf  # noqa: E402
 from drpose.geometry import backproject, umeyama  # noqa: E402
 
 SMALL_CAMERA = {"width": 320, "height": 240, "fx": 288.75, "fy": 288.75, "cx": 159.5, "cy": 119.5}
@@ -188,11 +193,88 @@ def test_resume_after_interruption(tmp_path, rendered):
     first_mtime = (out / "shard-00000.h5").stat().st_mtime_ns
     s = render_split(small_config(), out, "train", progress=False)
     assert s.shards_written == 1 and s.shards_skipped == 1 and s.complete
-    assert not list(out.glob(".tmp-*"))
+    assert not list(out.glob(".tmp-*")) and not list(out.glob("*.bad-*"))
     assert (out / "shard-00000.h5").stat().st_mtime_ns == first_mtime  # not redone
     ref, got = shard_arrays(rendered), shard_arrays(out)
     for k in ref:
         np.testing.assert_array_equal(ref[k], got[k], err_msg=k)
+
+
+def _copy_rendered(rendered: Path, dst: Path) -> Path:
+    """A copy of the uninterrupted render (and its mesh cache, so resuming skips rebuilding meshes)."""
+    shutil.copytree(rendered, dst / "train")
+    if (rendered.parent / ".mesh-cache").is_dir():
+        shutil.copytree(rendered.parent / ".mesh-cache", dst / ".mesh-cache")
+    return dst / "train"
+
+
+def _damage(p: Path, how: str) -> str:
+    """Damage shard ``p``; returns a word the resume log line must contain."""
+    if how in ("truncate", "truncate_no_sidecar"):
+        data = p.read_bytes()
+        p.write_bytes(data[: len(data) // 2])
+        if how == "truncate_no_sidecar":
+            Path(str(p) + ".sha256").unlink()
+            return "cannot be read as HDF5"
+        return "sha256 differs"
+    if how == "flip":  # 48 bytes inside a depth chunk's data, as in the issue
+        sf.flip_chunk(p, "depth", 1)
+        return "sha256 differs"
+    if how == "old_version":  # a whole shard of another format version, sidecar up to date
+        with h5py.File(p, "r+") as h:
+            h.attrs["format_version"] = 1
+        Path(str(p) + ".sha256").write_text(sf.sha256_file(p) + "\n")
+        return "format_version 1"
+    raise ValueError(how)
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip", "old_version", "truncate_no_sidecar"])
+def test_resume_sets_a_damaged_shard_aside_and_renders_it_again(tmp_path, rendered, how):
+    out = _copy_rendered(rendered, tmp_path)
+    why = _damage(out / "shard-00001.h5", how)
+    kept = (out / "shard-00000.h5").stat().st_mtime_ns
+    lines = []
+    s = render_split(small_config(), out, "train", progress=False, log=lines.append)
+    assert s.complete and (s.shards_written, s.shards_skipped) == (1, 1)
+    named = [ln for ln in lines if "shard-00001.h5" in ln]
+    assert len(named) == 1 and named[0].startswith("shard-00001.h5: ") and why in named[0], lines
+    assert "moved to shard-00001.h5.bad-1, rendering it again" in named[0]
+    assert (out / "shard-00001.h5.bad-1").is_file() and not (out / "shard-00001.h5.bad-1.sha256").exists()
+    assert sorted(p.name for p in out.glob("shard-*.h5")) == ["shard-00000.h5", "shard-00001.h5"]
+    assert (out / "shard-00000.h5").stat().st_mtime_ns == kept  # the good shard is not redone
+    for name in ("shard-00000.h5", "shard-00001.h5"):  # byte-identical to the uninterrupted render
+        assert (out / name).read_bytes() == (rendered / name).read_bytes(), name
+        assert Path(str(out / name) + ".sha256").read_text() == Path(str(rendered / name) + ".sha256").read_text()
+    assert read_dataset_index(out)["shards"] == read_dataset_index(rendered)["shards"]
+    rep = validate_dataset(out, progress=False)
+    assert rep.ok, rep.summary()
+
+
+def test_resume_keeps_a_whole_shard_whose_sidecar_is_missing(tmp_path, rendered):
+    out = _copy_rendered(rendered, tmp_path)
+    (out / "shard-00000.h5.sha256").write_text("not a digest\n")
+    (out / "shard-00001.h5.sha256").unlink()
+    lines = []
+    s = render_split(small_config(), out, "train", progress=False, log=lines.append)
+    assert (s.shards_written, s.shards_skipped) == (0, 2) and s.complete and lines == []
+    for name in ("shard-00000.h5", "shard-00001.h5"):  # every chunk passed its checksum: digest rewritten
+        assert Path(str(out / name) + ".sha256").read_text() == Path(str(rendered / name) + ".sha256").read_text()
+    assert read_dataset_index(out)["shards"] == read_dataset_index(rendered)["shards"]
+
+
+def test_index_leaves_out_a_damaged_shard_of_another_partition(tmp_path, rendered):
+    out = _copy_rendered(rendered, tmp_path)
+    _damage(out / "shard-00001.h5", "flip")  # partition 1's shard
+    lines = []
+    s = render_split(small_config(), out, "train", shard_index=0, num_shards=2, progress=False, log=lines.append)
+    assert not s.complete and s.shards_written == 0
+    assert [e["file"] for e in read_dataset_index(out)["shards"]] == ["shard-00000.h5"]
+    assert any(ln.startswith("shard-00001.h5: sha256 differs") and "not listed in dataset.json" in ln
+               for ln in lines), lines
+    assert (out / "shard-00001.h5").exists()  # not this partition's to move
+    s = render_split(small_config(), out, "train", shard_index=1, num_shards=2, progress=False, log=lambda m: None)
+    assert s.complete and s.shards_written == 1
+    assert read_dataset_index(out)["shards"] == read_dataset_index(rendered)["shards"]
 
 
 def test_different_seed_differs(tmp_path, rendered):

@@ -113,6 +113,8 @@ def test_single_instance_shapes(est):
     np.testing.assert_allclose(r.size, prior_size(r.deformed_prior), rtol=1e-6)
     assert r.num_points == int((inst == 1).sum())
     if r.ok:
+        # float64 outputs: sRT is built as scale * R (exact), and R is an SVD product orthonormal
+        # to ~1e-15 on any LAPACK kernel
         np.testing.assert_allclose(r.sRT[:3, :3], r.scale * r.R, atol=1e-9)
         np.testing.assert_allclose(r.sRT[3], [0, 0, 0, 1])
         np.testing.assert_allclose(r.R @ r.R.T, np.eye(3), atol=1e-9)

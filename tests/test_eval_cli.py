@@ -105,3 +105,79 @@ def test_run_evaluate_returns_metrics_and_chamfer_section(pred_file, tmp_path):
     assert render_report(m).startswith("# Evaluation report")
     with pytest.raises(ValueError, match="class ids"):
         chamfer_table([0.1], [4], ["a"])
+
+
+def _one_error_line(r, *needles):
+    """Exit 2, exactly one ``error:`` line on stderr naming ``needles``, no traceback."""
+    assert r.exit_code == 2, r.output
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert "Traceback" not in r.output and all(n in lines[0] for n in needles), lines
+    return lines[0]
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_cli_trusted_pickle_that_would_run_code_is_refused(tmp_path):
+    d, marker = tmp_path / "pk", tmp_path / "ran"
+    d.mkdir()
+    (d / "results_0000.pkl").write_bytes(pickle.dumps({"gt_class_ids": np.array([1]), "x": _RunsCode(marker)}))
+    r = runner.invoke(app, ["evaluate", "--pickles", str(d), "--out", str(tmp_path / "o"), "--trust-pickles"])
+    _one_error_line(r, "results_0000.pkl: refused", "system")
+    assert not marker.exists() and not (tmp_path / "o").exists()
+
+
+def test_cli_empty_predictions_warn_in_one_line(tmp_path):
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("\n")
+    r = runner.invoke(app, ["evaluate", "--predictions", str(empty), "--out", str(tmp_path / "o"), "--no-plots"])
+    assert r.exit_code == 0, r.output  # valid input; metrics.json (all n/a) is written
+    assert r.stderr.strip().splitlines() == [f"warning: {empty}: no predictions; every metric is n/a"]
+    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["num_frames"] == 0
+
+
+def test_cli_binary_predictions_file(tmp_path):
+    binary = tmp_path / "preds.jsonl"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)))
+    r = runner.invoke(app, ["evaluate", "--predictions", str(binary), "--out", str(tmp_path / "o")])
+    _one_error_line(r, f"{binary}: not a text file (line 1, byte 0x89 is not UTF-8)")
+
+
+def test_cli_disk_full_while_writing_keeps_the_old_results(pred_file, tmp_path, monkeypatch):
+    import errno
+    import os
+
+    out = tmp_path / "eval"
+    assert runner.invoke(app, ["evaluate", "--predictions", str(pred_file), "--out", str(out), "--no-plots"]
+                         ).exit_code == 0
+    before = (out / "metrics.json").read_bytes()
+
+    def full(fd):  # what a full disk (or quota) reports at fsync on delayed-allocation filesystems
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    r = runner.invoke(app, ["evaluate", "--predictions", str(pred_file), "--out", str(out), "--no-plots",
+                            "--symmetric", ""])
+    _one_error_line(r, f"error: {out / 'report.md'}: no space left on device")
+    assert (out / "metrics.json").read_bytes() == before and not list(out.glob(".tmp-*"))
+
+
+def test_cli_frames_without_ground_truth_warn_too(tmp_path):
+    recs = synthetic_predictions(2, seed=3)
+    for r in recs:  # frames with predictions but no GT
+        r.gt_class_ids, r.gt_RTs, r.gt_scales = r.gt_class_ids[:0], r.gt_RTs[:0], r.gt_scales[:0]
+        r.gt_handle_visibility = r.gt_handle_visibility[:0]
+    p = tmp_path / "nogt.jsonl"
+    write_predictions(p, recs)
+    r = runner.invoke(app, ["evaluate", "--predictions", str(p), "--out", str(tmp_path / "o"), "--no-plots"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.strip().splitlines() == [f"warning: {p}: no ground-truth instance of the categories; "
+                                             "every metric is n/a"]

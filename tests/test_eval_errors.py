@@ -28,6 +28,8 @@ def test_identity_and_known_rotation_translation():
     deg, cm = pose_errors(pose(), pose())
     assert deg == pytest.approx(0.0, abs=1e-6) and cm == 0.0
     deg, cm = pose_errors(pose(rot("x", 30), (0.03, 0, 1.0)), pose())
+    # float64 arccos of a 3x3 trace away from 0 deg: error ~1e-13 deg; translations are exact-ish
+    # differences of decimal inputs (~1e-15 cm)
     assert deg == pytest.approx(30.0, abs=1e-9)
     assert cm == pytest.approx(3.0, abs=1e-12)
     # 3-4-5 translation: 5 cm

@@ -42,6 +42,8 @@ def test_worked_example_shift_2cm_at_1m():
     a, b = pose((0, 0, 1.0)), pose((0.02, 0, 1.0))
     correct = box_iou(a, SIZE, b, SIZE, "correct")
     legacy = box_iou(a, SIZE, b, SIZE, "legacy")
+    # IoUs are float64 products/ratios of a few box extents (no reductions over many terms): the
+    # error is a few ulps of values <= 1, so 1e-12 / 1e-9 hold whatever kernel computes them.
     assert correct == pytest.approx(0.18 * 0.3 * 0.2 / (2 * 0.012 - 0.18 * 0.3 * 0.2), abs=1e-12)  # 9/11
     assert correct == pytest.approx(0.8182, abs=1e-4)
     assert legacy == pytest.approx(0.9208, abs=1e-4)

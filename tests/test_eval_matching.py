@@ -227,6 +227,8 @@ def test_protocol_matches_slow_reference_iou_and_grid(seed, ties):
         iou_ref, pose_ref = ref_protocol(frames, 3, [True, False, False], [False, False, True], axis,
                                          DEGREE_THRESHOLDS[dsel], SHIFT_THRESHOLDS[ssel])
         got = res.conventions[conv]
+        # APs are ratios of integer counts over thresholded float32 values (the same in both):
+        # the two implementations differ only in summation order, a few ulps of values <= 1.
         np.testing.assert_allclose(got.iou_ap, iou_ref, rtol=0, atol=1e-12, equal_nan=True)
         np.testing.assert_allclose(got.pose_ap[:, dsel][:, :, ssel], pose_ref, rtol=0, atol=1e-12, equal_nan=True)
         assert np.isfinite(got.iou_ap).all()  # every class has GT here
@@ -296,8 +298,9 @@ def test_vectorised_iou_and_errors_equal_scalar_reference_per_pair():
         ref = np.array([ref_iou(A[k], B[k], SA[k], SB[k], sym[k], axis) for k in range(len(A))])
         # what matching sees (float32 storage) is identical; float64 agrees to rounding
         np.testing.assert_array_equal(out[conv].astype(np.float32), ref.astype(np.float32))
-        np.testing.assert_allclose(out[conv], ref, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(out[conv], ref, rtol=0, atol=1e-13)  # same float64 formula, other order
     ref_e = np.array([ref_err(A[k], B[k], sym[k]) for k in range(len(A))])
+    # arccos near 0 deg amplifies a trace's rounding (d arccos/dx ~ 1/sqrt(1-x)): 1e-9 deg covers it
     np.testing.assert_allclose(deg, ref_e[:, 0], rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(cm, ref_e[:, 1], rtol=1e-12, atol=1e-12)
     assert np.isinf(deg).any() and (out["legacy"] == 0).any()  # NaN predictions were present

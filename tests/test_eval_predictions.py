@@ -147,3 +147,45 @@ def test_bool_handle_visibility_and_records_are_validated(tmp_path):
     rec.gt_scales = rec.gt_scales[:, :2]  # a hand-built record with a wrong shape is caught too
     with pytest.raises(PredictionFormatError, match=r"record 0: field 'gt_scales'"):
         PredictionSet.from_records([rec])
+
+
+def test_binary_file_is_not_a_text_file(tmp_path):
+    p = tmp_path / "p.jsonl"
+    p.write_bytes(json.dumps(good(0)).encode() + b"\n\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(PredictionFormatError, match=r"p\.jsonl: not a text file \(line 2, byte 0x89 is not UTF-8\)"):
+        read_predictions(p)
+    p.write_bytes(b"\x00\x00\x01\n")  # valid UTF-8, still binary
+    with pytest.raises(PredictionFormatError, match=r"p\.jsonl: not a text file \(line 1 contains NUL bytes\)"):
+        read_predictions(p)
+    with pytest.raises(PredictionFormatError, match=r": cannot read predictions: is a directory"):
+        read_predictions(tmp_path)
+
+
+class _RunsCode:
+    """A pickle payload that would run a shell command when unpickled."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_trusted_pickles_never_run_code(tmp_path):
+    marker = tmp_path / "ran"
+    (tmp_path / "results_a.pkl").write_bytes(pickle.dumps({**_spd_result(), "image_path": _RunsCode(marker)}))
+    with pytest.raises(PredictionFormatError, match=r"results_a\.pkl: refused: the pickle refers to \w+\.system"):
+        read_result_pickles(tmp_path, trust_pickles=True)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("protocol", [2, 4, 5])
+def test_numpy_only_pickles_of_every_protocol_load(tmp_path, protocol):
+    (tmp_path / "results_a.pkl").write_bytes(pickle.dumps(_spd_result(2), protocol=protocol))
+    ps = read_result_pickles(tmp_path, trust_pickles=True, num_categories=6)
+    assert ps.frames == ["data/real/test/scene_1/0002"] and ps.gt_RTs.shape == (2, 4, 4)
+    (tmp_path / "results_a.pkl").write_bytes(pickle.dumps(_spd_result(2), protocol=protocol)[:40])  # truncated
+    with pytest.raises(PredictionFormatError, match=r"results_a\.pkl: unusable pickle"):
+        read_result_pickles(tmp_path, trust_pickles=True)

@@ -84,6 +84,7 @@ def test_ransac_recovers_pose_with_30pct_outliers(seed):
     assert res.inlier_ratio == pytest.approx(0.7)
     assert 1 <= res.iterations <= 128
     assert rotation_angle_deg(res.R, R).item() < 1e-6
+    # noiseless float64 fit of 70 inliers: Umeyama's SVD recovers s to ~1e-14 relative on any kernel
     assert abs(res.scale.item() - s) < 1e-9 * s
     torch.testing.assert_close(res.t, t)
     M = res.matrix()
@@ -142,6 +143,7 @@ def test_vectorised_ransac_equals_sequential(seed, n, outlier_frac, noise):
     assert res.success == (ref is not None)
     if ref is not None:
         s, R, t = ref
+        # same inliers, same float64 Umeyama refit on both sides: agreement to ~1e-13
         np.testing.assert_allclose(res.scale.item(), s, rtol=1e-9)
         inl = src[res.inliers].numpy()
         # Same mapping of the refitted points in any case ...

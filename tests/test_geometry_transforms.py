@@ -43,6 +43,8 @@ def test_rotation_about_y_and_angles():
     torch.testing.assert_close(ang, th.abs() * 180 / math.pi)
     # Accurate for tiny angles where arccos(trace) is not.
     tiny = rotation_angle_deg(rotation_about_y(torch.tensor(1e-9, dtype=torch.float64)), torch.eye(3, dtype=torch.float64))
+    # R @ I is exact (products with 0 and 1), so only the angle formula's own relative error
+    # (a few ulps of 5.7e-8 deg) is left: 1e-15 is ~2e-8 relative.
     assert abs(tiny.item() - 1e-9 * 180 / math.pi) < 1e-15
 
 

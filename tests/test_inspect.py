@@ -77,6 +77,19 @@ def test_inspect_missing_dataset(tmp_path):
         pick_frames(5, -1)
 
 
+def test_inspect_refuses_a_changed_shard(info, tmp_path):
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(info.root, root)
+    sf.flip_chunk(root / "shard-00001.h5", "nocs", 0)
+    with pytest.raises(DatasetError, match=r"shard-00001.h5: sha256 does not match dataset.json .*validate"):
+        inspect_dataset(root, out=tmp_path / "out", max_frames=7, progress=False)
+    sf.refresh_checksums(root)  # digests agree with the damage: the chunk checksum still names it
+    with pytest.raises(DatasetError, match=r"shard-00001.h5: cannot read 'nocs' of frame 0 .*validate"):
+        inspect_dataset(root, out=tmp_path / "out", max_frames=7, progress=False)
+
+
 def test_pick_frames():
     assert pick_frames(10, 3).tolist() == [0, 4, 9]  # linspace 0, 4.5, 9; round half to even
     assert pick_frames(2, 16).tolist() == [0, 1]

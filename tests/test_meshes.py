@@ -44,6 +44,8 @@ def _load(path: Path, cat: CategoryConfig | None = None, mesh_cfg: MeshConfig | 
 def _assert_canonical(mesh: trimesh.Trimesh, centred: bool = True) -> None:
     v = np.asarray(mesh.vertices)
     assert np.isfinite(v).all()
+    # float64, a few affine steps on unit-scale coordinates: errors are ~1e-15 on any BLAS
+    # kernel, so 1e-9 (here and below) leaves six orders of magnitude of margin.
     assert np.abs(v).max() <= 0.5 + 1e-9
     assert np.linalg.norm(canonical_extents(v)) == pytest.approx(1.0, abs=1e-6)
     if centred:
@@ -71,7 +73,7 @@ def test_axes_rotation_is_proper_and_maps_up_front():
             continue
         R = axes_rotation(up, front)
         assert np.linalg.det(R) == pytest.approx(1.0)
-        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)  # 3x3 float64 with entries 0/±1: ~1e-16
         np.testing.assert_allclose(R @ meshes.axis_vector(up), [0, 1, 0])
         np.testing.assert_allclose(R @ meshes.axis_vector(front), [1, 0, 0])
         n += 1

@@ -41,6 +41,7 @@ def test_kernel_points_centre_shell_and_spread():
     kp = kernel_points(15)
     assert kp.shape == (15, 3) and kp.dtype == torch.float64
     assert torch.equal(kp[0], torch.zeros(3, dtype=torch.float64))
+    # float64 points rescaled to radius 0.66: the norm's error is ~1e-16
     assert torch.allclose(kp[1:].norm(dim=1), torch.full((14,), 0.66, dtype=torch.float64), atol=1e-9)
     # Spread: 14 points on the unit sphere reach the Thomson-problem energy 69.3064.
     u = kp[1:] / 0.66

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import pytest
 import torch
@@ -181,6 +180,27 @@ def test_gradients_reach_every_parameter(small_net):
     small_net.zero_grad()
 
 
+def test_backward_is_reproducible_with_two_threads(small_net):
+    """Training resumes bit-identically only if a step's gradients do not depend on how threads
+    interleave: every gather in the net uses index_select, whose backward sums in a fixed order
+    (advanced indexing's index_put_ backward did not, on CPU, with 2 threads)."""
+    obs = [_observe(_shape(3000, s), s) for s in range(4)]
+    targets = [_shape(1024, 10 + s) for s in range(4)]
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(2):
+            small_net.zero_grad()
+            out = small_net([o[0] for o in obs], targets)
+            registration_loss(out, coarse_nocs_targets(out, [o[1] for o in obs]))["loss"].backward()
+            grads.append({n: p.grad.clone() for n, p in small_net.named_parameters()})
+    finally:
+        torch.set_num_threads(before)
+        small_net.zero_grad()
+    assert [n for n in grads[0] if not torch.equal(grads[0][n], grads[1][n])] == []
+
+
 def test_overfits_one_small_batch():
     torch.manual_seed(0)
     net = RegistrationNet(RegistrationConfig.preset("small"))
@@ -189,7 +209,7 @@ def test_overfits_one_small_batch():
     batch = net.prepare([o[0] for o in obs], targets)
     gt = coarse_nocs_targets(batch, [o[1] for o in obs])
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
-    start, first, last, steps = time.time(), None, None, 0
+    first, last, steps = None, None, 0  # at most 300 steps; speed is benchmarks/bench_models.py's business
     while steps < 300:
         loss = registration_loss(net(batch), gt)["loss"]
         opt.zero_grad()
@@ -201,7 +221,6 @@ def test_overfits_one_small_batch():
         if last <= 0.1 * first:
             break
     assert last <= 0.1 * first, (first, last, steps)
-    assert time.time() - start < 45
 
 
 # ---------------------------------------------------------------- ground truth and losses

@@ -130,3 +130,65 @@ def test_predict_sizes_boxes_with_the_runs_size_quantile(files, tmp_path):
     (run / "config.yaml").write_text(yaml.safe_dump(cfg))
     with pytest.raises(PredictInputError, match="size_quantile"):
         size_quantile_of_run(run)
+
+
+def _one_error_line(r, expected):
+    assert r.exit_code == 2, r.output
+    assert r.stderr.strip().splitlines() == [f"error: {expected}"], r.stderr
+    assert "Traceback" not in r.output
+
+
+def test_cli_errors_are_one_line(files, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    def predict(run, out):
+        return CliRunner().invoke(app, ["predict", "--run", str(run), "--depth", str(files["depth"]), "--masks",
+                                        str(files["masks"]), "--categories", "can,mug,camera", "--out", str(out),
+                                        "--device", "cpu"])
+
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the output folder should be")
+    _one_error_line(predict(files["run"], blocker / "pred.json"), f"{blocker}: not a directory")
+
+    run = tmp_path / "corrupt"
+    shutil.copytree(files["run"], run)
+    model = run / "registration" / "model.pt"
+    model.write_bytes(model.read_bytes()[:300])  # truncated, e.g. a copy that was cut off
+    r = predict(run, tmp_path / "p.json")
+    _one_error_line(r, f"{model}: cannot read checkpoint (corrupt or not a torch file): PytorchStreamReader "
+                       "failed reading zip archive: failed finding central directory")
+    (run / "prior" / "priors.pt").write_bytes(b"garbage")
+    r = predict(run, tmp_path / "p.json")  # read first; torch's weights_only advice is dropped
+    lines = r.stderr.strip().splitlines()
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert lines[0].startswith(f"error: {run / 'prior' / 'priors.pt'}: cannot read priors (corrupt or not a torch file): ")
+    assert "weights_only" not in r.output and "Traceback" not in r.output
+
+    (run / "config.yaml").write_bytes(b"\x89PNG\r\n")
+    _one_error_line(predict(run, tmp_path / "p.json"), f"{run / 'config.yaml'}: not a text file "
+                                                       "(line 1, byte 0x89 is not UTF-8)")
+    assert not (tmp_path / "p.json").exists()
+
+
+def test_evaluate_stage_checks_the_split_like_every_stage(files, tmp_path):
+    import shutil
+
+    import torch
+
+    from pipelines.config import PipelineConfig
+    from pipelines.runner import StageContext
+    from pipelines.stage_evaluate import evaluate_stage
+    from pipelines.stages import StageError
+
+    run = tmp_path / "nodata"
+    shutil.copytree(files["run"], run)
+    cfg = PipelineConfig.model_validate({"name": "nodata", "device": "cpu",
+                                         "data": {"categories": [{"name": c, "models": 2} for c in CATS]}})
+    ctx = StageContext(stage="evaluate", run_dir=run, stage_dir=run / "evaluate", cfg=cfg, device=torch.device("cpu"),
+                       log=lambda *a, **k: None)
+    with pytest.raises(StageError, match=r"nodata/data/val: no rendered dataset for split 'val'"):
+        evaluate_stage(ctx, progress=False)

@@ -174,6 +174,7 @@ def test_revolve_profile_cylinder():
     m = trimesh.Trimesh(v, f, process=False)
     assert m.is_watertight and m.volume > 0
     # inscribed 64-gon prism: area 0.5 * n * sin(2 pi / n)
+    # float64 volumes/areas summed over <= a few hundred unit-scale triangles: error ~1e-14
     assert abs(m.volume - 2 * 0.5 * 64 * np.sin(2 * np.pi / 64)) < 1e-9
     with pytest.raises(ValueError, match="axis"):
         revolve_profile(prof[:-1], 16)

@@ -147,8 +147,21 @@ def test_checkpoints_load_weights_only(tmp_path):
 
 def test_corrupt_checkpoint_error_names_file(tmp_path):
     (tmp_path / "last.pt").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="last.pt: not a readable training checkpoint"):
+    with pytest.raises(ValueError, match="last.pt: not a readable training checkpoint") as e:
         train_loop(make_model(), mse, NoisyDataset(), cfg(), tmp_path, progress=False)
+    assert "\n" not in str(e.value) and "weights_only" not in str(e.value)
+
+
+class Foreign:
+    """A class a weights-only load refuses to build."""
+
+
+def test_foreign_checkpoint_is_refused_without_unsafe_advice(tmp_path):
+    torch.save({"format": "drpose-train-state", "model": Foreign()}, tmp_path / "last.pt")
+    with pytest.raises(ValueError, match="last.pt: not a readable training checkpoint") as e:
+        load_training_checkpoint(tmp_path / "last.pt")
+    msg = str(e.value)
+    assert "\n" not in msg and "weights_only" not in msg and "Foreign" in msg, msg
 
 
 def test_nan_guard_stops_with_clear_error(tmp_path):

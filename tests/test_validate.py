@@ -296,6 +296,32 @@ def test_unsupported_version_and_missing_manifest(ds, tmp_path):
     assert check_manifest({"format": "x", "format_version": 1})[0].startswith("dataset.json:")
 
 
+def test_version_1_dataset_validates(tmp_path):
+    info = sf.make_dataset(tmp_path / "v1", num_frames=2, frames_per_shard=1, seed=1, format_version=1)
+    rep = _validate(info.root)
+    assert rep.ok, rep.summary()
+    assert rep.checked["frames"] == 2
+
+
+def test_version_2_needs_checksums_on_every_dataset(ds):
+    with sf.edit_shard(ds, "shard-00001.h5") as h:
+        pose = h["camera_pose"][()]
+        del h["camera_pose"]
+        h.create_dataset("camera_pose", data=pose)  # same values, no fletcher32
+    rep = _validate(ds)
+    assert rep.failures == ["shard-00001.h5: format_version 2 needs fletcher32 chunk checksums on every dataset; "
+                            "1 have none, e.g. 'camera_pose'"], rep.summary()
+
+
+def test_checksum_failure_in_a_chunk_is_one_line(ds):
+    sf.flip_chunk(ds / "shard-00000.h5", "mask", 1)
+    sf.refresh_checksums(ds)  # dataset.json agrees with the damaged file: only the chunk checksum can tell
+    (ds / "shard-00000.h5.sha256").unlink(missing_ok=True)
+    rep = _validate(ds)
+    assert _lines(rep, "shard-00000.h5 frame 1 (global 1): cannot read frame data"), rep.summary()
+    assert len(rep.failures) == 1
+
+
 def test_frames_selection(base):
     rep = _validate(base.root, frames="1:3")
     assert rep.ok and rep.checked["frames"] == 2 and rep.checked["shards"] == 2

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import os
+import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -29,6 +31,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from .format import CHECKSUM_VERSION, FORMAT_NAME, SUPPORTED_FORMAT_VERSIONS, sha256_file
 from .symmetry import canonical_yaw_map
 
 __all__ = [
@@ -42,6 +45,7 @@ __all__ = [
     "resample_indices",
     "backproject_pixels",
     "normalize_observed",
+    "verify_shards",
 ]
 
 REQUIRED_DATASETS = (
@@ -101,6 +105,25 @@ class DatasetIndex:
 
 def _shard_error(path: Path, why: str) -> ShardFormatError:
     return ShardFormatError(f"{path}: not a valid shard: {why}")
+
+
+_AS_STR = object()  # _read's selector for a whole string column, decoded to str
+
+
+def _read(f: h5py.File, path: Path, key: str, sel: Any = Ellipsis, frame: int | None = None) -> np.ndarray:
+    """``f[key][sel]``; a damaged chunk becomes a ShardFormatError naming shard, key and frame.
+
+    In format version 2 every chunk carries a Fletcher-32 checksum, so HDF5 raises OSError on a
+    changed chunk instead of returning wrong numbers (version 1 shards cannot tell).
+    """
+    try:
+        return f[key].asstr()[...] if sel is _AS_STR else f[key][sel]
+    except KeyError:
+        raise _shard_error(path, f"missing dataset '{key}'") from None
+    except (OSError, RuntimeError, ValueError) as e:
+        where = f"'{key}'" + ("" if frame is None else f" of frame {frame}")
+        raise _shard_error(path, f"cannot read {where} ({type(e).__name__}: {e}): the file is damaged; "
+                                 f"run drpose-data validate on {path.parent} and re-render it") from None
 
 
 def _open_shard(path: Path) -> h5py.File:
@@ -166,6 +189,9 @@ def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndar
         raise ShardFormatError(f"{meta_path}: no dataset.json (not a drpose-shards dataset directory)") from None
     except json.JSONDecodeError as e:
         raise ShardFormatError(f"{meta_path}: corrupt JSON: {e}") from None
+    if meta.get("format", FORMAT_NAME) != FORMAT_NAME or meta.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
+        raise ShardFormatError(f"{meta_path}: format {meta.get('format')!r} version {meta.get('format_version')!r} "
+                               f"is not supported (this reader knows {FORMAT_NAME} {list(SUPPORTED_FORMAT_VERSIONS)})")
     for key in ("categories", "shards"):
         if key not in meta:
             raise ShardFormatError(f"{meta_path}: missing key '{key}'")
@@ -175,7 +201,7 @@ def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndar
             raise ShardFormatError(f"{meta_path}: every category needs 'id' and 'name', got {c!r}")
     if not meta["shards"]:
         raise ShardFormatError(f"{meta_path}: lists no shards")
-    shards, tables = [], []
+    shards, tables, versions = [], [], set()
     for entry in meta["shards"]:
         if "file" not in entry:
             raise ShardFormatError(f"{meta_path}: shard entry without 'file': {entry!r}")
@@ -183,9 +209,14 @@ def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndar
         with _open_shard(path) as f:
             try:
                 info = _check_shard(path, f, entry.get("frames"))
-                g = f["instances"]
-                table = {k: g[k][...] for k in ("frame", "index", "category", "visible_pixels", "handle_visible")}
-                table["model"] = np.asarray(g["model"].asstr()[...], dtype=object)
+                version = f.attrs.get("format_version", meta["format_version"])
+                if version not in SUPPORTED_FORMAT_VERSIONS:
+                    raise _shard_error(path, f"format_version {version!r} is not supported "
+                                             f"(this reader knows {list(SUPPORTED_FORMAT_VERSIONS)})")
+                versions.add(int(version))
+                table = {k: _read(f, path, f"instances/{k}")
+                         for k in ("frame", "index", "category", "visible_pixels", "handle_visible")}
+                table["model"] = np.asarray(_read(f, path, "instances/model", _AS_STR), dtype=object)
                 models = f["models"]
                 for key in set(table["model"][table["category"] > 0].tolist()):
                     if f"{key}/points" not in models:
@@ -196,7 +227,89 @@ def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndar
             raise _shard_error(path, f"'instances/frame' outside [0, {info.num_frames})")
         shards.append(info)
         tables.append(table)
+    if min(versions) < CHECKSUM_VERSION:
+        _warn_unchecksummed(root)
     return DatasetIndex(root, meta, categories, shards), tables
+
+
+_WARNED_UNCHECKSUMMED: set[Path] = set()
+
+
+def _warn_unchecksummed(root: Path) -> None:
+    """One warning per dataset directory and process (datasets are opened once per stage)."""
+    key = root.resolve()
+    if key not in _WARNED_UNCHECKSUMMED:
+        _WARNED_UNCHECKSUMMED.add(key)
+        warnings.warn(f"{root}: format_version 1 shards carry no per-chunk checksums; re-render to get them",
+                      UserWarning, stacklevel=3)
+
+
+# ---------------------------------------------------------------------- digests
+# (resolved path, size, mtime_ns, inode) -> sha256 of the shards hashed in this process: one
+# ``drpose-pipeline all`` hashes each shard once although several stages open its split.
+_DIGESTS: dict[tuple[str, int, int, int], str] = {}
+
+
+def verify_shards(root: str | Path, *, progress: bool = True) -> dict[str, Any]:
+    """Check every shard listed in ``root/dataset.json`` against its recorded SHA-256.
+
+    Each file is hashed at most once per process while its size, mtime and inode stay the same
+    (a later stage of the same run pays nothing). Cost: about 1 GB/s on the development machine,
+    0.5 s for configs/small.yaml's two splits (docs/shard-format.md).
+
+    Returns:
+        ``{"shards": listed, "hashed": files hashed now, "bytes": bytes hashed now, "seconds": float}``.
+
+    Raises:
+        ShardFormatError: dataset.json unreadable or without digests, a shard missing, or a
+            shard whose digest differs (the message names the shard).
+    """
+    root = Path(root)
+    meta_path = root / "dataset.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+        entries = [(root / e["file"], str(e["sha256"])) for e in meta["shards"]]
+    except FileNotFoundError:
+        raise ShardFormatError(f"{meta_path}: no dataset.json (not a drpose-shards dataset directory)") from None
+    except json.JSONDecodeError as e:
+        raise ShardFormatError(f"{meta_path}: corrupt JSON: {e}") from None
+    except (KeyError, TypeError) as e:
+        raise ShardFormatError(f"{meta_path}: 'shards' must list file and sha256 of every shard ({e!r})") from None
+    todo = []
+    for path, want in entries:
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            raise ShardFormatError(f"{path}: shard listed in dataset.json is missing") from None
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ino)
+        todo.append((path, want, key, st.st_size))
+    size = sum(n for _, _, key, n in todo if key not in _DIGESTS)
+    t0 = time.perf_counter()
+    bar = None
+    if progress and size:
+        from tqdm import tqdm
+
+        # Shown only when hashing lasts (delay): ~1 GB/s, so from about 2 GB on (docs/shard-format.md).
+        bar = tqdm(total=size, unit="B", unit_scale=True, desc=f"sha256 {root.name}", dynamic_ncols=True,
+                   delay=2.0, mininterval=0.5)
+    hashed = 0
+    try:
+        for path, want, key, _ in todo:
+            digest = _DIGESTS.get(key)
+            if digest is None:
+                try:
+                    digest = sha256_file(path, progress=bar.update if bar else None)
+                except OSError as e:
+                    raise _shard_error(path, f"cannot read ({e.strerror or e})") from None
+                _DIGESTS[key] = digest
+                hashed += 1
+            if digest != want:
+                raise _shard_error(path, "sha256 does not match dataset.json: the file changed after it was "
+                                         f"written; run drpose-data validate on {root} and re-render it")
+    finally:
+        if bar is not None:
+            bar.close()
+    return {"shards": len(todo), "hashed": hashed, "bytes": size, "seconds": time.perf_counter() - t0}
 
 
 class _LazyShards:
@@ -436,17 +549,15 @@ class InstanceDataset(Dataset):
         f = self._files.get(si)
         fr, k, row = int(self._index["frame"][i]), int(self._index["k"][i]), int(self._index["row"][i])
         key = self._model_keys[int(self._index["model"][i])]
-        try:
-            depth = f["depth"][fr]
-            mask = f["mask"][fr]
-            nocs_img = f["nocs"][fr]
-            g = f["instances"]
-            R, t, s = g["R"][row].astype(np.float64), g["t"][row].astype(np.float64), float(g["s"][row])
-            size = g["size"][row].astype(np.float64)
-            handle = bool(g["handle_visible"][row])
-            model = f[f"models/{key}/points"][...].astype(np.float64)
-        except (KeyError, OSError, RuntimeError) as e:
-            raise _shard_error(info.path, f"cannot read frame {fr} ({type(e).__name__}: {e})") from None
+        depth = _read(f, info.path, "depth", fr, fr)
+        mask = _read(f, info.path, "mask", fr, fr)
+        nocs_img = _read(f, info.path, "nocs", fr, fr)
+        R = _read(f, info.path, "instances/R", row, fr).astype(np.float64)
+        t = _read(f, info.path, "instances/t", row, fr).astype(np.float64)
+        s = float(_read(f, info.path, "instances/s", row, fr))
+        size = _read(f, info.path, "instances/size", row, fr).astype(np.float64)
+        handle = bool(_read(f, info.path, "instances/handle_visible", row, fr))
+        model = _read(f, info.path, f"models/{key}/points").astype(np.float64)
 
         rng = np.random.default_rng([self.seed, self.epoch, i])
         pix = np.flatnonzero((mask.reshape(-1) == k) & (depth.reshape(-1) > 0))
@@ -581,26 +692,23 @@ class FrameDataset(Dataset):
         si, fr = (int(v) for v in self._frames[int(i) % n])
         info = self.index.shards[si]
         f = self._files.get(si)
-        try:
-            g = f["instances"]
-            rows = np.flatnonzero(g["frame"][...] == fr)
-            if not self.include_distractors:
-                rows = rows[g["category"][...][rows] > 0]
-            table = {k: g[k][...][rows] for k in ("index", "category", "R", "t", "s", "size", "handle_visible",
-                                                   "visible_pixels")}
-            models = g["model"].asstr()[...]
-            item: dict[str, Any] = {
-                "depth": torch.from_numpy(f["depth"][fr].astype(np.float32) * np.float32(info.depth_unit)),
-                "mask": torch.from_numpy(f["mask"][fr]),
-                "K": torch.from_numpy(info.K.copy()),
-            }
-            if self.load_color:
-                item["color"] = torch.from_numpy(f["color"][fr])
-            if self.load_nocs:
-                item["nocs"] = torch.from_numpy(f["nocs"][fr].astype(np.float32))
-            frame_index = int(f["frame_index"][fr]) if "frame_index" in f else info.first_frame + fr
-        except (KeyError, OSError, RuntimeError) as e:
-            raise _shard_error(info.path, f"cannot read frame {fr} ({type(e).__name__}: {e})") from None
+        path = info.path
+        rows = np.flatnonzero(_read(f, path, "instances/frame", Ellipsis, fr) == fr)
+        if not self.include_distractors:
+            rows = rows[_read(f, path, "instances/category", Ellipsis, fr)[rows] > 0]
+        table = {k: _read(f, path, f"instances/{k}", Ellipsis, fr)[rows]
+                 for k in ("index", "category", "R", "t", "s", "size", "handle_visible", "visible_pixels")}
+        models = _read(f, path, "instances/model", _AS_STR, fr)
+        item: dict[str, Any] = {
+            "depth": torch.from_numpy(_read(f, path, "depth", fr, fr).astype(np.float32) * np.float32(info.depth_unit)),
+            "mask": torch.from_numpy(_read(f, path, "mask", fr, fr)),
+            "K": torch.from_numpy(info.K.copy()),
+        }
+        if self.load_color:
+            item["color"] = torch.from_numpy(_read(f, path, "color", fr, fr))
+        if self.load_nocs:
+            item["nocs"] = torch.from_numpy(_read(f, path, "nocs", fr, fr).astype(np.float32))
+        frame_index = int(_read(f, path, "frame_index", fr, fr)) if "frame_index" in f else info.first_frame + fr
         m = len(rows)
         sRT = np.tile(np.eye(4), (m, 1, 1))
         sRT[:, :3, :3] = table["s"].astype(np.float64)[:, None, None] * table["R"]

@@ -32,7 +32,9 @@ from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from drpose.utils.errors import not_text_reason, oserror_words
 from drpose.utils.io import atomic_path
+from drpose.utils.safe_pickle import PICKLE_ERRORS, UnsafePickleError, load_restricted
 
 FIELDS = ("frame", "gt_class_ids", "gt_RTs", "gt_scales", "gt_handle_visibility",
           "pred_class_ids", "pred_RTs", "pred_scales", "pred_scores")
@@ -266,12 +268,18 @@ def read_predictions(path: str | Path, num_categories: int | None = None) -> Pre
     """Read and validate ``predictions.jsonl``; blank lines are skipped."""
     path = Path(path)
     try:
-        fh = open(path, "r", encoding="utf-8")
+        fh = open(path, "rb")  # decoded per line, so a binary file is reported with its line
     except OSError as e:
-        raise PredictionFormatError(f"{path}: cannot read predictions: {e.strerror or e}") from None
+        raise PredictionFormatError(f"{path}: cannot read predictions: {oserror_words(e)}") from None
     recs, wheres = [], []
     with fh:
-        for lineno, line in enumerate(fh, 1):
+        for lineno, raw in enumerate(fh, 1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise PredictionFormatError(f"{path}: {not_text_reason(e, lineno)}") from None
+            if "\x00" in line:
+                raise PredictionFormatError(f"{path}: not a text file (line {lineno} contains NUL bytes)")
             if not line.strip():
                 continue
             where = f"{path}:{lineno}"
@@ -304,7 +312,8 @@ def read_result_pickles(directory: str | Path, *, trust_pickles: bool = False, p
                         num_categories: int | None = None) -> PredictionSet:
     """Read NOCS/SPD/DR-Pose per-image result pickles (``results_*.pkl``) into a PredictionSet.
 
-    Unpickling runs arbitrary code, so this refuses unless ``trust_pickles=True``. Files
+    Unpickling can run code, so this refuses unless ``trust_pickles=True``; even then only
+    numpy arrays and scalars are unpickled (:mod:`drpose.utils.safe_pickle`). Files
     are read in sorted name order (as the published evaluator does); a file may hold a
     dict or a list of dicts. A missing ``gt_handle_visibility`` becomes all ones.
     """
@@ -313,15 +322,17 @@ def read_result_pickles(directory: str | Path, *, trust_pickles: bool = False, p
         raise UntrustedPickleError(
             f"{directory}: refusing to unpickle result files: pickle can execute arbitrary code. "
             "Pass trust_pickles=True (CLI: --trust-pickles) only for files you trust.")
-    import pickle  # only on explicit trust
-
     files = sorted(directory.glob(pattern))
     if not files:
         raise PredictionFormatError(f"{directory}: no files matching {pattern!r}")
     recs, wheres = [], []
     for fpath in files:
-        with open(fpath, "rb") as f:
-            data = pickle.load(f)  # noqa: S301 - gated by trust_pickles
+        try:  # even trusted: numpy types only, so a file never runs code (drpose.utils.safe_pickle)
+            data = load_restricted(fpath)
+        except UnsafePickleError as e:
+            raise PredictionFormatError(f"{fpath}: refused: the pickle {e}") from None
+        except PICKLE_ERRORS as e:
+            raise PredictionFormatError(f"{fpath}: unusable pickle ({type(e).__name__}: {e})") from None
         items = data if isinstance(data, list) else [data]
         for k, item in enumerate(items):
             where = f"{fpath}" + (f"[{k}]" if isinstance(data, list) else "")

@@ -107,9 +107,13 @@ def gather_points(points: Tensor, idx: Tensor, *, validate: bool = True) -> Tens
         lo, hi = int(idx.min()), int(idx.max())
         if lo < 0 or hi >= points.shape[1]:
             raise ValueError(f"idx out of range [0, {points.shape[1]}): min {lo}, max {hi}")
-    b = points.shape[0]
-    batch = torch.arange(b, device=points.device).view(b, *([1] * (idx.dim() - 1)))
-    return points[batch, idx.long()]
+    b, n, c = points.shape
+    # index_select on the flattened batch, not advanced indexing: the backward of points[b, idx]
+    # (index_put_ with accumulate) sums in a thread-dependent order on CPU, so training with
+    # more than one thread would not be reproducible run to run; index_select's is (and faster).
+    offset = (torch.arange(b, device=points.device) * n).view(b, *([1] * (idx.dim() - 1)))
+    flat = (idx.long() + offset).reshape(-1)
+    return points.reshape(b * n, c).index_select(0, flat).view(*idx.shape, c)
 
 
 def grid_subsample(

@@ -12,6 +12,7 @@ Only tensors, dicts, lists, tuples, str, numbers, bools and None are stored, so
 from __future__ import annotations
 
 import pickle
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any, Callable, Mapping, Union
@@ -20,7 +21,8 @@ import torch
 from torch import Tensor, nn
 
 from drpose.utils.config import ConfigError, StrictModel, validate_config
-from drpose.utils.io import atomic_path
+from drpose.utils.errors import oserror_words, torch_load_reason
+from drpose.utils.io import torch_save_atomic
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -114,8 +116,7 @@ def save_checkpoint(
         "state_dict": state,
         "extra": extra,
     }
-    with atomic_path(path, suffix=".pt") as tmp:
-        torch.save(ckpt, tmp)
+    torch_save_atomic(path, ckpt)  # a full disk is an OSError naming the file, not torch's "unexpected pos"
     return ckpt
 
 
@@ -138,9 +139,14 @@ def load_checkpoint(
     if not path.is_file():
         raise CheckpointNotFoundError(f"{path}: checkpoint not found")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: cannot read checkpoint (corrupt or not a torch file): {e}") from None
+        with warnings.catch_warnings():  # torch warns about the pickle protocol of foreign files
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read checkpoint: {oserror_words(e)}") from None
+    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError) as e:
+        raise CheckpointError(f"{path}: cannot read checkpoint (corrupt or not a torch file): "
+                              f"{torch_load_reason(e)}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a drpose checkpoint (missing format '{CHECKPOINT_FORMAT}')")
     version = ckpt.get("version")

@@ -97,9 +97,11 @@ def instance_norm(x: Tensor, clouds: Tensor, num_clouds: int, mode: NormMode = "
         raise ValueError(f"norm mode must be 'cloud' or 'stacked', got {mode!r}")
     count = torch.bincount(clouds, minlength=num_clouds).clamp(min=1).to(x.dtype)[:, None]
     mean = x.new_zeros(num_clouds, x.shape[1]).index_add_(0, clouds, x) / count
-    xc = x - mean[clouds]
+    # index_select, not mean[clouds]: advanced indexing's backward accumulates in a
+    # thread-dependent order on CPU (training would not be reproducible with > 1 thread)
+    xc = x - mean.index_select(0, clouds)
     var = x.new_zeros(num_clouds, x.shape[1]).index_add_(0, clouds, xc * xc) / count
-    return xc * torch.rsqrt(var + eps)[clouds]
+    return xc * torch.rsqrt(var + eps).index_select(0, clouds)
 
 
 class KPConv(nn.Module):
@@ -306,6 +308,7 @@ class KPFCN(nn.Module):
             if up is None:
                 raise ValueError(f"pyramid lacks upsampling indices for layer {L}")
             padded = torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
-            x = torch.cat([padded[up[:, 0]], skips[L]], 1)
+            # index_select: advanced indexing's backward is not reproducible across threads on CPU
+            x = torch.cat([padded.index_select(0, up[:, 0]), skips[L]], 1)
             x = block(x, pyr.clouds[L], pyr.num_clouds)
         return self.coarse_out(x)

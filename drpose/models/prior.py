@@ -14,6 +14,7 @@ from pydantic import Field
 from torch import Tensor, nn
 
 from drpose.geometry import chamfer_distance
+from drpose.utils.errors import torch_load_reason
 
 from .common import PresetConfig, check_points
 
@@ -135,12 +136,11 @@ class PriorsFileError(ValueError):
 
 def save_priors(path: str | Path, priors: Tensor, categories: Sequence[str]) -> None:
     """Write ``{'categories': [names], 'priors': (C, P, 3) float32}`` atomically (weights_only-loadable)."""
-    from drpose.utils.io import atomic_path
+    from drpose.utils.io import torch_save_atomic
 
     if priors.dim() != 3 or priors.shape[0] != len(categories) or priors.shape[2] != 3:
         raise ValueError(f"priors must be (C={len(categories)}, P, 3), got {tuple(priors.shape)}")
-    with atomic_path(path, suffix=".pt") as tmp:
-        torch.save({"categories": list(categories), "priors": priors.detach().float().cpu().contiguous()}, tmp)
+    torch_save_atomic(path, {"categories": list(categories), "priors": priors.detach().float().cpu().contiguous()})
 
 
 def load_priors(path: str | Path, categories: Sequence[str] | None = None) -> tuple[Tensor, list[str]]:
@@ -151,7 +151,8 @@ def load_priors(path: str | Path, categories: Sequence[str] | None = None) -> tu
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
-        raise PriorsFileError(f"{path}: cannot read priors ({type(e).__name__}: {e})") from None
+        raise PriorsFileError(f"{path}: cannot read priors (corrupt or not a torch file): "
+                              f"{torch_load_reason(e)}") from None
     if not isinstance(data, dict) or "priors" not in data or "categories" not in data:
         raise PriorsFileError(f"{path}: expected {{'categories': [...], 'priors': (C, P, 3)}}")
     pri, cats = data["priors"], data["categories"]

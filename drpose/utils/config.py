@@ -14,6 +14,8 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
+from drpose.utils.errors import not_text_reason, oserror_words
+
 M = TypeVar("M", bound=BaseModel)
 
 
@@ -25,17 +27,31 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
 
 
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """One line for a YAML error: what is wrong and where (PyYAML's own text spans lines)."""
+    mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+    what = getattr(e, "problem", None) or str(e).splitlines()[0]
+    return f"{what} (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else what
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML mapping with ``yaml.safe_load``; errors name the file."""
+    """Read a YAML mapping with ``yaml.safe_load``; errors name the file (one line each)."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as e:
-        raise ConfigError(f"{path}: cannot read config: {e.strerror or e}") from None
+        raise ConfigError(f"{path}: cannot read config: {oserror_words(e)}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise ConfigError(f"{path}: {not_text_reason(e, line)}") from None
+    if "\x00" in text:
+        raise ConfigError(f"{path}: not a text file (it contains NUL bytes)")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: invalid YAML: {e}") from None
+        raise ConfigError(f"{path}: invalid YAML: {_yaml_problem(e)}") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -43,8 +59,9 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def format_validation_error(err: ValidationError, source: str, prefix: str = "") -> str:
-    lines = []
+def validation_problems(err: ValidationError, prefix: str = "") -> list[tuple[str, str]]:
+    """(dotted key, what is wrong) for each error of ``err``, in plain words."""
+    out = []
     for e in err.errors():
         key = ".".join(str(p) for p in (prefix.split(".") if prefix else []) + list(e["loc"]))
         if e["type"] == "extra_forbidden":
@@ -52,9 +69,14 @@ def format_validation_error(err: ValidationError, source: str, prefix: str = "")
         elif e["type"] == "missing":
             msg = "required key is missing"
         else:
-            msg = e["msg"]
-        lines.append(f"{source}: {key}: {msg}")
-    return "\n".join(lines)
+            msg = e["msg"].removeprefix("Value error, ")  # our validators' ValueError text
+        out.append((key, msg))
+    return out
+
+
+def format_validation_error(err: ValidationError, source: str, prefix: str = "") -> str:
+    """One line per error: ``<source>: <dotted key>: <what is wrong>``."""
+    return "\n".join(f"{source}: {key}: {msg}" for key, msg in validation_problems(err, prefix))
 
 
 def validate_config(model: type[M], data: Any, source: str = "<config>", prefix: str = "") -> M:

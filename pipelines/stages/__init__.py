@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from datagen.config import NOCS_CATEGORIES
 from drpose.models.prior import PriorsFileError
 from drpose.models.prior import load_priors as read_priors
-from drpose.data import InstanceDataset, collate_instances
+from drpose.data import InstanceDataset, collate_instances, verify_shards
 from drpose.models.common import deep_merge
 from drpose.utils.config import ConfigError, validate_config
 from drpose.utils.io import write_json_atomic
@@ -134,10 +134,20 @@ def validate_pipeline(cfg: PipelineConfig, source: str = "<config>") -> None:
 
 # ----------------------------------------------------------------------------- data
 def data_dir(ctx: StageContext, split: str) -> Path:
-    """``run_dir/data/<split>``; an error naming the folder when the split was not rendered."""
+    """``run_dir/data/<split>``; an error naming the folder when the split was not rendered.
+
+    With ``verify_shards`` (default) every shard's SHA-256 is compared with dataset.json's the
+    first time this process opens the split (:func:`drpose.data.verify_shards` memoises), so a
+    file changed after rendering stops the stage with a ShardFormatError naming it.
+    """
     d = ctx.run_dir / "data" / split
     if not (d / "dataset.json").is_file():
         raise StageError(f"{d}: no rendered dataset for split '{split}' (is '{split}' in data.frames?)")
+    if ctx.cfg.verify_shards:
+        res = verify_shards(d, progress=ctx.is_main)
+        if res["hashed"]:
+            ctx.log("verify_shards", split=split, shards=res["hashed"], mb=round(res["bytes"] / 1e6, 1),
+                    seconds=round(res["seconds"], 2))
     return d
 
 

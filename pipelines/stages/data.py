@@ -1,7 +1,8 @@
 """Stage ``data``: render every split of ``data.frames`` into ``run_dir/data/<split>/``.
 
-Rendering resumes by itself (a shard that exists is whole and is skipped), so a killed data
-stage continues where it stopped. ``val`` and ``test`` frames show only the held-out mesh
+Rendering resumes by itself (a shard that matches its sidecar digest is kept; a truncated or
+changed one is set aside and rendered again, docs/datagen.md), so a killed data stage
+continues where it stopped. ``val`` and ``test`` frames show only the held-out mesh
 instances (:func:`datagen.sources.split_models`). Under torch.distributed rank 0 renders
 (with ``workers`` processes) and the other ranks wait at the runner's barrier.
 """

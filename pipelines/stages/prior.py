@@ -57,7 +57,12 @@ def read_model_points(root: Path, categories: list[str]) -> dict[str, list[np.nd
             continue
         with h5py.File(info.path, "r") as f:
             for key, name in todo:
-                pts = np.asarray(f[f"models/{key}/points"][...], np.float32)
+                try:
+                    pts = np.asarray(f[f"models/{key}/points"][...], np.float32)
+                except OSError as e:  # format 2: the chunk failed its fletcher32 checksum
+                    raise ShardFormatError(f"{info.path}: not a valid shard: cannot read 'models/{key}/points' "
+                                           f"({e}): the file is damaged; run drpose-data validate on "
+                                           f"{info.path.parent} and re-render it") from None
                 if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
                     raise ShardFormatError(f"{info.path}: not a valid shard: 'models/{key}/points' must be a "
                                            f"non-empty finite (P, 3) array, got {pts.shape}")
