@@ -146,9 +146,9 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
         InspectReport with the statistics (also in summary.json) and montage paths.
 
     Raises:
-        DatasetError: dataset.json missing/invalid, a shard whose sha256 differs from
-            dataset.json's (checked before it is opened), or a shard that cannot be read (run
-            ``drpose-data validate`` for a full diagnosis).
+        DatasetError: dataset.json missing/invalid or of another format or version, a shard
+            whose sha256 differs from dataset.json's (checked before it is opened), or a shard
+            that cannot be read (run ``drpose-data validate`` for a full diagnosis).
         ValueError: max_frames < 0.
     """
     import h5py
@@ -159,7 +159,7 @@ def inspect_dataset(root: Path, out: Path | None = None, max_frames: int = 16, p
     from drpose.utils.io import atomic_path, write_json_atomic
 
     root = Path(root)
-    meta = load_manifest(root)
+    meta = load_manifest(root, check_format=True)
     try:
         cats = [c["name"] for c in meta["categories"]]
         shards = meta["shards"]

@@ -222,18 +222,14 @@ def export_nocs(
         is reported and left out; every other frame is written.
 
     Raises:
-        FileNotFoundError / ValueError: not a readable drpose-shards dataset; FileExistsError.
+        ShardFormatError (a ValueError): not a readable drpose-shards dataset. FileExistsError.
     """
     from datagen.shards import read_dataset_index
-    from drpose.data.format import FORMAT_NAME, SUPPORTED_FORMAT_VERSIONS
 
     t0 = time.perf_counter()
     log = log or (lambda msg: None)
     dataset_dir, out = Path(dataset_dir), Path(out)
-    meta = read_dataset_index(dataset_dir)
-    if meta.get("format") != FORMAT_NAME or meta.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
-        raise ValueError(f"{dataset_dir}/dataset.json: not a supported {FORMAT_NAME} dataset "
-                         f"(format {meta.get('format')!r}, version {meta.get('format_version')!r})")
+    meta = read_dataset_index(dataset_dir)  # refuses another format or version
     split = split or meta["split"]
     if not split or "/" in split or split.startswith("."):
         raise ValueError(f"split {split!r}: must be a plain folder name")

@@ -1,6 +1,6 @@
 """Pure encode/decode functions for the files of the NOCS CAMERA / REAL275 layout.
 
-Facts (docs/real-data.md, reference spec §6.6-§6.7). Channel numbers below are those of an
+Facts (docs/real-data.md). Channel numbers below are those of an
 OpenCV (BGR) read, as NOCS/SPD loaders use them; PIL reads RGB, so BGR channel 2 is RGB
 channel 0 (R) and BGR channel 1 is G.
 

@@ -66,6 +66,7 @@ from datagen.nocs_format import (
     read_points_txt,
     relabel_pose,
 )
+from drpose.data.format import MIN_MODEL_POINTS
 
 __all__ = ["ImportSummary", "NocsModel", "default_gt_dirs", "import_nocs", "list_nocs_frames", "load_nocs_model",
            "parse_nocs_split"]
@@ -153,7 +154,7 @@ def _model_key(name: str) -> str:
 
 
 def load_nocs_model(
-    path: str | Path, *, kind: str, key: str, category: str, n_points: int = 2048,
+    path: str | Path, *, kind: str, key: str, category: str, n_points: int = MIN_MODEL_POINTS,
     bbox_dims: Optional[np.ndarray] = None, points: Optional[np.ndarray] = None,
 ) -> NocsModel:
     """Read one model file (mesh, or ``points.txt`` / given ``points``) into a :class:`NocsModel`.
@@ -163,7 +164,7 @@ def load_nocs_model(
     (REAL's ``<name>.txt``; default: the mesh's tight extents); kind 'nocs': already in the
     dataset's NOCS frame (SPD's point pickles). Mesh surfaces are sampled
     with ``n_points`` area-uniform points (seed from the key, as the renderer does); point
-    files are used as they are (they must hold >= 2048 points, the shard minimum).
+    files are used as they are (they must hold >= MIN_MODEL_POINTS points, the shard minimum).
     Raises NocsFormatError (file problems) or ValueError.
     """
     import trimesh
@@ -171,7 +172,6 @@ def load_nocs_model(
     from datagen.generate import stable_seed
     from datagen.meshes import BadMeshError, canonical_extents, read_mesh_file, sample_surface_points
     from datagen.nocs import mug_body_radius
-    from datagen.validate import MIN_MODEL_POINTS
 
     path = Path(path)
     faces = None
@@ -577,7 +577,7 @@ def import_nocs(
     gt_dir: str | Path | None = None,
     intrinsics: Optional[np.ndarray] = None,
     frames_per_shard: int = 50,
-    n_points: int = 2048,
+    n_points: int = MIN_MODEL_POINTS,
     max_frames: Optional[int] = None,
     min_depth_pixels: int = MIN_DEPTH_PIXELS,
     max_box: tuple[int, int] = MAX_BOX,
@@ -616,14 +616,15 @@ def import_nocs(
         ValueError: bad split/arguments, ``gt_dir`` without ``trust_pickles``, images whose size
             does not fit the default intrinsics. FileNotFoundError: the split or its models are absent.
     """
-    from datagen.shards import FrameRecord, shard_name, write_dataset_index, write_shard
+    from datagen.shards import FrameRecord, ShardBuffer, write_dataset_index
 
     t_start = time.perf_counter()
     log = log or (lambda msg: None)
     root, out = Path(root), Path(out)
     kind, sub, our_split = parse_nocs_split(split)
-    if frames_per_shard < 1 or n_points < 2048 or min_depth_pixels < 0 or handle_min_pixels < 1:
-        raise ValueError("frames_per_shard >= 1, n_points >= 2048, min_depth_pixels >= 0 and handle_min_pixels >= 1")
+    if frames_per_shard < 1 or n_points < MIN_MODEL_POINTS or min_depth_pixels < 0 or handle_min_pixels < 1:
+        raise ValueError(f"frames_per_shard >= 1, n_points >= {MIN_MODEL_POINTS}, min_depth_pixels >= 0 and "
+                         "handle_min_pixels >= 1")
     if gt_dir is not None and not trust_pickles:
         raise ValueError(f"gt_dir {gt_dir}: NOCS GT files are pickles, which can run arbitrary code; refusing to "
                          "read them unless trust_pickles=True (--trust-pickles)")
@@ -659,26 +660,12 @@ def import_nocs(
         from tqdm import tqdm
 
         bar = tqdm(total=len(frames), unit="frame", desc=f"import {split}", dynamic_ncols=True)
-    buffer: list = []
-    used: dict[str, NocsModel] = {}
+    shards = ShardBuffer(out, frames_per_shard, K=K, split=our_split, extra={"source": f"nocs:{split}"})
     all_models: dict[str, NocsModel] = {}
     image_size: Optional[tuple[int, int]] = None
-    n_done, n_shards = 0, 0
-    digests: dict[int, str] = {}  # shard -> sha256 of the bytes written, for dataset.json
+    n_done = 0
     prov_tmp = out / f".tmp-{PROVENANCE_FILE}.{os.getpid()}"
     prov_f = open(prov_tmp, "w")
-
-    def flush():
-        nonlocal n_shards, buffer, used
-        if not buffer:
-            return
-        W, H = image_size
-        digests[n_shards] = write_shard(out / shard_name(n_shards), buffer,
-                    {k: {"points": m.points, "category": m.category, "source": m.source} for k, m in sorted(used.items())},
-                    {"K": K, "width": W, "height": H, "split": our_split, "first_frame": n_shards * frames_per_shard,
-                     "source": f"nocs:{split}"})
-        n_shards += 1
-        buffer, used = [], {}
 
     try:
         for folder, img, files in frames:
@@ -707,23 +694,21 @@ def import_nocs(
             except _Filtered as e:
                 summary.frames_filtered.append({"path": rel, "reason": str(e)})
             else:
-                for r in fr.rows:
-                    used[r["model"]] = all_models.setdefault(r["model"], models.cache[r["model"]])
+                used = {r["model"]: all_models.setdefault(r["model"], models.cache[r["model"]]) for r in fr.rows}
                 for p in fr.prov:
                     summary.pose_sources[p["pose"]] = summary.pose_sources.get(p["pose"], 0) + 1
                 summary.instances_dropped += fr.dropped
                 summary.distractors_dropped += fr.distractors_dropped
                 summary.warnings += fr.warnings
-                buffer.append(FrameRecord(frame_index=n_done, color=fr.color, depth_mm=fr.depth, mask=fr.mask,
-                                          nocs=fr.nocs, camera_pose=np.eye(4), instances=fr.rows))
+                shards.add(FrameRecord(frame_index=n_done, color=fr.color, depth_mm=fr.depth, mask=fr.mask,
+                                       nocs=fr.nocs, camera_pose=np.eye(4), instances=fr.rows),
+                           {k: {"points": m.points, "category": m.category, "source": m.source} for k, m in used.items()})
                 prov_f.write(json.dumps({"frame": n_done, "image": rel, "instances": fr.prov}) + "\n")
                 summary.instances += len(fr.rows)
                 n_done += 1
-                if len(buffer) == frames_per_shard:
-                    flush()
             if bar is not None:
                 bar.update(1)
-        flush()
+        shards.flush()
         prov_f.close()
         os.replace(prov_tmp, out / PROVENANCE_FILE)
     finally:
@@ -759,8 +744,8 @@ def import_nocs(
         num_frames=n_done, frames_per_shard=frames_per_shard, expected_shards=math.ceil(n_done / frames_per_shard),
         skipped=summary.skipped_models,
         models={k: {"category": m.category, "source": m.source, "split": our_split} for k, m in sorted(all_models.items())},
-        verified=digests, log=log,
+        verified=shards.digests, log=log,
     )
-    summary.frames_converted, summary.shards, summary.models = n_done, n_shards, len(all_models)
+    summary.frames_converted, summary.shards, summary.models = n_done, len(shards.digests), len(all_models)
     summary.seconds = time.perf_counter() - t_start
     return summary

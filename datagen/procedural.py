@@ -11,7 +11,7 @@
   lens stitched into a hole in the front face: one closed manifold.
 * laptop: the side profile (base + hinged lid, rounded corners) extruded along z: one manifold.
 
-Canonical NOCS frame (DESIGN.md): right-handed, +y up, tight bbox diagonal 1. bottle/bowl/can/mug have
+Canonical NOCS frame (docs/datagen.md): right-handed, +y up, tight bbox diagonal 1. bottle/bowl/can/mug have
 their symmetry (body) axis on y (x = z = 0) and the bbox centred in y; the mug handle points to
 +x. camera/laptop are centred on their bbox; the camera lens points to +x, the laptop hinge runs
 along z at the -x side with the keyboard toward +x.

@@ -1,15 +1,17 @@
 """HDF5 shard writing, checking and the dataset index (``dataset.json``). Schema: docs/shard-format.md.
 
-A shard is built in memory, hashed, and written under a temporary name that is renamed when
-complete; its SHA-256 sits beside it in ``<shard>.sha256``. A shard file that exists can still
-be truncated or changed afterwards (a full disk, a copy gone wrong): :func:`check_shard_file`
-tells, and resume sets such a shard aside and renders it again.
+The datasets, dtypes and attributes written are those of ``drpose.data.format``'s schema. A
+shard is built in memory, hashed, and written under a temporary name that is renamed when
+complete; its SHA-256 sits beside it in ``<shard>.sha256``. The generator writes each shard's
+frames with :func:`write_shard`; the NOCS importer, which gets frames one at a time, collects
+them in a :class:`ShardBuffer` that calls it. A shard file that exists can still be truncated
+or changed afterwards (a full disk, a copy gone wrong): :func:`check_shard_file` tells, and
+resume sets such a shard aside and renders it again.
 """
 from __future__ import annotations
 
 import hashlib
 import itertools
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,13 +22,14 @@ import numpy as np
 
 from datagen import __version__
 from drpose.data.format import (
-    FORMAT_NAME, FORMAT_VERSION, SHARD_DATASETS, SHARD_GLOB, read_sidecar, sha256_file, shard_name, sidecar_path,
+    DEPTH_UNIT, FORMAT_NAME, FORMAT_VERSION, MANIFEST, MODEL_ATTRS, MODEL_POINTS, SHARD_GLOB, SHARD_SCHEMA, UTF8_FIXED,
+    dataset_problems, read_manifest, read_sidecar, sha256_file, shard_name, sidecar_path,
 )
 from drpose.utils.io import atomic_path, write_json_atomic, write_text_atomic
 
 __all__ = [
-    "SHARD_GLOB", "FrameRecord", "shard_name", "build_shard_image", "fill_shard", "write_shard", "check_shard_file",
-    "set_aside", "remove_leftovers", "write_dataset_index", "read_dataset_index",
+    "SHARD_GLOB", "FrameRecord", "ShardBuffer", "shard_name", "build_shard_image", "fill_shard", "write_shard",
+    "check_shard_file", "set_aside", "remove_leftovers", "write_dataset_index", "read_dataset_index",
 ]
 
 
@@ -41,10 +44,6 @@ class FrameRecord:
     nocs: np.ndarray  # (H,W,3) float32
     camera_pose: np.ndarray  # (4,4)
     instances: list[dict] = field(default_factory=list)  # keys: index category model R t s size handle_visible visible_pixels
-
-
-def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
-    return (1,) + tuple(shape[1:])  # one frame per chunk: random access per frame
 
 
 _IMAGE_NAMES = itertools.count()
@@ -71,48 +70,49 @@ def build_shard_image(frames: list[FrameRecord], models: dict[str, dict], attrs:
 
 
 def fill_shard(f: h5py.File, frames: list[FrameRecord], models: dict[str, dict], attrs: dict) -> None:
-    """Write a shard's attributes and datasets into the open, empty file ``f`` (``track_order=True``)."""
-    n = len(frames)
+    """Write a shard's attributes and the datasets of the format's schema into the open, empty file
+    ``f`` (``track_order=True``), in schema order."""
     for k, v in attrs.items():
         f.attrs[k] = v
     f.attrs["format_version"] = FORMAT_VERSION
-    f.attrs["num_frames"] = n
-    f.attrs["depth_unit"] = 0.001
-
-    def stack(name, arrs, dtype):
-        a = np.stack(arrs).astype(dtype, copy=False)
-        f.create_dataset(name, data=a, chunks=_chunks(a.shape), compression="lzf", shuffle=a.itemsize > 1,
-                         fletcher32=True)
-
-    stack("color", [fr.color for fr in frames], np.uint8)
-    stack("depth", [fr.depth_mm for fr in frames], np.uint16)
-    stack("mask", [fr.mask for fr in frames], np.uint8)
-    stack("nocs", [fr.nocs for fr in frames], np.float16)
-    _small(f, "frame_index", np.array([fr.frame_index for fr in frames], np.int64))
-    _small(f, "camera_pose", np.stack([fr.camera_pose for fr in frames]).astype(np.float64))
-
-    rows = [(i, inst) for i, fr in enumerate(frames) for inst in fr.instances]
-    g = f.create_group("instances")
-    col = lambda key, dtype, shape=(): np.array(  # noqa: E731
-        [r[1][key] for r in rows], dtype=dtype).reshape((len(rows),) + shape)
-    _small(g, "frame", np.array([r[0] for r in rows], np.int32))
-    _small(g, "index", col("index", np.uint8))
-    _small(g, "category", col("category", np.int32))
-    _string_dataset(g, "model", [r[1]["model"] for r in rows])
-    _small(g, "R", col("R", np.float64, (3, 3)))
-    _small(g, "t", col("t", np.float64, (3,)))
-    _small(g, "s", col("s", np.float64))
-    _small(g, "size", col("size", np.float64, (3,)))
-    _small(g, "handle_visible", col("handle_visible", bool))
-    _small(g, "visible_pixels", col("visible_pixels", np.int32))
-
+    f.attrs["num_frames"] = len(frames)
+    f.attrs["depth_unit"] = DEPTH_UNIT
+    columns = _columns(frames)
+    for spec in SHARD_SCHEMA:
+        group, _, name = spec.key.rpartition("/")
+        g = f.require_group(group) if group else f
+        values = columns[spec.key]
+        if spec.dtype == UTF8_FIXED:
+            _string_dataset(g, name, values)
+        elif spec.per_frame:
+            a = np.stack(values).astype(spec.dtype, copy=False)
+            g.create_dataset(name, data=a, chunks=(1,) + a.shape[1:], compression="lzf", shuffle=a.itemsize > 1,
+                             fletcher32=True)
+        else:
+            _small(g, name, np.array(values, spec.dtype).reshape((len(values),) + spec.dims[1:]))
     mg = f.create_group("models")
     for key in sorted(models):
         m = models[key]
         d = mg.create_group(key)
-        _small(d, "points", np.asarray(m["points"], np.float32))
-        d.attrs["category"] = m["category"]
-        d.attrs["source"] = m["source"]
+        _small(f, MODEL_POINTS.key.format(key=key), np.asarray(m["points"], MODEL_POINTS.dtype))
+        for name in MODEL_ATTRS:
+            d.attrs[name] = m[name]
+
+
+def _columns(frames: list[FrameRecord]) -> dict[str, list]:
+    """Each schema dataset's values: one per frame, or one per instance row (frames in order)."""
+    rows = [(i, inst) for i, fr in enumerate(frames) for inst in fr.instances]
+    cols = {
+        "color": [fr.color for fr in frames], "depth": [fr.depth_mm for fr in frames],
+        "mask": [fr.mask for fr in frames], "nocs": [fr.nocs for fr in frames],
+        "frame_index": [fr.frame_index for fr in frames], "camera_pose": [fr.camera_pose for fr in frames],
+        "instances/frame": [i for i, _ in rows],
+    }  # fmt: skip
+    for spec in SHARD_SCHEMA:  # the other instance columns are the FrameRecord row keys
+        if spec.key not in cols:
+            col = spec.key.removeprefix("instances/")
+            cols[spec.key] = [inst[col] for _, inst in rows]
+    return cols
 
 
 def _one_chunk(shape: tuple[int, ...]) -> tuple[int, ...] | bool:
@@ -165,6 +165,41 @@ def write_shard(path: Path, frames: list[FrameRecord], models: dict[str, dict], 
     return digest
 
 
+class ShardBuffer:
+    """Frames collected into the consecutive shards of one split, each written when full.
+
+    For a writer that gets frames one at a time (the NOCS importer). Shard j holds frames
+    j F .. (j+1) F - 1 (F = ``frames_per_shard``) and the models its instances use; its
+    attributes are K, the image size of its frames, the split, ``first_frame`` and ``extra``.
+    ``digests``: shard number -> SHA-256 of each shard written, for :func:`write_dataset_index`.
+    """
+
+    def __init__(self, root: Path, frames_per_shard: int, *, K: np.ndarray, split: str, extra: Optional[dict] = None):
+        self.root, self.frames_per_shard, self.K, self.split = Path(root), frames_per_shard, K, split
+        self.extra = dict(extra or {})
+        self.frames: list[FrameRecord] = []
+        self.models: dict[str, dict] = {}
+        self.digests: dict[int, str] = {}
+
+    def add(self, frame: FrameRecord, models: dict[str, dict]) -> None:
+        """Append a frame; ``models``: key -> model (as for :func:`write_shard`) of its instances."""
+        self.frames.append(frame)
+        self.models.update(models)
+        if len(self.frames) == self.frames_per_shard:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the frames collected so far as the next shard (nothing when there are none)."""
+        if not self.frames:
+            return
+        j = len(self.digests)
+        height, width = self.frames[0].mask.shape
+        attrs = {"K": self.K, "width": width, "height": height, "split": self.split,
+                 "first_frame": j * self.frames_per_shard, **self.extra}
+        self.digests[j] = write_shard(self.root / shard_name(j), self.frames, self.models, attrs)
+        self.frames, self.models = [], {}
+
+
 def _write_all(path: Path, data: bytes) -> None:
     """Write ``data`` into the existing file ``path`` with plain ``os.write`` calls (short writes continued)."""
     fd = os.open(path, os.O_WRONLY | os.O_TRUNC)
@@ -187,9 +222,9 @@ def _structure_problem(path: Path, first_frame: Optional[int], frames: Optional[
             if version != FORMAT_VERSION:
                 shown = version.tolist() if isinstance(version, np.generic) else version  # 1, not np.int64(1)
                 return f"format_version {shown!r}, this generator writes {FORMAT_VERSION}"
-            for key in SHARD_DATASETS:
-                if key not in f:
-                    return f"missing dataset '{key}'"
+            why = next(dataset_problems(f, {}), None)
+            if why is not None:
+                return why
             n, listed = f["depth"].shape[0], int(f.attrs.get("num_frames", -1))
             if listed != n:
                 return f"holds {n} frames, its num_frames attribute says {listed}"
@@ -304,16 +339,15 @@ def write_dataset_index(root: Path, *, split: str, seed: int, config: dict, cate
         "skipped_meshes": skipped,
         "models": models,
     }
-    write_json_atomic(root / "dataset.json", index)
+    write_json_atomic(root / MANIFEST, index)
     return index
 
 
 def read_dataset_index(root: Path) -> dict:
-    """Read ``root/dataset.json`` with errors that name the file."""
-    p = Path(root) / "dataset.json"
-    try:
-        return json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{p}: no dataset.json (not a rendered dataset, or rendering never finished a shard)") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: corrupt JSON: {e}") from None
+    """``root/dataset.json`` of a supported format version.
+
+    Raises:
+        drpose.data.format.ShardFormatError (a ValueError) naming the file: missing, not JSON,
+            or of another format or version.
+    """
+    return read_manifest(root)

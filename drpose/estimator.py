@@ -1,23 +1,24 @@
-"""End-to-end DR-Pose inference on one RGB-D frame (reference spec section 1).
+"""End-to-end DR-Pose inference on one RGB-D frame (docs/networks.md; paper §3).
 
 Per frame and detected instance:
 
-1. **Points** (spec 1.2): pixels with mask and depth > 0; at most ``n_full_points``
+1. **Points** (:func:`drpose.data.observed.observed_points`, the rule training uses;
+   docs/networks.md): pixels with mask and depth > 0; at most ``n_full_points``
    (6000) of them, drawn at random without replacement, back-projected to metres in the
    camera frame ("full points", the registration source); resampled to exactly
    ``n_points`` (1024; random subset, or cyclic ``wrap`` padding) for completion and
    deformation. Fewer than ``min_points`` (32) pixels: status ``too_few_points``.
-2. **Completion** (spec 1.3), only for ``completion_categories``: centre at the centroid,
+2. **Completion** (docs/networks.md, Completion), only for ``completion_categories``: centre at the centroid,
    divide by D = 2 max radius, run the completion net, map back to metres. The
    deformation net gets ``fine`` = [1152 predicted, 1024 input] points
    (``completion_output='fine'``, the CAMERA25 rule) or only the predicted ones
    (``'pred'``, the REAL275 rule); other categories get the raw 1024 points.
-3. **Deformation** (spec 1.4): metric instance points + category prior (NOCS) ->
-   deformed prior S (1024, 3); ``size`` = 2 max |S| per axis (spec 1.6).
-4. **Registration** (spec 1.5): sources = full points, targets = S; per coarse source
+3. **Deformation** (docs/networks.md, Deformation): metric instance points + category prior (NOCS) ->
+   deformed prior S (1024, 3); ``size`` = 2 max |S| per axis (docs/pipeline.md, `size_quantile`).
+4. **Registration** (docs/networks.md, Registration): sources = full points, targets = S; per coarse source
    point a predicted NOCS coordinate (scaled by the network's factor gamma unless the
    checkpoint was trained without it) and its matched raw observed point.
-5. **Pose** (spec 1.6, section 5): NOCS RANSAC-Umeyama from predicted NOCS to matched
+5. **Pose** (docs/real-data.md, RANSAC-Umeyama): NOCS RANSAC-Umeyama from predicted NOCS to matched
    points (128 hypotheses of 5, threshold 10 % of the NOCS diameter, fail below 10 %
    inliers): x_cam = s R x_nocs + t. A failed fit is status ``ransac_failed``.
 
@@ -46,8 +47,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from drpose.data.shards import resample_indices
-from drpose.geometry import backproject, ransac_umeyama, similarity_matrix
+from drpose.data.observed import observed_points
+from drpose.geometry import ransac_umeyama, similarity_matrix
 from drpose.models import (
     MODEL_REGISTRY,
     CompletionNet,
@@ -57,6 +58,7 @@ from drpose.models import (
 )
 from drpose.models.points import denormalize_points, normalize_points
 from drpose.models.prior import PriorsFileError, load_priors
+from drpose.utils.device import resolve_device
 from drpose.utils.errors import strip_torch_advice
 
 __all__ = [
@@ -64,9 +66,7 @@ __all__ = [
     "PoseEstimator",
     "EstimatorInputError",
     "STATUSES",
-    "extract_instance_points",
     "prior_size",
-    "resolve_device",
 ]
 
 STATUSES = ("ok", "too_few_points", "ransac_failed")
@@ -77,18 +77,6 @@ _MIN_EXTENT = 1e-6
 
 class EstimatorInputError(ValueError):
     """Bad input to :class:`PoseEstimator` (shapes, dtypes, ids, files); names what is wrong."""
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    """'auto' -> CUDA when available, else CPU; anything else -> ``torch.device(device)``."""
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise EstimatorInputError(f"device {device!r} requested but torch.cuda.is_available() is False")
-    return dev
 
 
 @dataclass
@@ -103,9 +91,9 @@ class InstanceResult:
         sRT: (4, 4) float64 [[s R, t], [0, 1]], x_cam = s R x_nocs + t (metres); NaN
             unless status is 'ok'.
         scale: s (metres per NOCS unit; NaN unless ok). R: (3, 3), t: (3,) (NaN unless ok).
-        size: (3,) NOCS box extents, 2 max |deformed prior| per axis (spec 1.6; the estimator's
+        size: (3,) NOCS box extents, 2 max |deformed prior| per axis (docs/pipeline.md `size_quantile`; the estimator's
             ``size_quantile`` < 1 takes that quantile of |deformed prior| instead of the max); for
-            ``too_few_points`` the undeformed prior's extents (spec 1.2.4). Metric size = s * size.
+            ``too_few_points`` the undeformed prior's extents. Metric size = s * size.
         num_points: valid pixels (mask and depth > 0) before the 6000 cap.
         deformed_prior: (Np, 3) float32 NOCS, or None when the networks did not run.
         nocs: (Nc, 3) predicted NOCS of the coarse source points, or None.
@@ -166,37 +154,6 @@ def prior_size(prior: Tensor | np.ndarray, quantile: float = 1.0) -> np.ndarray:
     ``quantile`` < 1, 2 * that quantile of |p| per axis, which ignores a few stray points."""
     p = np.abs(np.asarray(prior.detach().cpu() if isinstance(prior, Tensor) else prior, np.float64))
     return 2.0 * (p.max(axis=0) if quantile >= 1.0 else np.quantile(p, quantile, axis=0))
-
-
-def extract_instance_points(
-    depth: Tensor, mask: Tensor, K: Tensor, rng: np.random.Generator, *, n_full_points: int = 6000,
-    n_points: int | None = 1024,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Observed points of one instance (spec 1.2), as :class:`drpose.data.InstanceDataset` does.
-
-    Args:
-        depth: (H, W) float64 metres (<= 0 or non-finite = no depth).
-        mask: (H, W) bool.
-        K: (3, 3) intrinsics.
-        rng: draws the <= ``n_full_points`` subset and the ``n_points`` resampling.
-
-    Returns:
-        full: (L, 3) float64 camera-frame points, L = min(valid pixels, n_full_points),
-            row-major pixel order of the kept pixels (L may be 0).
-        pix: (L, 2) long [row, column] of each full point.
-        pick: (n_points,) long indices into ``full`` (empty when L = 0 or n_points is None;
-            None also leaves the generator untouched after the subset draw).
-    """
-    full, pix = backproject(depth, K, mask)
-    n = full.shape[0]
-    if n > n_full_points:
-        keep = torch.from_numpy(np.sort(rng.choice(n, size=n_full_points, replace=False)))
-        full, pix = full[keep], pix[keep]
-        n = n_full_points
-    if n == 0 or n_points is None:
-        return full, pix, torch.zeros(0, dtype=torch.long)
-    pick = torch.from_numpy(resample_indices(n, n_points, rng))
-    return full, pix, pick
 
 
 def _nan_pose() -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
@@ -432,11 +389,11 @@ class PoseEstimator:
         counts: list[int] = []
         valid: list[int] = []
         for i in range(n):
-            f, _, pick = extract_instance_points(d, m[i], k, rng, n_full_points=self.n_full_points,
-                                                 n_points=self.n_points)
-            counts.append(int((m[i] & (d > 0) & torch.isfinite(d)).sum()))
+            obs = observed_points(d, m[i], k, rng, cap=self.n_full_points, n_points=self.n_points)
+            f = obs.full
+            counts.append(obs.num_valid)
             full.append(f)
-            sub.append(f[pick] if f.shape[0] else f)
+            sub.append(f[obs.pick])
             if f.shape[0] >= self.min_points and float((f.amax(0) - f.amin(0)).norm()) > _MIN_EXTENT:
                 valid.append(i)
         timings = {"points": time.perf_counter() - t0}
@@ -493,11 +450,11 @@ class PoseEstimator:
         rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         results = []
         for i in range(n):
-            f, pix, _ = extract_instance_points(d, m[i], k, rng, n_full_points=self.n_full_points, n_points=None)
+            obs = observed_points(d, m[i], k, rng, cap=self.n_full_points, n_points=None)
+            f, pix, count = obs.full, obs.pixels, obs.num_valid
             rs = int(rng.integers(0, 2**62))
             src = nc[pix[:, 0], pix[:, 1]]
             size = sizes[i] if sizes is not None else None
-            count = int((m[i] & (d > 0) & torch.isfinite(d)).sum())
             if f.shape[0] < self.min_points or not bool(torch.isfinite(src).all()):
                 results.append(self._flagged(ids[i], sc[i], "too_few_points", count, size))
                 continue

@@ -5,19 +5,9 @@ under ``runs/<name>-ablate/<variant>/`` whose config differs from the base in on
 stages it shares with the base (same input hash: data, prior, usually completion) are
 symlinks to the base run's folders, so only what the change touches is trained again.
 
-Variants (``ablate.variants``):
-
-* ``no_completion``: the deformation net gets the raw observed points for every category
-  (paper: Ours_w/o, Tables II-III).
-* ``completion_all``: completion trained on and used for every category (paper §4.4 reports
-  completing only four categories works best).
-* ``no_scaling``: registration without scaling factors, gamma = 1 and L_corr = L_corr0
-  (Table IV).
-* ``joint``: single-stage baseline (Table I): the deformation and registration nets trained
-  together, one optimiser on the summed losses (``ablate.joint_train`` over the deformation
-  stage's recipe, SGPA-style). The registration loss reaches the deformation net through the
-  coarse target points of A @ P (barycentres of the deformed prior); the registration's
-  neighbourhoods are built from the detached prior, as neighbourhoods are discrete.
+The variants (``ablate.variants``) are :data:`pipelines.config.ABLATIONS`, with their labels
+and paper tables (docs/pipeline.md, "Ablations"); :func:`variant_config` makes each one's change.
+The ``joint`` baseline trains with its own stage bodies, :mod:`pipelines.stages.joint`.
 
 A variant whose stage hashes all equal the base's (e.g. ``completion_all`` on a run that
 already completes every category) is reported as identical and not run. Results go to
@@ -35,34 +25,21 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
-import torch
-from torch import Tensor, nn
 
-from drpose.models import (DeformationNet, RegistrationNet, coarse_nocs_targets, deformation_loss, registration_loss,
-                           save_checkpoint)
 from drpose.utils.io import write_json_atomic, write_text_atomic
-from pipelines.config import ABLATION_VARIANTS, PipelineConfig
-from pipelines.runner import STAGES, StageContext, read_marker, run_stages, stage_hashes, stage_status
-from pipelines.stages import (MIN_POINTS, StageError, category_names, evenly_spaced, finalize_weights,
-                              instance_dataset, iterate_batches, load_priors, train_stage, write_stage_json)
+from pipelines.config import ABLATION_VARIANTS, ABLATIONS, PipelineConfig
+from pipelines.runner import STAGES, read_marker, run_stages, stage_hashes, stage_status
+from pipelines.stages import category_names
 from pipelines.stages import deformation as deformation_stage
+from pipelines.stages.joint import joint_deformation_stage, joint_registration_stage
 from pipelines.training import barrier, dist_info
-from pipelines.stages import registration as registration_stage
 
-__all__ = ["VARIANT_LABELS", "POSE_KEYS", "variant_config", "scaled_config", "ablation_dir", "StudyRow",
-           "study_rows", "link_shared_stages", "JointNet",
-           "joint_deformation_stage", "joint_registration_stage", "collect_results", "render_ablation",
-           "run_ablation"]
+__all__ = ["BASE_LABEL", "POSE_KEYS", "variant_config", "scaled_config", "ablation_dir", "StudyRow", "study_rows",
+           "link_shared_stages", "collect_results", "render_ablation", "run_ablation"]
 
-VARIANT_LABELS = {
-    "base": "two-stage (configured)",
-    "no_completion": "w/o completion",
-    "completion_all": "completion on every category",
-    "no_scaling": "w/o scaling factors",
-    "joint": "joint single-stage",
-}
+BASE_LABEL = "two-stage (configured)"
 POSE_KEYS = ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "3D50")
-JOINT_REGISTRATION = "joint_registration.pt"
+_VARIANTS = {v.name: v for v in ABLATIONS}
 
 
 def ablation_dir(cfg: PipelineConfig, runs_root: str | Path = "runs") -> Path:
@@ -154,15 +131,6 @@ def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
     return rows
 
 
-def _changes(variant: str, cfg: PipelineConfig) -> str:
-    return {
-        "no_completion": "deformation.completion_categories: []",
-        "completion_all": f"completion.enabled_categories = deformation.completion_categories = {category_names(cfg)}",
-        "no_scaling": "registration.scaling_factors: false",
-        "joint": "deformation + registration trained together (summed losses)",
-    }.get(variant, "")
-
-
 def link_shared_stages(base_dir: Path, var_dir: Path, base_cfg: PipelineConfig, var_cfg: PipelineConfig,
                        own: Sequence[str] = ()) -> list[str]:
     """Symlink ``var_dir/<stage>`` -> ``base_dir/<stage>`` for every done base stage whose input
@@ -192,102 +160,6 @@ def link_shared_stages(base_dir: Path, var_dir: Path, base_cfg: PipelineConfig, 
         link.symlink_to(target, target_is_directory=True)
         linked.append(s)
     return linked
-
-
-# ---------------------------------------------------------------------------- joint baseline
-class JointNet(nn.Module):
-    """Deformation and registration nets behind one forward, so DDP sees one module."""
-
-    def __init__(self, deformation: DeformationNet, registration: RegistrationNet):
-        super().__init__()
-        self.deformation, self.registration = deformation, registration
-
-    def forward(self, points: Tensor, prior: Tensor, category: Tensor, sources: list[Tensor]):
-        d = self.deformation(points, prior, category)
-        return d, self.registration(sources, d.deformed)
-
-
-def _joint_terms(net: nn.Module, batch: dict[str, Tensor], feed: nn.Module, priors: Tensor,
-                 reg_loss_cfg: Any) -> dict[str, Tensor]:
-    cat = batch["category"]
-    src, nocs = registration_stage.split_sources(batch)
-    d, r = net(feed(batch), priors[cat], cat, src)
-    dl = deformation_loss(d, batch["model_points"])
-    rl = registration_loss(r, coarse_nocs_targets(r, nocs), reg_loss_cfg)
-    return {"loss": dl["loss"] + rl["loss"], "deformation": dl["loss"], "registration": rl["loss"],
-            "chamfer": dl["chamfer"], "corr": rl["corr"]}
-
-
-def joint_deformation_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
-    """``deformation`` body of the joint variant: trains both nets; writes ``model.pt`` (the
-    deformation net, kind ``deformation``) and ``joint_registration.pt`` (the registration net)."""
-    cfg = ctx.cfg
-    dsec, rsec = cfg.deformation, cfg.registration
-    names = category_names(cfg)
-    dev = ctx.device
-    completion, trained = deformation_stage.load_completion(ctx.inputs["completion"], dev)
-    comp_cats = deformation_stage.completion_categories(cfg, trained)
-    feed = deformation_stage.InstancePoints(completion, [names.index(c) for c in comp_cats]).to(dev)
-    priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
-    d_cfg, r_cfg = deformation_stage.network_config(cfg), registration_stage.network_config(cfg)
-    reg_loss_cfg = registration_stage.loss_config(rsec)
-    train_cfg = dsec.train  # variant_config put the ablate.joint_train recipe here
-    min_points = max(MIN_POINTS, r_cfg.min_source_points)
-    opts = dict(n_points=dsec.points, n_model_points=priors.shape[1], n_full_points=rsec.full_points,
-                min_points=min_points)
-    train_ds = instance_dataset(ctx, dsec.split, augment=dsec.augment, **opts)
-    val_ds, val_idx, val_fn = None, [], None
-    if dsec.val_split is not None:
-        val_ds = instance_dataset(ctx, dsec.val_split, augment=False, **opts)
-        val_idx = evenly_spaced(len(val_ds), dsec.val_max)
-        if val_idx:
-            def val_fn(model: JointNet) -> dict[str, float]:
-                sums, n = {}, 0
-                for batch in iterate_batches(val_ds, val_idx, train_cfg.batch_size, dev):
-                    b = len(batch["category"])
-                    for k, v in _joint_terms(model, batch, feed, priors, reg_loss_cfg).items():
-                        sums[k] = sums.get(k, 0.0) + float(v) * b
-                    n += b
-                return {k: v / max(n, 1) for k, v in sums.items()}
-
-    torch.manual_seed(cfg.seed)
-    model = JointNet(DeformationNet(d_cfg), RegistrationNet(r_cfg))
-
-    def loss_fn(net, batch):
-        terms = _joint_terms(net, batch, feed, priors, reg_loss_cfg)
-        return terms.pop("loss"), terms
-
-    result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, train_cfg=train_cfg, progress=progress)
-    if not ctx.is_main:
-        return {}
-    which = finalize_weights(model, ctx.stage_dir, val_fn is not None)
-    save_checkpoint(ctx.stage_dir / "model.pt", model.deformation, d_cfg, "deformation",
-                    extra={"completion_categories": comp_cats, "categories": names, "points": dsec.points,
-                           "weights": which, "step": result.step, "joint": True})
-    save_checkpoint(ctx.stage_dir / JOINT_REGISTRATION, model.registration, r_cfg, "registration",
-                    extra={"scaling_factors": rsec.scaling_factors, "full_points": rsec.full_points,
-                           "min_points": min_points, "points": dsec.points, "weights": which, "step": result.step,
-                           "joint": True})
-    report = None
-    if val_idx:
-        report = deformation_stage.chamfer_report(model.deformation, feed, priors, val_ds, val_idx,
-                                                  train_cfg.batch_size, names)
-    write_stage_json(ctx, "metrics.json", {"train": result.summary(), "weights": which, "joint": True,
-                                           "val": result.last_val, "chamfer": report["table"] if report else None})
-    return {"joint": True, "steps": result.step, "weights": which,
-            "chamfer_mean": report["table"]["mean"] if report else None}
-
-
-def joint_registration_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
-    """``registration`` body of the joint variant: the registration net trained jointly."""
-    src = ctx.inputs["deformation"] / JOINT_REGISTRATION
-    if not src.is_file():
-        raise StageError(f"{src}: missing; the joint variant's deformation stage writes it")
-    if ctx.is_main:
-        tmp = ctx.stage_dir / ".tmp-model.pt"
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, ctx.stage_dir / "model.pt")
-    return {"joint": True, "from": str(src)}
 
 
 # ---------------------------------------------------------------------------- results
@@ -399,12 +271,13 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
         run_stages(base.cfg, base.run_dir, STAGES, registry=make(), echo=echo)
     ref = base.cfg
     names = category_names(ref)
-    label = VARIANT_LABELS["base"] + (f", steps x {scale:g}" if scale < 1 else "")
+    label = BASE_LABEL + (f", steps x {scale:g}" if scale < 1 else "")
     rows: dict[str, Any] = {"base": {"label": label, "changes": "", **collect_results(base.run_dir)}}
     joint_bodies = {"deformation": partial(joint_deformation_stage, progress=progress),
                     "registration": joint_registration_stage}
     for r in study[1:]:
-        row: dict[str, Any] = {"label": VARIANT_LABELS[r.name], "changes": _changes(r.name, ref)}
+        v = _VARIANTS[r.name]
+        row: dict[str, Any] = {"label": v.label, "changes": v.change.format(categories=names)}
         if r.identical:
             rows[r.name] = {**row, "identical_to_base": True, **collect_results(base.run_dir)}
             say(f"== {r.name}: identical to the base run, not run")

@@ -232,7 +232,7 @@ def evaluate(
     if out is None:
         _fail("evaluate: --out DIR is required with --predictions / --pickles")
 
-    from pipelines.evaluate import run_evaluate
+    from pipelines.scoring import run_evaluate
 
     try:
         m = run_evaluate(predictions, out, _names(categories), _names(symmetric), tuple(_names(iou_conventions) or ()),
@@ -270,18 +270,40 @@ def status(
         raise
     except _user_errors() as e:
         _report(e)
+    damaged = _damaged_data(run_dir, cfg) if st["data"] == "done" and cfg.verify_shards else None
+    if damaged:
+        st["data"] = "damaged"
     typer.echo(f"{run_dir} ({cfg.name})")
     for s in STAGES:
         extra = ""
         m = read_marker(run_dir / s / "DONE.json")
-        if st[s] == "done" and m:
-            extra = f"{m.get('seconds', 0):8.1f} s  finished {m.get('finished_at', '?')}"
+        if s == "data" and damaged:
+            extra = damaged
+        elif st[s] == "done" and m:
+            total = m.get("seconds_total", m.get("seconds", 0))
+            extra = f"{total:8.1f} s  finished {m.get('finished_at', '?')}"
         elif st[s] == "partial":
             step = _checkpoint_step(run_dir / s / "last.pt")
             extra = "resumes" + (f" from step {step}" if step is not None else "")
         elif st[s] == "stale":
             extra = "inputs changed (or an upstream stage re-ran): runs from scratch"
         typer.echo(f"  {s:<13} {st[s]:<8} {extra}".rstrip())
+    if damaged:
+        raise typer.Exit(1)
+
+
+def _damaged_data(run_dir: Path, cfg: Any) -> Optional[str]:
+    """Why a done data stage's shards no longer match their digests (None: they all match)."""
+    from drpose.data.shards import ShardFormatError, verify_shards
+
+    for split in cfg.data.frames:
+        d = run_dir / "data" / split
+        if (d / "dataset.json").is_file():
+            try:
+                verify_shards(d)
+            except ShardFormatError as e:
+                return str(e)
+    return None
 
 
 def _checkpoint_step(path: Path) -> Optional[int]:

@@ -1,21 +1,21 @@
 """Typed pipeline config: one YAML file describes a whole run (data -> ... -> evaluate).
 
 Every section is a :class:`~drpose.utils.config.StrictModel`, so an unknown key is an error
-naming the file and the dotted key. Defaults follow the reference optimisers of spec §7 where
+naming the file and the dotted key. Defaults follow the reference optimisers (docs/pipeline.md, Defaults) where
 one exists (see docs/pipeline.md for the table and what is ours).
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Any, Literal, NamedTuple, Optional, Union
 
-import torch
 from pydantic import Field, field_validator, model_validator
 
 from datagen.config import DataConfig
 from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
+from drpose.utils.device import resolve_device  # re-exported for pipelines.runner
 
 __all__ = [
     "ScheduleConfig",
@@ -27,6 +27,8 @@ __all__ = [
     "RegistrationStage",
     "EvaluateStage",
     "AblateConfig",
+    "AblationVariant",
+    "ABLATIONS",
     "ABLATION_VARIANTS",
     "PipelineConfig",
     "load_pipeline_config",
@@ -146,7 +148,7 @@ class PriorStage(_TrainStage):
     points: int = Field(1024, ge=16)  # points per prior shape
 
 
-NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion (spec §1.3)
+NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion, as in the DR-Pose code
 
 
 class CompletionStage(_InstanceStage):
@@ -171,7 +173,7 @@ class DeformationStage(_InstanceStage):
         schedule={"kind": "step", "milestones": [0.0, 1 / 3, 2 / 3], "factors": [1.0, 0.6, 0.3]},
     )
     model: ModelSpec = Field(default_factory=ModelSpec)
-    points: int = Field(1024, ge=16)  # observed points per instance (spec 1.2), completion input too
+    points: int = Field(1024, ge=16)  # observed points per instance (docs/networks.md), completion input too
     completion_categories: list[str] = Field(default_factory=lambda: list(NOCS_COMPLETION))
 
 
@@ -184,7 +186,7 @@ class RegistrationStage(_InstanceStage):
         schedule={"kind": "lambda", "gamma": 0.95, "every": 1 / 30},
     )
     model: ModelSpec = Field(default_factory=ModelSpec)
-    full_points: int = Field(6000, ge=32)  # cap on the observed points of the registration source (spec 1.2)
+    full_points: int = Field(6000, ge=32)  # cap on the observed points of the registration source (docs/networks.md)
     scaling_factors: bool = True
     # True: each training instance's target (the frozen first stage's deformed prior) is computed
     # once, from its un-augmented epoch-0 points, and reused; saves the completion + deformation
@@ -198,12 +200,40 @@ class EvaluateStage(StrictModel):
     split: str = "val"  # data split evaluated
     masks: Union[Literal["gt"], Path] = "gt"  # 'gt' masks or a folder of detections
     symmetric: Optional[list[str]] = None  # None: categories with symmetry 'y' in the data config
-    # size = 2 * this quantile of |deformed prior| per axis; 1 = the reference's 2 max |S| (spec 1.6).
+    # size = 2 * this quantile of |deformed prior| per axis; 1 = the reference's 2 max |S|.
     # Also used by `predict` on the run.
     size_quantile: float = Field(1.0, ge=0.5, le=1.0)
 
 
-ABLATION_VARIANTS = ("no_completion", "completion_all", "no_scaling", "joint")
+class AblationVariant(NamedTuple):
+    """An ablation variant (docs/pipeline.md, "Ablations"; :mod:`pipelines.ablate` makes the change).
+
+    ``name``: its key in ``ablate.variants``; ``label``: its row in ablation.md; ``change``: the
+    change that ablation.md lists (``{categories}``: the run's categories); ``description`` and
+    ``paper``: its row of the docs table.
+    """
+
+    name: str
+    label: str
+    change: str
+    description: str
+    paper: str
+
+
+ABLATIONS = (
+    AblationVariant("no_completion", "w/o completion", "deformation.completion_categories: []",
+                    "`deformation.completion_categories: []`", "Ours_w/o, Tables II–III"),
+    AblationVariant("completion_all", "completion on every category",
+                    "completion.enabled_categories = deformation.completion_categories = {categories}",
+                    "completion trained on and used for every category", "§4.4 (four categories are best)"),
+    AblationVariant("no_scaling", "w/o scaling factors", "registration.scaling_factors: false",
+                    "`registration.scaling_factors: false` (retrains registration only)", "Table IV"),
+    AblationVariant("joint", "joint single-stage", "deformation + registration trained together (summed losses)",
+                    "single-stage baseline: deformation and registration nets trained together, one optimiser on "
+                    "the summed losses, `ablate.joint_train` over the deformation stage's recipe (SGPA-style)",
+                    "Table I"),
+)
+ABLATION_VARIANTS = tuple(v.name for v in ABLATIONS)
 
 
 class AblateConfig(StrictModel):
@@ -211,8 +241,7 @@ class AblateConfig(StrictModel):
     stage hash). ``joint_train``: the single-stage baseline's training recipe (default: the
     deformation stage's ``train``, SGPA-style one optimiser for both networks)."""
 
-    variants: list[Literal["no_completion", "completion_all", "no_scaling", "joint"]] = Field(
-        default_factory=lambda: list(ABLATION_VARIANTS))
+    variants: list[Literal[ABLATION_VARIANTS]] = Field(default_factory=lambda: list(ABLATION_VARIANTS))
     # TrainConfig keys merged over deformation.train (e.g. {steps: 400, batch_size: 8}).
     joint_train: dict[str, Any] = Field(default_factory=dict)
     # < 1: a cheaper study. The completion, deformation, registration (and joint) step counts are
@@ -288,17 +317,6 @@ def resolve_config_paths(cfg: PipelineConfig, base: Path, source: str = "<config
     if cfg.evaluate.masks != "gt":
         cfg.evaluate.masks = _absolute(Path(cfg.evaluate.masks), base)
     return cfg
-
-
-def resolve_device(spec: str) -> torch.device:
-    """'auto' -> cuda when available else cpu; 'cuda' without a GPU is an error."""
-    if spec == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if spec == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device 'cuda' requested but torch.cuda.is_available() is False")
-    if spec not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {spec!r}")
-    return torch.device(spec)
 
 
 def resolve_threads(threads: int) -> int:

@@ -1,7 +1,6 @@
 """Stage name -> stage body, for :func:`pipelines.runner.run_stages`.
 
-The bodies live in :mod:`pipelines.stages` (data, prior, completion, deformation,
-registration) and :mod:`pipelines.stage_evaluate` (evaluate). They are imported when a stage
+The bodies live in :mod:`pipelines.stages`, one module per stage. They are imported when a stage
 runs, so ``drpose-pipeline status`` and ``--help`` stay fast and a stage module that is absent
 or broken only fails the stage that needs it.
 """
@@ -21,7 +20,7 @@ STAGE_FUNCTIONS: dict[str, tuple[str, str]] = {
     "completion": ("pipelines.stages.completion", "run"),
     "deformation": ("pipelines.stages.deformation", "run"),
     "registration": ("pipelines.stages.registration", "run"),
-    "evaluate": ("pipelines.stage_evaluate", "evaluate_stage"),
+    "evaluate": ("pipelines.stages.evaluate", "run"),
 }
 # Options each body accepts (others are not passed to it).
 _OPTIONS: dict[str, tuple[str, ...]] = {

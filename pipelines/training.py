@@ -2,7 +2,10 @@
 
 :func:`train_loop` owns the optimiser, schedule, sampler and checkpoints, so that a run killed
 at any point and restarted continues exactly where its last checkpoint left it: on CPU with
-``num_workers=0`` the final parameters equal those of an uninterrupted run.
+``num_workers=0`` the final parameters equal those of an uninterrupted run. Its parts, one
+section each below: the training state (``last.pt`` / ``best.pt`` save and restore), the
+optimiser step (AMP, clipping, the non-finite guard), the metric window (the ``train`` log
+records) and the loop that drives them.
 
 Checkpoints (``<stage_dir>/last.pt`` every ``checkpoint_every`` steps and at the end,
 ``best.pt`` at the best validation loss) hold only tensors and plain Python values, so
@@ -27,12 +30,13 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from drpose.models.checkpoint import unwrap_model
 from drpose.utils.errors import torch_load_reason
 from drpose.utils.io import torch_save_atomic
 from pipelines.config import TrainConfig, lr_factor
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
+    "TRAIN_STATE_FORMAT",
     "NonFiniteLossError",
     "DistInfo",
     "setup_distributed",
@@ -52,8 +56,8 @@ __all__ = [
     "train_loop",
 ]
 
-CHECKPOINT_FORMAT = "drpose-train-state"
-CHECKPOINT_VERSION = 1
+TRAIN_STATE_FORMAT = "drpose-train-state"
+TRAIN_STATE_VERSION = 1
 
 LossFn = Callable[[nn.Module, Any], tuple[Tensor, Mapping[str, float]]]
 ValFn = Callable[[nn.Module], Mapping[str, float]]
@@ -200,10 +204,6 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------- checkpoints
-def _unwrap(model: nn.Module) -> nn.Module:
-    return model.module if isinstance(model, (nn.parallel.DistributedDataParallel, nn.DataParallel)) else model
-
-
 def _save(obj: dict, path: Path) -> None:
     torch_save_atomic(path, obj)  # a full disk is OSError(ENOSPC) naming the file; last.pt stays whole
 
@@ -217,7 +217,7 @@ def load_training_checkpoint(path: str | Path, map_location: str | torch.device 
         ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated/corrupt zip, or objects a weights-only load refuses
         raise ValueError(f"{path}: not a readable training checkpoint ({torch_load_reason(e)})") from None
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(ck, dict) or ck.get("format") != TRAIN_STATE_FORMAT:
         raise ValueError(f"{path}: not a drpose training checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__})")
     return ck
 
@@ -225,7 +225,7 @@ def load_training_checkpoint(path: str | Path, map_location: str | torch.device 
 def load_weights(model: nn.Module, path: str | Path, map_location: str | torch.device = "cpu") -> dict:
     """Load the model weights of a training checkpoint into ``model``; returns the checkpoint."""
     ck = load_training_checkpoint(path, map_location)
-    _unwrap(model).load_state_dict(ck["model"])
+    unwrap_model(model).load_state_dict(ck["model"])
     return ck
 
 
@@ -240,7 +240,7 @@ def to_device(batch: Any, device: torch.device) -> Any:
     return batch
 
 
-# ---------------------------------------------------------------------- the loop
+# ---------------------------------------------------------------------- training state
 @dataclass
 class TrainResult:
     step: int
@@ -269,8 +269,136 @@ class _State:
     nonfinite_total: int = 0
 
 
+def _weights(model: nn.Module) -> dict[str, Tensor]:
+    return {k: v.detach().cpu() for k, v in unwrap_model(model).state_dict().items()}
+
+
+def _seed_fresh(seed: int, rank: int) -> None:
+    """A fresh run seeds the global RNGs (dropout, random ops in the model); ranks differ."""
+    torch.manual_seed(seed * 1009 + rank)
+    np.random.seed((seed * 1009 + rank) % 2**32)
+    random.seed(seed * 1009 + rank)
+
+
+def _save_last(path: Path, model: nn.Module, optim: "_Optimiser", st: _State, cfg: TrainConfig, *,
+               info: DistInfo, device: torch.device, seed: int) -> None:
+    """``last.pt``: all a resumed run needs to continue bit-identically. Every rank calls it
+    (their RNG states are gathered); rank 0 writes."""
+    rng: list[Any] = [get_rng_state(device)]
+    if info.distributed:  # every rank's RNG, gathered (ranks draw different dropout masks)
+        rng = [None] * info.world_size
+        dist.all_gather_object(rng, get_rng_state(device))
+    if not info.is_main:
+        return
+    _save({"format": TRAIN_STATE_FORMAT, "version": TRAIN_STATE_VERSION, "kind": "last", "model": _weights(model),
+           **optim.state_dict(), "state": asdict(st), "rng": rng, "world_size": info.world_size, "seed": seed,
+           "config": cfg.model_dump(mode="json")}, path)
+
+
+def _save_best(path: Path, model: nn.Module, st: _State, vals: dict, cfg: TrainConfig) -> None:
+    """``best.pt``: the weights at the best validation loss so far."""
+    _save({"format": TRAIN_STATE_FORMAT, "version": TRAIN_STATE_VERSION, "kind": "best", "model": _weights(model),
+           "step": st.step, "epoch": st.epoch, "val": vals, "config": cfg.model_dump(mode="json")}, path)
+
+
+def _restore(path: Path, model: nn.Module, optim: "_Optimiser", cfg: TrainConfig, info: DistInfo) -> _State:
+    """Load ``last.pt`` into the model, the optimiser and this rank's RNGs; returns the loop state.
+    Warns when the resumed run cannot equal an uninterrupted one (other world size or settings)."""
+    ck = load_training_checkpoint(path)
+    unwrap_model(model).load_state_dict(ck["model"])
+    optim.load_state_dict(ck)
+    if ck.get("world_size", 1) != info.world_size:
+        warnings.warn(f"{path}: saved with world size {ck.get('world_size')}, resuming with "
+                      f"{info.world_size}: the sample order after resume differs from an uninterrupted run")
+    now = cfg.model_dump(mode="json")
+    changed = sorted(k for k in now if k not in _OPERATIONAL and ck.get("config", {}).get(k) != now[k])
+    if changed:
+        warnings.warn(f"{path}: resuming with changed training settings {changed}; "
+                      "the result will differ from an uninterrupted run")
+    rngs = ck["rng"]  # one entry per rank of the saving run
+    set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
+    return _State(**ck["state"])
+
+
+# ---------------------------------------------------------------------- the optimiser step
+class _Optimiser:
+    """Optimiser, LR schedule and gradient scaler of one run, and its guarded step."""
+
+    def __init__(self, model: nn.Module, cfg: TrainConfig, amp: bool, distributed: bool):
+        self.opt = build_optimizer(model.parameters(), cfg)
+        self.sched = build_scheduler(self.opt, cfg)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=amp)
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.max_norm = cfg.grad_clip if cfg.grad_clip else float("inf")
+        self.amp, self.distributed = amp, distributed
+
+    @property
+    def lr(self) -> float:
+        return self.opt.param_groups[0]["lr"]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+                "scaler": self.scaler.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.opt.load_state_dict(state["optimizer"])
+        self.sched.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+
+    def step(self, loss: Tensor) -> bool:
+        """Backward, clip and step when the loss (on every rank) and the gradient norm are
+        finite; otherwise the weights stay as they are. The schedule advances either way.
+        Returns whether the step was applied."""
+        finite = torch.isfinite(loss.detach()).reshape(()).to(torch.float32)
+        if self.distributed:  # every rank must take the same branch (backward all-reduces)
+            dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+        ok = bool(finite > 0)
+        self.opt.zero_grad(set_to_none=True)
+        if ok:
+            self.scaler.scale(loss).backward()
+            self.scaler.unscale_(self.opt)
+            gnorm = torch.nn.utils.clip_grad_norm_(self.params, self.max_norm)
+            # Under AMP inf gradients are the scaler's business (it skips and rescales).
+            ok = self.amp or bool(torch.isfinite(gnorm))
+            if ok:
+                self.scaler.step(self.opt)
+                self.scaler.update()
+            else:
+                self.opt.zero_grad(set_to_none=True)
+        with warnings.catch_warnings():  # a skipped first step makes LambdaLR warn about order
+            warnings.simplefilter("ignore", UserWarning)
+            self.sched.step()
+        return ok
+
+
+# ---------------------------------------------------------------------- the metric window
 def _scalar(x: Any) -> float:
     return float(x.detach().float().mean()) if isinstance(x, Tensor) else float(x)
+
+
+class _MetricWindow:
+    """Mean loss terms (of the applied steps) and samples/s since the last ``train`` record."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.steps, self.samples, self.t0 = 0, 0, time.perf_counter()
+
+    def add(self, loss: Tensor, metrics: Mapping[str, Any]) -> None:
+        self.sums["loss"] = self.sums.get("loss", 0.0) + float(loss.detach())
+        for k, v in dict(metrics).items():
+            self.sums[k] = self.sums.get(k, 0.0) + _scalar(v)
+        self.steps += 1
+
+    def record(self, step: int, epoch: int, lr: float) -> dict[str, float]:
+        """The window's ``train`` record; the window starts again."""
+        dt = max(time.perf_counter() - self.t0, 1e-9)
+        rec = {"step": step, "epoch": epoch, "lr": lr, "samples_per_s": self.samples / dt,
+               **{k: v / max(self.steps, 1) for k, v in self.sums.items()}}
+        self.reset()
+        return rec
 
 
 def _tensorboard(stage_dir: Path, purge_step: int):
@@ -282,6 +410,87 @@ def _tensorboard(stage_dir: Path, purge_step: int):
         return SummaryWriter(str(stage_dir / "tb"), purge_step=purge_step or None)
     except Exception:
         return None
+
+
+def _publish(kind: str, rec: Mapping[str, float], step: int, log: LogFn, tb: Any) -> None:
+    """Log a ``train`` / ``val`` record and mirror its values to tensorboard."""
+    log(kind, **rec)
+    if tb is not None:
+        for k, v in rec.items():
+            if k not in ("step", "epoch"):
+                tb.add_scalar(f"{kind}/{k}", v, step)
+
+
+# ---------------------------------------------------------------------- the loop
+def _validate(val_fn: ValFn, model: nn.Module, st: _State, cfg: TrainConfig, best_path: Path, log: LogFn,
+              tb: Any) -> dict[str, float]:
+    """Run ``val_fn`` on the unwrapped model in eval mode; keep ``best.pt`` at the lowest loss."""
+    m = unwrap_model(model)
+    was_training = m.training
+    m.eval()
+    with torch.no_grad():
+        vals = {k: _scalar(v) for k, v in dict(val_fn(m)).items()}
+    m.train(was_training)
+    if "loss" not in vals:
+        raise ValueError(f"val_fn must return a dict with 'loss', got keys {sorted(vals)}")
+    _publish("val", {"step": st.step, "epoch": st.epoch, **vals}, st.step, log, tb)
+    if math.isfinite(vals["loss"]) and (st.best_val is None or vals["loss"] < st.best_val):
+        st.best_val = vals["loss"]
+        _save_best(best_path, m, st, vals, cfg)
+    return vals
+
+
+def _loss(loss_fn: LossFn, net: nn.Module, batch: Any, device: torch.device,
+          amp: bool) -> tuple[Tensor, Mapping[str, Any]]:
+    """``loss_fn(net, batch)`` under autocast, its result checked."""
+    with torch.autocast(device_type=device.type, enabled=amp):
+        out = loss_fn(net, batch)
+    if not (isinstance(out, tuple) and len(out) == 2):
+        raise TypeError("loss_fn must return (loss, metrics dict)")
+    loss, metrics = out
+    if not isinstance(loss, Tensor) or loss.numel() != 1:
+        raise TypeError(f"loss_fn must return a scalar loss tensor, got {type(loss).__name__}"
+                        f"{tuple(loss.shape) if isinstance(loss, Tensor) else ''}")
+    return loss, metrics
+
+
+class _Loader:
+    """The DataLoader of a run over a :class:`ResumableSampler`; :meth:`epoch` iterates one
+    epoch from a given batch on, so a resumed run continues where it stopped."""
+
+    def __init__(self, dataset: Dataset, cfg: TrainConfig, info: DistInfo, seed: int,
+                 collate_fn: Optional[Callable], device: torch.device):
+        self.dataset, self.seed, self.batch_size = dataset, seed, cfg.batch_size
+        self.sampler = ResumableSampler(dataset, num_replicas=info.world_size, rank=info.rank, seed=seed)
+        if self.sampler.num_samples == 0:
+            raise ValueError("the training dataset is empty")
+        self.generator = torch.Generator()
+        self.loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=self.sampler,
+                                 num_workers=cfg.num_workers, collate_fn=collate_fn,
+                                 drop_last=self.sampler.num_samples >= cfg.batch_size,
+                                 pin_memory=device.type == "cuda", generator=self.generator)
+
+    def epoch(self, epoch: int, start_batch: int) -> Iterator[Any]:
+        self.sampler.set_epoch(epoch)
+        self.sampler.set_start(start_batch * self.batch_size)
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        # The loader's own generator (not the global RNG) seeds its workers: reseeding it per
+        # epoch keeps worker seeds independent of where a run was resumed.
+        self.generator.manual_seed(self.seed * 1_000_003 + epoch)
+        return iter(self.loader)
+
+
+def _skipped(st: _State, loss: Tensor, cfg: TrainConfig, log: LogFn, last_path: Path) -> None:
+    """Count a step the guard skipped; too many in a row stop the run."""
+    st.nonfinite += 1
+    st.nonfinite_total += 1
+    log("nonfinite", step=st.step, consecutive=st.nonfinite, loss=float(loss.detach()))
+    if st.nonfinite >= cfg.max_nonfinite:
+        raise NonFiniteLossError(
+            f"{last_path.parent}: stopped after {st.nonfinite} consecutive steps with a non-finite loss "
+            f"or gradient (up to step {st.step}); the last checkpoint is {last_path}. Lower train.lr, "
+            "set train.grad_clip, or check the data.")
 
 
 def train_loop(
@@ -330,52 +539,24 @@ def train_loop(
         stage_dir.mkdir(parents=True, exist_ok=True)
 
     model.to(device)
-    opt = build_optimizer(model.parameters(), cfg)
-    sched = build_scheduler(opt, cfg)
     amp = bool(cfg.amp and device.type == "cuda")
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    st = _State()
+    optim = _Optimiser(model, cfg, amp, info.distributed)
     last_path, best_path = stage_dir / "last.pt", stage_dir / "best.pt"
     resumed_from = None
-    if not (resume and last_path.exists()):
-        # A fresh run seeds the global RNGs (dropout, random ops in the model); ranks differ.
-        torch.manual_seed(seed * 1009 + info.rank)
-        np.random.seed((seed * 1009 + info.rank) % 2**32)
-        random.seed(seed * 1009 + info.rank)
-    else:
-        ck = load_training_checkpoint(last_path)
-        _unwrap(model).load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        scaler.load_state_dict(ck["scaler"])
-        st = _State(**ck["state"])
-        if ck.get("world_size", 1) != info.world_size:
-            warnings.warn(f"{last_path}: saved with world size {ck.get('world_size')}, resuming with "
-                          f"{info.world_size}: the sample order after resume differs from an uninterrupted run")
-        now = cfg.model_dump(mode="json")
-        changed = sorted(k for k in now if k not in _OPERATIONAL and ck.get("config", {}).get(k) != now[k])
-        if changed:
-            warnings.warn(f"{last_path}: resuming with changed training settings {changed}; "
-                          "the result will differ from an uninterrupted run")
-        rngs = ck["rng"]  # one entry per rank of the saving run
-        set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
+    if resume and last_path.exists():
+        st = _restore(last_path, model, optim, cfg, info)
         resumed_from = st.step
         log("resume", step=st.step, epoch=st.epoch)
+    else:
+        st = _State()
+        _seed_fresh(seed, info.rank)
 
     net: nn.Module = model
     if info.distributed:
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index if device.index is not None else info.local_rank]
             if device.type == "cuda" else None)
-    sampler = ResumableSampler(dataset, num_replicas=info.world_size, rank=info.rank, seed=seed)
-    if sampler.num_samples == 0:
-        raise ValueError("the training dataset is empty")
-    drop_last = sampler.num_samples >= cfg.batch_size
-    loader_gen = torch.Generator()
-    loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                        collate_fn=collate_fn, drop_last=drop_last, pin_memory=device.type == "cuda",
-                        generator=loader_gen)
-    params = [p for p in model.parameters() if p.requires_grad]
+    loader = _Loader(dataset, cfg, info, seed, collate_fn, device)
     tb = _tensorboard(stage_dir, st.step) if main else None
     bar = None
     if progress and main:
@@ -386,124 +567,41 @@ def train_loop(
     def run_val() -> Optional[dict]:
         if val_fn is None or not main:
             return None
-        m = _unwrap(model)
-        was_training = m.training
-        m.eval()
-        with torch.no_grad():
-            vals = {k: _scalar(v) for k, v in dict(val_fn(m)).items()}
-        m.train(was_training)
-        if "loss" not in vals:
-            raise ValueError(f"val_fn must return a dict with 'loss', got keys {sorted(vals)}")
-        log("val", step=st.step, epoch=st.epoch, **vals)
-        if tb is not None:
-            for k, v in vals.items():
-                tb.add_scalar(f"val/{k}", v, st.step)
-        if math.isfinite(vals["loss"]) and (st.best_val is None or vals["loss"] < st.best_val):
-            st.best_val = vals["loss"]
-            _save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": "best",
-                   "model": {k: v.detach().cpu() for k, v in m.state_dict().items()},
-                   "step": st.step, "epoch": st.epoch, "val": vals, "config": cfg.model_dump(mode="json")}, best_path)
-        return vals
-
-    def save_last() -> None:
-        rng: list[Any] = [get_rng_state(device)]
-        if info.distributed:  # every rank's RNG, gathered (ranks draw different dropout masks)
-            rng = [None] * info.world_size
-            dist.all_gather_object(rng, get_rng_state(device))
-        if not main:
-            return
-        _save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": "last",
-               "model": {k: v.detach().cpu() for k, v in _unwrap(model).state_dict().items()},
-               "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
-               "state": asdict(st), "rng": rng, "world_size": info.world_size, "seed": seed,
-               "config": cfg.model_dump(mode="json")}, last_path)
+        return _validate(val_fn, model, st, cfg, best_path, log, tb)
 
     t0 = time.perf_counter()
-    win: dict[str, float] = {}
-    win_n, win_t, win_samples = 0, time.perf_counter(), 0
+    window = _MetricWindow()
     last_val: Optional[dict] = None
     net.train()
     try:
         while st.step < cfg.steps:
-            sampler.set_epoch(st.epoch)
-            sampler.set_start(st.batch_in_epoch * cfg.batch_size)
-            if hasattr(dataset, "set_epoch"):
-                dataset.set_epoch(st.epoch)
-            # The loader's own generator (not the global RNG) seeds its workers: reseeding it per
-            # epoch keeps worker seeds independent of where a run was resumed.
-            loader_gen.manual_seed(seed * 1_000_003 + st.epoch)
             batches = 0
-            for batch in loader:
+            for batch in loader.epoch(st.epoch, st.batch_in_epoch):
                 batches += 1
-                batch = to_device(batch, device)
-                with torch.autocast(device_type=device.type, enabled=amp):
-                    out = loss_fn(net, batch)
-                if not (isinstance(out, tuple) and len(out) == 2):
-                    raise TypeError("loss_fn must return (loss, metrics dict)")
-                loss, metrics = out
-                if not isinstance(loss, Tensor) or loss.numel() != 1:
-                    raise TypeError(f"loss_fn must return a scalar loss tensor, got {type(loss).__name__}"
-                                    f"{tuple(loss.shape) if isinstance(loss, Tensor) else ''}")
-                finite = torch.isfinite(loss.detach()).reshape(()).to(torch.float32)
-                if info.distributed:  # every rank must take the same branch (backward all-reduces)
-                    dist.all_reduce(finite, op=dist.ReduceOp.MIN)
-                ok = bool(finite > 0)
-                opt.zero_grad(set_to_none=True)
-                if ok:
-                    scaler.scale(loss).backward()
-                    scaler.unscale_(opt)
-                    gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip else float("inf"))
-                    # Under AMP inf gradients are the scaler's business (it skips and rescales).
-                    ok = amp or bool(torch.isfinite(gnorm))
-                    if ok:
-                        scaler.step(opt)
-                        scaler.update()
-                    else:
-                        opt.zero_grad(set_to_none=True)
-                with warnings.catch_warnings():  # a skipped first step makes LambdaLR warn about order
-                    warnings.simplefilter("ignore", UserWarning)
-                    sched.step()
+                loss, metrics = _loss(loss_fn, net, to_device(batch, device), device, amp)
+                ok = optim.step(loss)
                 st.step += 1
                 st.batch_in_epoch += 1
                 if ok:
                     st.nonfinite = 0
-                    lv = float(loss.detach())
-                    win["loss"] = win.get("loss", 0.0) + lv
-                    for k, v in dict(metrics).items():
-                        win[k] = win.get(k, 0.0) + _scalar(v)
-                    win_n += 1
+                    window.add(loss, metrics)
                 else:
-                    st.nonfinite += 1
-                    st.nonfinite_total += 1
-                    log("nonfinite", step=st.step, consecutive=st.nonfinite, loss=float(loss.detach()))
-                    if st.nonfinite >= cfg.max_nonfinite:
-                        raise NonFiniteLossError(
-                            f"{stage_dir}: stopped after {st.nonfinite} consecutive steps with a non-finite loss "
-                            f"or gradient (up to step {st.step}); the last checkpoint is {last_path}. Lower train.lr, "
-                            "set train.grad_clip, or check the data.")
-                win_samples += cfg.batch_size * info.world_size
+                    _skipped(st, loss, cfg, log, last_path)
+                window.samples += cfg.batch_size * info.world_size
                 if bar is not None:
                     bar.update(1)
                 if st.step % cfg.log_every == 0 or st.step == cfg.steps:
-                    dt = max(time.perf_counter() - win_t, 1e-9)
-                    means = {k: v / max(win_n, 1) for k, v in win.items()}
-                    rec = {"step": st.step, "epoch": st.epoch, "lr": opt.param_groups[0]["lr"],
-                           "samples_per_s": win_samples / dt, **means}
-                    log("train", **rec)
-                    if tb is not None:
-                        for k, v in rec.items():
-                            if k not in ("step", "epoch"):
-                                tb.add_scalar(f"train/{k}", v, st.step)
+                    rec = window.record(st.step, st.epoch, optim.lr)
+                    _publish("train", rec, st.step, log, tb)
                     if bar is not None:
-                        bar.set_postfix(loss=f"{means.get('loss', float('nan')):.4g}",
-                                        sps=f"{win_samples / dt:.1f}")
-                    win, win_n, win_t, win_samples = {}, 0, time.perf_counter(), 0
+                        bar.set_postfix(loss=f"{rec.get('loss', float('nan')):.4g}",
+                                        sps=f"{rec['samples_per_s']:.1f}")
                 if cfg.val_every and st.step % cfg.val_every == 0 and st.step < cfg.steps:
                     last_val = run_val() or last_val
                 if st.step == cfg.steps:
                     last_val = run_val() or last_val
                 if st.step % cfg.checkpoint_every == 0 or st.step == cfg.steps:
-                    save_last()
+                    _save_last(last_path, model, optim, st, cfg, info=info, device=device, seed=seed)
                 if st.step >= cfg.steps:
                     break
             else:

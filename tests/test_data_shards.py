@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 import shardfixture  # noqa: E402
 from drpose.data import FrameDataset, InstanceDataset, ShardFormatError, collate_instances  # noqa: E402
-from drpose.data import shards as shards_mod  # noqa: E402
+from drpose.data.observed import resample_indices  # noqa: E402
 from drpose.data.symmetry import canonical_yaw_map  # noqa: E402
 
 
@@ -137,9 +137,9 @@ def test_resampling_wrap_padding_and_full_cap(fixture_ds):
     c = capped[small]
     assert c["full_points"].shape == (50, 3) and c["points"].shape == (20, 3)
     assert rows_are_members(c["points"], c["full_points"])
-    i = shards_mod.resample_indices(10, 4, np.random.default_rng(0))
+    i = resample_indices(10, 4, np.random.default_rng(0))
     assert len(set(i.tolist())) == 4 and list(i) == sorted(i)
-    assert shards_mod.resample_indices(3, 7, np.random.default_rng(0)).tolist() == [0, 1, 2, 0, 1, 2, 0]
+    assert resample_indices(3, 7, np.random.default_rng(0)).tolist() == [0, 1, 2, 0, 1, 2, 0]
 
 
 def test_determinism_and_epochs(fixture_ds):

@@ -1,4 +1,4 @@
-"""PoseEstimator (drpose/estimator.py) and the evaluate stage (pipelines/stage_evaluate.py).
+"""PoseEstimator (drpose/estimator.py) and the evaluate stage (pipelines/stages/evaluate.py).
 
 Tiny random-weight networks (small presets) are saved into a temporary run directory in
 the contract layout; the oracle and the stage run on a few frames rendered with datagen.
@@ -157,7 +157,7 @@ def test_mixed_sizes_flags_and_batch_independence(est):
     tiny = res[2]
     assert tiny.status == "too_few_points" and tiny.deformed_prior is None and tiny.nocs is None
     assert np.isnan(tiny.sRT).all() and np.isnan(tiny.R).all() and np.isnan(tiny.t).all() and math.isnan(tiny.scale)
-    np.testing.assert_allclose(tiny.size, prior_size(est.priors[1]), rtol=1e-6)  # spec 1.2.4: prior extents
+    np.testing.assert_allclose(tiny.size, prior_size(est.priors[1]), rtol=1e-6)  # too few points: the prior's extents
     for r in res[:2]:
         assert r.deformed_prior.shape == (256, 3) and r.status in ("ok", "ransac_failed")
     # (N, H, W) bool masks give the same result as the instance map
@@ -277,7 +277,7 @@ def test_oracle_recovers_the_gt_pose_exactly(rendered_run):
 def test_evaluate_stage_writes_predictions_metrics_chamfer_and_oracle(rendered_run):
     from pipelines.config import PipelineConfig
     from pipelines.runner import JsonlLogger, StageContext
-    from pipelines.stage_evaluate import evaluate_stage
+    from pipelines.stages.evaluate import run as evaluate_stage
 
     run, data_cfg = rendered_run
     cfg = PipelineConfig.model_validate({"name": run.name, "device": "cpu", "data": data_cfg.model_dump()})
@@ -314,7 +314,7 @@ def test_evaluate_stage_writes_predictions_metrics_chamfer_and_oracle(rendered_r
 
 
 def test_evaluate_split_with_a_detections_folder(rendered_run, tmp_path):
-    from pipelines.stage_evaluate import DetectionError, evaluate_split
+    from pipelines.stages.evaluate import DetectionError, evaluate_split
 
     run, _ = rendered_run
     est = PoseEstimator.from_run(run, device="cpu", n_full_points=1500)

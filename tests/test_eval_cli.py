@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from drpose.eval.predictions import synthetic_predictions, write_predictions
 from drpose.eval.report import chamfer_table, render_chamfer_markdown, render_report
 from pipelines.cli import app
-from pipelines.evaluate import run_evaluate
+from pipelines.scoring import run_evaluate
 
 runner = CliRunner()
 

@@ -17,7 +17,7 @@ def random_similarity(g, b, dtype=torch.float64):
 
 
 def nocs_umeyama(src: np.ndarray, dst: np.ndarray):
-    """Numpy transcription of the published NOCS algorithm (spec section 5)."""
+    """Numpy transcription of the published NOCS algorithm (NOCS, Wang et al. 2019)."""
     sc, dc = src - src.mean(0), dst - dst.mean(0)
     cov = dc.T @ sc / src.shape[0]
     U, D, Vh = np.linalg.svd(cov)

@@ -13,8 +13,8 @@ from drpose.models import (
     PointNet2Config,
     PointNet2MSG,
     deformation_loss,
-    resample_indices,
     resample_points,
+    shuffled_resample_indices,
 )
 from drpose.models.pointnet2 import sample_farthest
 from drpose.utils.config import ConfigError
@@ -260,9 +260,9 @@ def test_resample_points():
     assert torch.equal(sub, again)
     padded = resample_points(pts[:4], 10, torch.Generator())
     assert torch.equal(padded, pts[torch.tensor([0, 1, 2, 3, 0, 1, 2, 3, 0, 1])])  # numpy 'wrap'
-    np_idx = resample_indices(10, 10, np.random.default_rng(0))
+    np_idx = shuffled_resample_indices(10, 10, np.random.default_rng(0))
     assert sorted(np_idx.tolist()) == list(range(10))
     with pytest.raises(ValueError, match="at least 1"):
         resample_points(pts[:0], 4, torch.Generator())
     with pytest.raises(TypeError, match="generator"):
-        resample_indices(10, 3, 42)
+        shuffled_resample_indices(10, 3, 42)

@@ -137,6 +137,29 @@ def test_forward_mixed_sizes_and_batch_independence(small_net):
     assert torch.allclose(out3.nocs, out.nocs, atol=1e-6)
 
 
+def test_padded_clouds_with_lengths(small_net):
+    """(B, N, 3) padded + (B,) lengths, as PyTorch3D takes them, is the same input as the list."""
+    obs = [_observe(_shape(n, s), s + 90) for n, s in ((150, 0), (300, 1))]
+    sources, nocs = [o[0] for o in obs], [o[1] for o in obs]
+    targets = [_shape(m, s + 95) for m, s in ((128, 0), (64, 1))]
+
+    def padded(clouds):
+        out = torch.full((len(clouds), max(c.shape[0] for c in clouds), 3), float("nan"))  # never read
+        for i, c in enumerate(clouds):
+            out[i, : c.shape[0]] = c
+        return out, torch.tensor([c.shape[0] for c in clouds])
+
+    (src, sl), (tgt, tl) = padded(sources), padded(targets)
+    with torch.no_grad():
+        ref = small_net(sources, targets)
+        out = small_net(src, tgt, source_lengths=sl, target_lengths=tl)
+    for name in ("nocs", "assignment", "gamma", "matched_index"):
+        assert torch.equal(getattr(out, name), getattr(ref, name)), name
+    assert torch.equal(coarse_nocs_targets(out, padded(nocs)[0]), coarse_nocs_targets(ref, nocs))
+    with pytest.raises(ValueError, match="do not fit"):
+        small_net(src, tgt, source_lengths=sl + 1, target_lengths=tl)
+
+
 def test_forward_rejects_bad_input(small_net):
     tgt = _shape(64, 0)
     with pytest.raises(ValueError, match="fewer than 32"):
@@ -312,6 +335,15 @@ def test_checkpoint_roundtrip(tmp_path):
     state, other = net.state_dict(), loaded.state_dict()
     assert state.keys() == other.keys() and all(torch.equal(state[k], other[k]) for k in state)
     assert "backbone.encoder_blocks.0.KPConv.kernel_points" in state  # the kernel is saved
+
+
+def test_state_dict_names_are_the_checkpoints():
+    """The heads are modules of their own; their weights keep the checkpoint names."""
+    net = RegistrationNet(RegistrationConfig.preset("small", d_model=48))
+    tops = list(dict.fromkeys(k.split(".")[0] for k in net.state_dict()))
+    assert tops == ["log_logit_scale", "backbone", "coarse_transformer", "inst_global", "category_global",
+                    "scale_net", "mlp_s", "mlp_t"]
+    assert {"inst_global.0.weight", "inst_global.2.weight", "scale_net.4.bias"} <= set(net.state_dict())
 
 
 def test_matching_loss_picks_the_nearest_target():

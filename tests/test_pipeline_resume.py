@@ -17,9 +17,11 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from typer.testing import CliRunner
 
 from datagen.config import DataConfig
 from datagen.generate import render_split
+from pipelines.cli import app
 from pipelines.config import load_pipeline_config, resolve_threads
 from pipelines.registry import build_registry
 from pipelines.runner import read_marker, run_stages, stage_status
@@ -93,6 +95,15 @@ def test_every_stage_runs_with_the_configured_threads(resumable, tmp_path):
         done = read_marker(tmp_path / "run" / s / "DONE.json")
         assert done["threads"] == 2 and done["seconds_total"] == done["seconds"]
         assert len(done["invocations"]) == 1
+
+    # a shard changed after rendering: status says so (and exits 1) instead of "done"
+    shard = sorted((tmp_path / "run" / "data" / "train").glob("shard-*.h5"))[0]
+    raw = bytearray(shard.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    shard.write_bytes(bytes(raw))
+    r = CliRunner().invoke(app, ["status", str(tmp_path / "run")])
+    data_line = next(line for line in r.output.splitlines() if line.strip().startswith("data"))
+    assert r.exit_code == 1 and "damaged" in data_line and shard.name in data_line, r.output
 
 
 def test_in_process_render_restores_the_thread_count(resumable, tmp_path):

@@ -181,7 +181,7 @@ def test_config_file_errors_and_defaults(tmp_path):
     p.write_text("seed: 3\ndata: {frames: {train: 4}}\nregistration: {scaling_factors: false}\n")
     cfg = load_pipeline_config(p)
     assert cfg.name == "exp1" and cfg.data.frames == {"train": 4} and not cfg.registration.scaling_factors
-    # reference optimisers (spec §7)
+    # reference optimisers (docs/pipeline.md)
     assert cfg.deformation.train.optimizer == "adam" and cfg.deformation.train.batch_size == 24
     assert cfg.completion.train.optimizer == "adamw" and cfg.completion.train.lr == 5e-4
     assert cfg.registration.train.optimizer == "sgd" and cfg.registration.train.momentum == 0.93

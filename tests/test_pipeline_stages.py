@@ -239,9 +239,10 @@ def test_ablation_variants_share_upstream_and_write_the_table(tiny, tmp_path):
 def test_joint_baseline_backpropagates_registration_into_deformation():
     from drpose.models import DeformationConfig, DeformationNet, RegistrationConfig, RegistrationNet
     from drpose.models import coarse_nocs_targets, registration_loss
+    from pipelines.stages.joint import JointNet
 
     torch.manual_seed(0)
-    net = ablate.JointNet(DeformationNet(DeformationConfig.preset("small", num_categories=1)),
+    net = JointNet(DeformationNet(DeformationConfig.preset("small", num_categories=1)),
                           RegistrationNet(RegistrationConfig.preset("small")))
     g = torch.Generator().manual_seed(1)
     pts = torch.rand(2, 128, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 0.7])
@@ -251,6 +252,15 @@ def test_joint_baseline_backpropagates_registration_into_deformation():
     loss.backward()
     grads = [p.grad for p in net.deformation.parameters() if p.requires_grad]
     assert sum(float(gr.abs().sum()) for gr in grads if gr is not None) > 0  # the coupling exists
+
+
+def test_docs_table_lists_every_ablation_variant():
+    """docs/pipeline.md's variant table is the one in pipelines.config, row for row."""
+    from pipelines.config import ABLATION_VARIANTS, ABLATIONS
+
+    docs = (CI.parents[1] / "docs" / "pipeline.md").read_text()
+    rows = [ln for ln in docs.splitlines() if ln.startswith("| `") and ln.split("`")[1] in ABLATION_VARIANTS]
+    assert rows == [f"| `{v.name}` | {v.description} | {v.paper} |" for v in ABLATIONS]
 
 
 def test_scaled_ablation_config_shortens_training_only():

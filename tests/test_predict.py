@@ -181,7 +181,7 @@ def test_evaluate_stage_checks_the_split_like_every_stage(files, tmp_path):
 
     from pipelines.config import PipelineConfig
     from pipelines.runner import StageContext
-    from pipelines.stage_evaluate import evaluate_stage
+    from pipelines.stages.evaluate import run as evaluate_stage
     from pipelines.stages import StageError
 
     run = tmp_path / "nodata"

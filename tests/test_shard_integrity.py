@@ -26,7 +26,10 @@ from datagen.shards import FrameRecord, build_shard_image, fill_shard, write_sha
 from datagen.validate import validate_dataset  # noqa: E402
 from drpose.data import FrameDataset, InstanceDataset, ShardFormatError, read_dataset, verify_shards  # noqa: E402
 from drpose.data import shards as shards_mod  # noqa: E402
-from drpose.data.format import FORMAT_VERSION, read_sidecar, sha256_file  # noqa: E402
+from drpose.data.format import (  # noqa: E402
+    FORMAT_VERSION, MODEL_POINTS, SHARD_ATTRS, SHARD_SCHEMA, UTF8_FIXED, UTF8_VLEN, dataset_problems, read_sidecar,
+    sha256_file,
+)
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +95,31 @@ def test_rendered_shard_checksums_every_dataset(rendered):
         # the digest recorded is the digest of the bytes on disk
         assert read_sidecar(path) == entry["sha256"] == sha256_file(path)
     assert validate_dataset(rendered, progress=False).ok
+
+
+def test_written_shards_follow_the_schema(rendered, tmp_path):
+    """The generator writes each schema dataset with the current version's dtype and layout, and
+    the schema tells version 1's variable-length model strings from version 2's fixed-length ones."""
+    with h5py.File(rendered / "shard-00000.h5", "r") as h:
+        sizes: dict[str, int] = {}
+        assert list(dataset_problems(h, sizes)) == []
+        assert sizes == {"N": 2, "H": 120, "W": 160, "M": h["instances/frame"].shape[0]}
+        assert list(SHARD_ATTRS) == [k for k in SHARD_ATTRS if k in h.attrs]
+        for spec in SHARD_SCHEMA:
+            ds = h[spec.key]
+            if spec.dtype == UTF8_FIXED:
+                assert h5py.check_string_dtype(ds.dtype).length is not None
+            else:
+                assert ds.dtype == np.dtype(spec.dtype), spec.key
+            assert (ds.compression == "lzf") == spec.per_frame, spec.key
+        for key in h["models"]:
+            assert h[MODEL_POINTS.key.format(key=key)].dtype == np.dtype(MODEL_POINTS.dtype)
+    v1 = sf.make_dataset(tmp_path / "v1", num_frames=1, frames_per_shard=1, seed=1, format_version=1)
+    spec = next(s for s in SHARD_SCHEMA if s.key == "instances/model")
+    assert (spec.dtype_in(1), spec.dtype_in(2)) == (UTF8_VLEN, UTF8_FIXED)
+    with h5py.File(v1.root / "shard-00000.h5", "r") as h:
+        assert h5py.check_string_dtype(h["instances/model"].dtype).length is None  # variable length
+        assert list(dataset_problems(h, {})) == []
 
 
 def _records(n: int = 3, seed: int = 0) -> tuple[list[FrameRecord], dict, dict]:
@@ -176,8 +204,10 @@ def test_unknown_format_version_is_refused(ds):
     meta = json.loads((ds / "dataset.json").read_text())
     meta["format_version"] = 3
     (ds / "dataset.json").write_text(json.dumps(meta))
-    with pytest.raises(ShardFormatError, match=r"dataset.json: format 'drpose-shards' version 3 is not supported"):
+    with pytest.raises(ShardFormatError, match=r"dataset.json: format_version 3 is not supported"):
         read_dataset(ds)
+    with pytest.raises(ShardFormatError, match=r"dataset.json: format_version 3 is not supported"):
+        verify_shards(ds, progress=False)
 
 
 def test_version_1_shards_read_with_one_warning_per_directory(tmp_path):
@@ -226,7 +256,9 @@ def test_verify_shards_missing_shard_and_bad_index(ds):
     (ds / "shard-00000.h5").unlink()
     with pytest.raises(ShardFormatError, match=r"shard-00000.h5: shard listed in dataset.json is missing"):
         verify_shards(ds, progress=False)
-    (ds / "dataset.json").write_text(json.dumps({"shards": [{"file": "shard-00001.h5"}]}))
+    meta = json.loads((ds / "dataset.json").read_text())
+    meta["shards"] = [{"file": "shard-00001.h5"}]
+    (ds / "dataset.json").write_text(json.dumps(meta))
     with pytest.raises(ShardFormatError, match=r"dataset.json: 'shards' must list file and sha256"):
         verify_shards(ds, progress=False)
 

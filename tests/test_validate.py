@@ -292,7 +292,7 @@ def test_unsupported_version_and_missing_manifest(ds, tmp_path):
     assert len(rep.failures) == 1 and "format_version 99 is not supported" in rep.failures[0]
     (ds / "dataset.json").write_text("{not json")
     assert "invalid JSON" in _validate(ds).failures[0]
-    assert "dataset.json: missing" in _validate(tmp_path).failures[0]
+    assert "dataset.json: no dataset.json" in _validate(tmp_path).failures[0]
     assert check_manifest({"format": "x", "format_version": 1})[0].startswith("dataset.json:")
 
 

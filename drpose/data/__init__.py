@@ -8,18 +8,24 @@ __all__ = [
     "DatasetIndex",
     "FrameDataset",
     "InstanceDataset",
+    "ObservedPoints",
     "ShardFormatError",
     "ShardInfo",
-    "backproject_pixels",
     "collate_instances",
     "normalize_observed",
+    "observed_points",
     "read_dataset",
     "resample_indices",
     "verify_shards",
 ]
+_OBSERVED = {"ObservedPoints", "observed_points", "resample_indices"}
 
 
 def __getattr__(name):
+    if name in _OBSERVED:
+        from drpose.data import observed
+
+        return getattr(observed, name)
     if name in __all__:
         from drpose.data import shards
 

@@ -3,7 +3,7 @@
 A dataset directory holds ``dataset.json`` and ``shard-NNNNN.h5`` files. Two views:
 
 * :class:`InstanceDataset` — one training sample per annotated (non-distractor) instance:
-  observed points extracted as DR-Pose/SPD do (spec §1.2), their GT NOCS, the complete model
+  observed points extracted as DR-Pose/SPD do (docs/networks.md, Observed points), their GT NOCS, the complete model
   points, the pose, and the completion target in the observed points' normalisation.
 * :class:`FrameDataset` — whole frames (depth, mask, intrinsics, instance table) for
   evaluation and prediction.
@@ -17,7 +17,6 @@ Randomness is explicit: sample ``i`` of epoch ``e`` draws from
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 import warnings
@@ -31,7 +30,11 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from .format import CHECKSUM_VERSION, FORMAT_NAME, SUPPORTED_FORMAT_VERSIONS, sha256_file
+from .format import (
+    CHECKSUM_VERSION, MANIFEST, SHARD_ATTRS, SUPPORTED_FORMAT_VERSIONS, ShardFormatError, dataset_problems,
+    read_manifest, sha256_file,
+)
+from .observed import observed_points, resample_indices
 from .symmetry import canonical_yaw_map
 
 __all__ = [
@@ -42,35 +45,12 @@ __all__ = [
     "InstanceDataset",
     "FrameDataset",
     "collate_instances",
-    "resample_indices",
-    "backproject_pixels",
     "normalize_observed",
     "verify_shards",
 ]
 
-REQUIRED_DATASETS = (
-    "color",
-    "depth",
-    "mask",
-    "nocs",
-    "instances/frame",
-    "instances/index",
-    "instances/category",
-    "instances/model",
-    "instances/R",
-    "instances/t",
-    "instances/s",
-    "instances/size",
-    "instances/handle_visible",
-    "instances/visible_pixels",
-)
-REQUIRED_ATTRS = ("K", "depth_unit")
 # HDF5 handles kept open per process; beyond this the oldest is closed.
 MAX_OPEN_SHARDS = 64
-
-
-class ShardFormatError(ValueError):
-    """A dataset directory or shard does not follow the shard format; the message names the file."""
 
 
 # ------------------------------------------------------------------------------- index
@@ -138,40 +118,28 @@ def _open_shard(path: Path) -> h5py.File:
 
 
 def _check_shard(path: Path, f: h5py.File, listed_frames: int | None) -> ShardInfo:
-    """Check the required keys and their mutual shapes (metadata only, no pixel reads)."""
-    for key in REQUIRED_DATASETS:
-        if key not in f:
-            raise _shard_error(path, f"missing dataset '{key}'")
+    """Check the schema's datasets (presence, shapes, dtypes) and attributes; metadata only, no pixel reads."""
+    sizes: dict[str, int] = {}
+    why = next(dataset_problems(f, sizes), None)
+    if why is not None:
+        raise _shard_error(path, why)
     if "models" not in f:
         raise _shard_error(path, "missing group 'models'")
-    for key in REQUIRED_ATTRS:
+    for key in SHARD_ATTRS:
         if key not in f.attrs:
             raise _shard_error(path, f"missing attribute '{key}'")
-    depth = f["depth"]
-    if depth.ndim != 3:
-        raise _shard_error(path, f"'depth' must be (N,H,W), got {depth.shape}")
-    n, h, w = depth.shape
+    n, h, w = sizes["N"], sizes["H"], sizes["W"]
     if n == 0:
         raise _shard_error(path, "no frames")
     if listed_frames is not None and int(listed_frames) != n:
         raise _shard_error(path, f"dataset.json lists {listed_frames} frames, the shard has {n}")
-    for key, shape in (("mask", (n, h, w)), ("nocs", (n, h, w, 3)), ("color", (n, h, w, 3))):
-        if f[key].shape != shape:
-            raise _shard_error(path, f"'{key}' must be {shape}, got {f[key].shape}")
-    g = f["instances"]
-    m = g["frame"].shape[0]
-    for key, tail in (("index", ()), ("category", ()), ("model", ()), ("R", (3, 3)), ("t", (3,)), ("s", ()),
-                      ("size", (3,)), ("handle_visible", ()), ("visible_pixels", ())):
-        if g[key].shape != (m, *tail):
-            raise _shard_error(path, f"'instances/{key}' must be {(m, *tail)}, got {g[key].shape}")
     K = np.asarray(f.attrs["K"], np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise _shard_error(path, f"attribute 'K' must be a finite (3,3) intrinsics matrix, got {K.tolist()}")
     unit = float(f.attrs["depth_unit"])
     if not unit > 0:
         raise _shard_error(path, f"attribute 'depth_unit' must be > 0, got {unit}")
-    first = int(f.attrs.get("first_frame", 0))
-    return ShardInfo(path, n, h, w, K, unit, first)
+    return ShardInfo(path, n, h, w, K, unit, int(f.attrs["first_frame"]))
 
 
 def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndarray]]]:
@@ -182,16 +150,8 @@ def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndar
     :class:`ShardFormatError` naming the file for anything missing or inconsistent.
     """
     root = Path(root)
-    meta_path = root / "dataset.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except FileNotFoundError:
-        raise ShardFormatError(f"{meta_path}: no dataset.json (not a drpose-shards dataset directory)") from None
-    except json.JSONDecodeError as e:
-        raise ShardFormatError(f"{meta_path}: corrupt JSON: {e}") from None
-    if meta.get("format", FORMAT_NAME) != FORMAT_NAME or meta.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
-        raise ShardFormatError(f"{meta_path}: format {meta.get('format')!r} version {meta.get('format_version')!r} "
-                               f"is not supported (this reader knows {FORMAT_NAME} {list(SUPPORTED_FORMAT_VERSIONS)})")
+    meta_path = root / MANIFEST
+    meta = read_manifest(root)
     for key in ("categories", "shards"):
         if key not in meta:
             raise ShardFormatError(f"{meta_path}: missing key '{key}'")
@@ -209,7 +169,7 @@ def read_dataset(root: str | Path) -> tuple[DatasetIndex, list[dict[str, np.ndar
         with _open_shard(path) as f:
             try:
                 info = _check_shard(path, f, entry.get("frames"))
-                version = f.attrs.get("format_version", meta["format_version"])
+                version = f.attrs["format_version"]
                 if version not in SUPPORTED_FORMAT_VERSIONS:
                     raise _shard_error(path, f"format_version {version!r} is not supported "
                                              f"(this reader knows {list(SUPPORTED_FORMAT_VERSIONS)})")
@@ -261,20 +221,16 @@ def verify_shards(root: str | Path, *, progress: bool = True) -> dict[str, Any]:
         ``{"shards": listed, "hashed": files hashed now, "bytes": bytes hashed now, "seconds": float}``.
 
     Raises:
-        ShardFormatError: dataset.json unreadable or without digests, a shard missing, or a
-            shard whose digest differs (the message names the shard).
+        ShardFormatError: dataset.json unreadable, of another format or version or without
+            digests, a shard missing, or a shard whose digest differs (the message names the file).
     """
     root = Path(root)
-    meta_path = root / "dataset.json"
+    meta = read_manifest(root)
     try:
-        meta = json.loads(meta_path.read_text())
         entries = [(root / e["file"], str(e["sha256"])) for e in meta["shards"]]
-    except FileNotFoundError:
-        raise ShardFormatError(f"{meta_path}: no dataset.json (not a drpose-shards dataset directory)") from None
-    except json.JSONDecodeError as e:
-        raise ShardFormatError(f"{meta_path}: corrupt JSON: {e}") from None
     except (KeyError, TypeError) as e:
-        raise ShardFormatError(f"{meta_path}: 'shards' must list file and sha256 of every shard ({e!r})") from None
+        raise ShardFormatError(f"{root / MANIFEST}: 'shards' must list file and sha256 of every shard "
+                               f"({e!r})") from None
     todo = []
     for path, want in entries:
         try:
@@ -352,33 +308,8 @@ class _LazyShards:
 
 
 # ------------------------------------------------------------------- pure helpers
-def resample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices into ``range(n)`` giving exactly ``k`` items, as DR-Pose/SPD resample.
-
-    More than ``k``: a random subset without replacement, kept in ascending order.
-    Fewer: all of them, cyclically repeated (``np.pad(..., 'wrap')``). Returns (k,) int64.
-    """
-    if n <= 0:
-        raise ValueError(f"cannot resample {k} items from an empty set")
-    if n > k:
-        return np.sort(rng.choice(n, size=k, replace=False)).astype(np.int64)
-    return np.pad(np.arange(n, dtype=np.int64), (0, k - n), mode="wrap")
-
-
-def backproject_pixels(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (row v, column u) with metric depth z (P,) -> camera-frame points (P,3) float64.
-
-    Pixel centres at integer coordinates: x = (u - cx) z / fx, y = (v - cy) z / fy
-    (with the skew term when K[0,1] != 0), as drpose.geometry.backproject.
-    """
-    fx, fy, cx, cy, sk = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    yn = (rows - cy) / fy
-    xn = (cols - cx - sk * yn) / fx
-    return np.stack([xn * z, yn * z, z], axis=-1)
-
-
 def normalize_observed(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Centre c (3,) = mean of points (P,3) and scale D = 2 max ||p - c|| (spec §1.3).
+    """Centre c (3,) = mean of points (P,3) and scale D = 2 max ||p - c|| (docs/pipeline.md, "Datasets").
 
     p_hat = (p - c) / D lies in a ball of radius 0.5.
     """
@@ -415,7 +346,8 @@ class InstanceDataset(Dataset):
             and rotate the NOCS and model points with it (:mod:`.symmetry`; the reference's
             training-time rule), so their NOCS targets are a function of the observation.
 
-    Sample (torch tensors, float32 unless stated):
+    Sample (torch tensors, float32 unless stated; the points by
+    :func:`drpose.data.observed.observed_points`, as the estimator extracts them):
         points (n_points,3) metric camera frame; nocs (n_points,3) their GT NOCS;
         full_points, full_nocs (L,3) with L = min(valid pixels, n_full_points) (variable: batch
         with :func:`collate_instances`); category () int64 0-based; symmetric () bool;
@@ -560,17 +492,15 @@ class InstanceDataset(Dataset):
         model = _read(f, info.path, f"models/{key}/points").astype(np.float64)
 
         rng = np.random.default_rng([self.seed, self.epoch, i])
-        pix = np.flatnonzero((mask.reshape(-1) == k) & (depth.reshape(-1) > 0))
-        if len(pix) == 0:
+        obs = observed_points(torch.from_numpy(depth.astype(np.float64) * info.depth_unit),
+                              torch.from_numpy(mask == k), torch.from_numpy(info.K), rng,
+                              cap=self.n_full_points, n_points=self.n_points)
+        if obs.num_valid == 0:
             raise _shard_error(info.path, f"frame {fr} instance {k}: no pixels with depth, "
                                           "but the instance table says it is visible")
-        if len(pix) > self.n_full_points:  # registration set: <= n_full_points random pixels
-            pix = pix[np.sort(rng.choice(len(pix), size=self.n_full_points, replace=False))]
-        pick = resample_indices(len(pix), self.n_points, rng)
-        rows, cols = np.divmod(pix, info.width)
-        z = depth.reshape(-1)[pix].astype(np.float64) * info.depth_unit
-        full = backproject_pixels(rows.astype(np.float64), cols.astype(np.float64), z, info.K)
-        full_nocs = nocs_img.reshape(-1, 3)[pix].astype(np.float64)
+        full, pick = obs.full.numpy(), obs.pick.numpy()
+        rows, cols = obs.pixels.numpy().T
+        full_nocs = nocs_img[rows, cols].astype(np.float64)
         if len(model) == 0:
             raise _shard_error(info.path, f"'models/{key}/points' is empty")
 

@@ -1,4 +1,4 @@
-"""Training-time canonicalisation of rotationally symmetric instances (spec §6, SPD/SGPA).
+"""Training-time canonicalisation of rotationally symmetric instances (docs/pipeline.md, Datasets; SPD/SGPA).
 
 For an object symmetric about its y axis the yaw is unobservable, so regressing its NOCS
 would ask for an average over every yaw. The reference data loaders therefore replace each

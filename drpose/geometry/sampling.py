@@ -1,7 +1,7 @@
 """Point sampling: farthest point sampling, index gathers, voxel-grid subsampling.
 
 Pure PyTorch replacements of the CUDA/C++ ops used by PoinTr, SGPA's pointnet2 and
-KPConv (semantics in the reference spec, section 9). Tensors follow the input's device
+KPConv (semantics in docs/networks.md, Registration). Tensors follow the input's device
 and dtype.
 """
 

@@ -26,8 +26,8 @@ from .points import (
     apply_normalization,
     denormalize_points,
     normalize_points,
-    resample_indices,
     resample_points,
+    shuffled_resample_indices,
 )
 from .prior import PriorOutput, ShapePriorAE, ShapePriorConfig, category_prior, prior_loss
 from .registration import (
@@ -80,8 +80,8 @@ __all__ = [
     "prepare_registration_batch",
     "coarse_nocs_targets",
     "registration_loss",
-    "resample_indices",
     "resample_points",
     "save_checkpoint",
+    "shuffled_resample_indices",
     "unwrap_model",
 ]

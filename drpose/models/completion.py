@@ -1,4 +1,4 @@
-"""Point-cloud completion network: DR-Pose's PoinTr variant (spec section 2), pure PyTorch.
+"""Point-cloud completion network: DR-Pose's PoinTr variant (docs/networks.md, Completion), pure PyTorch.
 
 Pipeline on a normalised partial cloud (see :func:`normalize_points`):
 DGCNN grouper -> proxy points + features -> geometry-aware transformer encoder (rotary
@@ -62,7 +62,7 @@ class CompletionConfig(PresetConfig):
     norm: NormKind = "group"  # for the layers the reference gives BatchNorm
     norm_groups: int = Field(8, ge=1)
     fps_start: FpsStart = "farthest"
-    fps_skip_small_norm: bool = False  # the reference kernel's quirk (spec 2.1); off by default
+    fps_skip_small_norm: bool = False  # the reference kernel's quirk (docs/networks.md); off by default
     append_input: bool = True  # fine = [predicted, input copy], as the reference
 
     PRESETS = {

@@ -33,7 +33,7 @@ _SMALL_ENCODER = PointNet2Config.PRESETS["small"]
 
 
 class DeformationConfig(PresetConfig):
-    """Deformation network. Defaults = ``paper`` (spec section 3)."""
+    """Deformation network. Defaults = ``paper`` (docs/networks.md, Deformation)."""
 
     num_categories: int = Field(6, ge=1)
     instance_encoder: PointNet2Config = Field(default_factory=PointNet2Config)

@@ -2,7 +2,7 @@
 
 A :class:`Pyramid` holds, per layer, the points of every cloud stacked along dim 0 (with
 per-cloud lengths), the radius neighbours used by the convolutions of that layer, and
-the indices that move features between layers (reference spec sections 4.1 and 9):
+the indices that move features between layers (docs/networks.md, Registration):
 
 ============  ======================================  =================================
 index          queries -> supports                     radius
@@ -219,7 +219,7 @@ def nearest_raw_index(pyramid: Pyramid, layer: int) -> Tensor:
     """Raw (layer-0) point tied to each point of ``layer`` by nearest-neighbour hops.
 
     Each hop takes the first (nearest) column of the pooling index, layer L -> L-1, as
-    the reference does to pair coarse points with observed points (spec section 1.5).
+    the reference does to pair coarse points with observed points (docs/networks.md, Registration).
 
     Returns:
         (N_layer,) long into ``pyramid.points[0]``.

@@ -17,7 +17,6 @@ from torch import Tensor, nn
 from drpose.geometry import ball_query, farthest_point_sample, gather_points, three_nn_interpolate
 
 from .common import NormKind, PresetConfig, check_points, make_norm
-from .points import resample_indices, resample_points
 
 __all__ = [
     "FpsStart",
@@ -26,8 +25,6 @@ __all__ = [
     "FeaturePropagation",
     "PointNet2Config",
     "PointNet2MSG",
-    "resample_points",
-    "resample_indices",
 ]
 
 # "first": index 0, as both reference FPS kernels. "farthest": the point farthest from the

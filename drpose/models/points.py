@@ -8,7 +8,7 @@ from torch import Tensor
 from .common import check_points
 
 __all__ = [
-    "resample_indices",
+    "shuffled_resample_indices",
     "resample_points",
     "normalize_points",
     "apply_normalization",
@@ -16,13 +16,17 @@ __all__ = [
 ]
 
 
-def resample_indices(
+def shuffled_resample_indices(
     num: int, n: int, generator: torch.Generator | np.random.Generator
 ) -> Tensor:
-    """Indices that bring a set of ``num`` points to exactly ``n`` (the reference rule).
+    """Indices that bring a set of ``num`` points to exactly ``n``, for batching (:func:`resample_points`).
 
-    ``num >= n``: ``n`` distinct indices drawn at random (without replacement).
+    ``num >= n``: ``n`` distinct indices drawn at random (without replacement), in random order.
     ``num < n``: cyclic "wrap" padding, 0, 1, ..., num-1, 0, 1, ... (numpy ``pad(..., 'wrap')``).
+
+    Not the observed-point rule: :func:`drpose.data.observed.resample_indices` (training data and
+    inference) keeps its subset in ascending order, takes only numpy generators and draws nothing
+    when ``num == n``. This one also takes a ``torch.Generator`` (a permutation on its device).
 
     Args:
         num: size of the input set, >= 1.
@@ -52,10 +56,10 @@ def resample_points(
 ) -> Tensor:
     """Resample an (N, 3) point set to (n, 3): random subset if N >= n, wrap padding otherwise.
 
-    Used to batch instances with different point counts; see :func:`resample_indices`.
+    Used to batch instances with different point counts; see :func:`shuffled_resample_indices`.
     """
     check_points("points", points, batched=False)
-    idx = resample_indices(points.shape[0], n, generator).to(points.device)
+    idx = shuffled_resample_indices(points.shape[0], n, generator).to(points.device)
     return points[idx]
 
 

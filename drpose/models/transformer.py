@@ -1,5 +1,5 @@
 """Sinusoidal positional encoding and the self/cross attention transformer of DR-Pose
-(Lepard's attention layer, without its repositioning layers; reference spec section 4.3).
+(Lepard's attention layer, without its repositioning layers; docs/networks.md, Registration).
 """
 
 from __future__ import annotations

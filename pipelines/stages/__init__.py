@@ -1,5 +1,8 @@
-"""Bodies of the pipeline stages, one module per stage; each exposes ``run(ctx) -> dict`` (the
-summary that goes into the stage's DONE.json).
+"""Bodies of the pipeline stages, one module per stage (data, prior, completion, deformation,
+registration, evaluate); each exposes ``run(ctx) -> dict`` (the summary that goes into the
+stage's DONE.json). :mod:`pipelines.stages.joint` holds the ablation's joint baseline, bodies
+for the deformation and registration stages. The training stages declare themselves to the one
+skeleton in :mod:`pipelines.stages.skeleton`.
 
 Run-directory contract (what :class:`drpose.estimator.PoseEstimator` and the evaluate stage read):
 
@@ -15,7 +18,7 @@ Run-directory contract (what :class:`drpose.estimator.PoseEstimator` and the eva
 
 ``model.pt`` holds the final weights: the best validation checkpoint when the stage validates,
 else the last. ``last.pt`` / ``best.pt`` (training state) and ``metrics.json`` sit beside it.
-This module holds what the stage bodies share.
+This module holds the config and data helpers the stage bodies share.
 """
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ from drpose.utils.config import ConfigError, validate_config
 from drpose.utils.io import write_json_atomic
 from pipelines.config import ModelSpec, PipelineConfig
 from pipelines.runner import StageContext
-from pipelines.training import TrainResult, load_weights, to_device, train_loop
+from pipelines.training import to_device
 
 __all__ = [
     "StageError",
@@ -47,8 +50,6 @@ __all__ = [
     "evenly_spaced",
     "iterate_batches",
     "freeze",
-    "train_stage",
-    "finalize_weights",
     "write_stage_json",
     "load_priors",
     "validate_pipeline",
@@ -217,31 +218,7 @@ def freeze(model: nn.Module) -> nn.Module:
     return model
 
 
-# ----------------------------------------------------------------------------- training
-def train_stage(ctx: StageContext, model: nn.Module, loss_fn: Callable, dataset: Any, *,
-                val_fn: Optional[Callable] = None, train_cfg: Any = None, progress: bool = True,
-                collate_fn: Callable = collate_instances) -> TrainResult:
-    """:func:`pipelines.training.train_loop` with the stage's train config, folder, log and seed.
-
-    Resumes from ``last.pt`` when the runner found this stage partial (``ctx.resume``).
-    """
-    if len(dataset) == 0:
-        raise StageError(f"{ctx.stage}: no training samples (split '{ctx.section.split}' has no instance with "
-                         f">= {MIN_POINTS} visible pixels of the selected categories)")
-    return train_loop(model, loss_fn, dataset, train_cfg if train_cfg is not None else ctx.section.train,
-                      ctx.stage_dir, collate_fn=collate_fn, val_fn=val_fn, device=ctx.device, log=ctx.log,
-                      seed=ctx.cfg.seed, resume=ctx.resume, progress=progress and ctx.is_main)
-
-
-def finalize_weights(model: nn.Module, stage_dir: Path, validated: bool) -> str:
-    """Load the final weights into ``model``: ``best.pt`` when the stage validated (and one was
-    written), else ``last.pt``. Returns which one ('best' | 'last')."""
-    best = stage_dir / "best.pt"
-    which = "best" if validated and best.exists() else "last"
-    load_weights(model, stage_dir / f"{which}.pt")
-    return which
-
-
+# ----------------------------------------------------------------------------- outputs
 def write_stage_json(ctx: StageContext, name: str, obj: Any) -> Path:
     """Write ``stage_dir/<name>`` atomically on rank 0; returns the path."""
     path = ctx.stage_dir / name

@@ -1,11 +1,11 @@
-"""Stage ``deformation``: the completion-aided prior deformation network (paper §3.2, spec §1.3-1.4).
+"""Stage ``deformation``: the completion-aided prior deformation network (paper §3.2, docs/networks.md).
 
 Trained with the frozen completion network's outputs, as the paper's cascade: per instance the
 deformation net sees
 
 * for ``deformation.completion_categories`` (default bottle, bowl, camera, can): the
   completion net's ``fine`` output -- its predicted points plus the copy of the observed
-  points it appends -- de-normalised back to metres (spec §1.3, the CAMERA25 rule);
+  points it appends -- de-normalised back to metres (docs/pipeline.md, "Stages");
 * for the others (laptop, mug): the raw observed points.
 
 Instances of both kinds share a batch by cyclic ``wrap`` padding of the shorter (raw) point
@@ -21,6 +21,7 @@ paper's Table II) of the final weights.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -31,15 +32,17 @@ from torch import Tensor, nn
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
 from drpose.models import (MODEL_REGISTRY, CompletionNet, DeformationConfig, DeformationNet, apply_normalization,
-                           build_from_checkpoint, deformation_loss, denormalize_points, save_checkpoint)
+                           build_from_checkpoint, deformation_loss, denormalize_points)
 from drpose.utils.config import ConfigError
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
-from pipelines.stages import (StageError, category_names, evenly_spaced, select_categories, finalize_weights, freeze, instance_dataset,
-                              iterate_batches, load_priors, model_config, train_stage, write_stage_json)
+from pipelines.stages import (StageError, category_names, freeze, instance_dataset, load_priors, model_config,
+                              select_categories)
+from pipelines.stages.skeleton import (Checkpoint, TermsFn, Trained, TrainingStage, Validation, run_training,
+                                       split_validation, validate)
 
 __all__ = ["run", "network_config", "completion_categories", "load_completion", "InstancePoints",
-           "instance_points", "chamfer_report"]
+           "instance_points", "inputs", "deformation_terms", "chamfer_report", "read_chamfer"]
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> DeformationConfig:
@@ -119,77 +122,63 @@ def instance_points(points: Tensor, category: Tensor, center: Tensor, scale: Ten
     return out
 
 
-def chamfer_report(deform: DeformationNet, feed: InstancePoints, priors: Tensor, dataset: Any,
-                   indices: Sequence[int], batch_size: int, names: Sequence[str]) -> dict[str, Any]:
+def inputs(ctx: StageContext) -> tuple[list[str], InstancePoints, Tensor]:
+    """What the deformation net is trained on besides the data: the completion categories, the
+    frozen completion feed and the (C, P, 3) priors, all on ``ctx.device``."""
+    names = category_names(ctx.cfg)
+    completion, trained = load_completion(ctx.inputs["completion"], ctx.device)
+    comp_cats = completion_categories(ctx.cfg, trained)
+    feed = InstancePoints(completion, [names.index(c) for c in comp_cats]).to(ctx.device)
+    return comp_cats, feed, load_priors(ctx.inputs["prior"] / "priors.pt", names, ctx.device)
+
+
+def deformation_terms(feed: InstancePoints, priors: Tensor) -> TermsFn:
+    """(net, batch) -> :func:`~drpose.models.deformation_loss` of the batch (``loss``, ``chamfer``, ``delta``)."""
+    def terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        cat = batch["category"]
+        return deformation_loss(net(feed(batch), priors[cat], cat), batch["model_points"])
+
+    return terms
+
+
+def chamfer_report(deform: DeformationNet, feed: InstancePoints, priors: Tensor, val: Validation,
+                   names: Sequence[str]) -> dict[str, Any]:
     """Chamfer table (x 1e-3 per category, SPD's CD-L2) of the deformed priors vs the complete
-    GT model points over ``dataset[indices]``, plus the mean loss terms."""
-    dev = priors.device
-    vals, ids, sums, n = [], [], {"loss": 0.0, "chamfer": 0.0, "delta": 0.0}, 0
-    was = deform.training
-    deform.eval()
-    try:
-        with torch.no_grad():
-            for batch in iterate_batches(dataset, indices, batch_size, dev):
-                cat = batch["category"]
-                out = deform(feed(batch), priors[cat], cat)
-                cd = chamfer_distance(out.deformed, batch["model_points"], variant="l2", reduction="none")
-                vals += cd.tolist()
-                ids += (cat + 1).tolist()
-                terms = deformation_loss(out, batch["model_points"])
-                for k in sums:
-                    sums[k] += float(terms[k]) * len(cat)
-                n += len(cat)
-    finally:
-        deform.train(was)
-    return {"table": chamfer_table(np.asarray(vals), np.asarray(ids, np.int64), list(names)),
-            **{k: v / max(n, 1) for k, v in sums.items()}}
+    GT model points over ``val``'s instances, plus the mean loss terms."""
+    vals, ids = [], []
+
+    def terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        cat = batch["category"]
+        out = net(feed(batch), priors[cat], cat)
+        vals.extend(chamfer_distance(out.deformed, batch["model_points"], variant="l2", reduction="none").tolist())
+        ids.extend((cat + 1).tolist())
+        return deformation_loss(out, batch["model_points"])
+
+    means = validate(deform, replace(val, terms=terms, total=dict))
+    return {"table": chamfer_table(np.asarray(vals), np.asarray(ids, np.int64), list(names)), **means}
 
 
 def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     cfg, sec = ctx.cfg, ctx.cfg.deformation
     names = category_names(cfg)
     net_cfg = network_config(cfg)
-    dev = ctx.device
-    completion, trained = load_completion(ctx.inputs["completion"], dev)
-    comp_cats = completion_categories(cfg, trained)
-    feed = InstancePoints(completion, [names.index(c) for c in comp_cats]).to(dev)
-    priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
+    comp_cats, feed, priors = inputs(ctx)
     opts = dict(n_points=sec.points, n_model_points=priors.shape[1], n_full_points=sec.points)
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
+    terms = deformation_terms(feed, priors)
+    val = split_validation(ctx, sec, terms, **opts)
 
-    val_fn = None
-    val_ds, val_idx = None, []
-    if sec.val_split is not None:
-        val_ds = instance_dataset(ctx, sec.val_split, augment=False, **opts)
-        val_idx = evenly_spaced(len(val_ds), sec.val_max)
-        if val_idx:
-            def val_fn(model: DeformationNet) -> dict[str, float]:
-                r = chamfer_report(model, feed, priors, val_ds, val_idx, sec.train.batch_size, names)
-                return {"loss": r["loss"], "chamfer": r["chamfer"], "delta": r["delta"]}
+    def report(t: Trained) -> tuple[dict, dict]:
+        r = chamfer_report(t.model, feed, priors, val, names) if val else None
+        metrics = {"completion_categories": comp_cats, "samples": train_ds.category_counts(),
+                   "val": r and {k: v for k, v in r.items() if k != "table"}, "chamfer": r["table"] if r else None}
+        return metrics, {"completion_categories": comp_cats, "steps": t.result.step, "weights": t.weights,
+                         "samples": len(train_ds), "chamfer_mean": r["table"]["mean"] if r else None}
 
-    torch.manual_seed(cfg.seed)
-    model = DeformationNet(net_cfg)
-
-    def loss_fn(net, batch):
-        cat = batch["category"]
-        out = deformation_loss(net(feed(batch), priors[cat], cat), batch["model_points"])
-        return out["loss"], {"chamfer": out["chamfer"], "delta": out["delta"]}
-
-    result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, progress=progress)
-    if not ctx.is_main:
-        return {}
-    which = finalize_weights(model, ctx.stage_dir, val_fn is not None)
-    extra = {"completion_categories": comp_cats, "categories": names, "points": sec.points, "weights": which,
-             "step": result.step}
-    save_checkpoint(ctx.stage_dir / "model.pt", model, net_cfg, "deformation", extra=extra)
-    report = chamfer_report(model, feed, priors, val_ds, val_idx, sec.train.batch_size, names) if val_idx else None
-    metrics = {"train": result.summary(), "weights": which, "completion_categories": comp_cats,
-               "samples": train_ds.category_counts(), "val": report and {k: v for k, v in report.items()
-                                                                         if k != "table"},
-               "chamfer": report["table"] if report else None}
-    write_stage_json(ctx, "metrics.json", metrics)
-    return {"completion_categories": comp_cats, "steps": result.step, "weights": which, "samples": len(train_ds),
-            "chamfer_mean": report["table"]["mean"] if report else None}
+    extra = {"completion_categories": comp_cats, "categories": names, "points": sec.points}
+    return run_training(ctx, TrainingStage(
+        build=lambda: DeformationNet(net_cfg), train_set=train_ds, losses=terms, val=val, report=report,
+        checkpoints=[Checkpoint("model.pt", "deformation", net_cfg, extra)]), progress=progress)
 
 
 def read_chamfer(stage_dir: Path) -> Optional[dict]:

@@ -19,18 +19,18 @@ import h5py
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, default_collate
 
 from drpose.data import ShardFormatError, read_dataset
 from drpose.data.shards import resample_indices
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
-from drpose.models import ShapePriorAE, ShapePriorConfig, category_prior, prior_loss, save_checkpoint
+from drpose.models import ShapePriorAE, ShapePriorConfig, category_prior, prior_loss
 from drpose.models.prior import save_priors
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
-from pipelines.stages import (StageError, category_names, data_dir, evenly_spaced, finalize_weights,
-                              model_config, train_stage, write_stage_json)
+from pipelines.stages import StageError, category_names, data_dir, evenly_spaced, model_config
+from pipelines.stages.skeleton import Checkpoint, Trained, TrainingStage, Validation, run_training
 
 __all__ = ["run", "network_config", "read_model_points", "ModelPointsDataset"]
 
@@ -112,6 +112,44 @@ def _stack(clouds: list[np.ndarray], n: int, rng: np.random.Generator) -> Tensor
     return torch.from_numpy(np.stack([c[resample_indices(len(c), n, rng)] for c in clouds]))
 
 
+def _losses(net: ShapePriorAE, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    pts = batch["points"]
+    return prior_loss(net(pts).points, pts)
+
+
+def _val_terms(net: ShapePriorAE, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Per-model reconstruction CD-L2 (B,), which is also the validation loss."""
+    pts = batch["points"]
+    cd = chamfer_distance(net(pts).points, pts, variant="l2", reduction="none")
+    return {"loss": cd, "chamfer": cd}
+
+
+def _report(t: Trained, stage_dir: Path, names: list[str], train_models: dict[str, list[np.ndarray]],
+            val_models: dict[str, list[np.ndarray]], points: int, seed: int) -> tuple[dict, dict]:
+    """Decode and write ``priors.pt``; metrics: each prior's CD to its category's held-out models."""
+    model = t.model.cpu()
+    rng = np.random.default_rng([seed, 7])
+    priors = torch.stack([category_prior(model, _stack(train_models[c], points, rng)) for c in names]).float()
+    save_priors(stage_dir / "priors.pt", priors, names)
+
+    # How well each category's prior alone fits its held-out models (the deformation's starting point).
+    prior_cd: dict[str, Any] | None = None
+    if any(val_models.get(c) for c in names):
+        vals, ids = [], []
+        for k, c in enumerate(names):
+            for cloud in val_models.get(c, []):
+                gt = torch.from_numpy(cloud[resample_indices(len(cloud), points, rng)])[None]
+                vals.append(float(chamfer_distance(priors[k][None], gt, variant="l2")))
+                ids.append(k + 1)
+        prior_cd = chamfer_table(np.asarray(vals), np.asarray(ids, np.int64), names)
+    last_val = t.result.last_val
+    metrics = {"models": {c: len(train_models[c]) for c in names}, "val": last_val, "prior_chamfer": prior_cd,
+               "prior_extents": {c: (2 * priors[k].abs().amax(0)).tolist() for k, c in enumerate(names)}}
+    return metrics, {"categories": names, "models": metrics["models"], "steps": t.result.step, "weights": t.weights,
+                     "val_chamfer": (last_val or {}).get("chamfer"),
+                     "prior_chamfer_mean": prior_cd["mean"] if prior_cd else None}
+
+
 def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     cfg, sec = ctx.cfg, ctx.cfg.prior
     names = category_names(cfg)
@@ -125,57 +163,17 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     train_ds = ModelPointsDataset(clouds, labels, sec.points, seed=cfg.seed, length=sec.train.batch_size)
 
     val_models: dict[str, list[np.ndarray]] = {}
-    val_fn = None
+    val = None
     if sec.val_split is not None:
         val_models = read_model_points(data_dir(ctx, sec.val_split), names)
         v_clouds, v_labels = _flatten(val_models, names)
         if v_clouds:
             val_ds = ModelPointsDataset(v_clouds, v_labels, sec.points, seed=cfg.seed)
-            val_idx = evenly_spaced(len(val_ds), sec.val_max)
+            val = Validation(val_ds, evenly_spaced(len(val_ds), sec.val_max), sec.train.batch_size, _val_terms,
+                             collate=default_collate)
 
-            def val_fn(model: ShapePriorAE) -> dict[str, float]:
-                dev = next(model.parameters()).device
-                total, n = 0.0, 0
-                for s in range(0, len(val_idx), sec.train.batch_size):
-                    pts = torch.stack([val_ds[i]["points"] for i in val_idx[s:s + sec.train.batch_size]]).to(dev)
-                    cd = chamfer_distance(model(pts).points, pts, variant="l2", reduction="none")
-                    total, n = total + float(cd.sum()), n + len(pts)
-                return {"loss": total / n, "chamfer": total / n}
-
-    torch.manual_seed(cfg.seed)  # initial weights (the loop seeds the rest)
-    model = ShapePriorAE(net_cfg)
-
-    def loss_fn(net, batch):
-        pts = batch["points"]
-        out = prior_loss(net(pts).points, pts)
-        return out["loss"], {"chamfer": out["chamfer"]}
-
-    result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, progress=progress, collate_fn=None)
-    if not ctx.is_main:
-        return {}
-    model = model.cpu()
-    which = finalize_weights(model, ctx.stage_dir, val_fn is not None)
-
-    rng = np.random.default_rng([cfg.seed, 7])
-    priors = torch.stack([category_prior(model, _stack(train_models[c], sec.points, rng)) for c in names]).float()
-    save_priors(ctx.stage_dir / "priors.pt", priors, names)
-    save_checkpoint(ctx.stage_dir / "model.pt", model, net_cfg, "prior",
-                    extra={"categories": list(names), "weights": which, "step": result.step})
-
-    # How well each category's prior alone fits its held-out models (the deformation's starting point).
-    prior_cd: dict[str, Any] | None = None
-    if any(val_models.get(c) for c in names):
-        vals, ids = [], []
-        for k, c in enumerate(names):
-            for cloud in val_models.get(c, []):
-                gt = torch.from_numpy(cloud[resample_indices(len(cloud), sec.points, rng)])[None]
-                vals.append(float(chamfer_distance(priors[k][None], gt, variant="l2")))
-                ids.append(k + 1)
-        prior_cd = chamfer_table(np.asarray(vals), np.asarray(ids, np.int64), names)
-    metrics = {"train": result.summary(), "weights": which, "models": {c: len(train_models[c]) for c in names},
-               "val": result.last_val, "prior_chamfer": prior_cd,
-               "prior_extents": {c: (2 * priors[k].abs().amax(0)).tolist() for k, c in enumerate(names)}}
-    write_stage_json(ctx, "metrics.json", metrics)
-    return {"categories": names, "models": metrics["models"], "steps": result.step, "weights": which,
-            "val_chamfer": (result.last_val or {}).get("chamfer"),
-            "prior_chamfer_mean": prior_cd["mean"] if prior_cd else None}
+    stage = TrainingStage(
+        build=lambda: ShapePriorAE(net_cfg), train_set=train_ds, losses=_losses, val=val, collate=None,
+        checkpoints=[Checkpoint("model.pt", "prior", net_cfg, {"categories": list(names)})],
+        report=lambda t: _report(t, ctx.stage_dir, names, train_models, val_models, sec.points, cfg.seed))
+    return run_training(ctx, stage, progress=progress)

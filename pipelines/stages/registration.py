@@ -1,4 +1,4 @@
-"""Stage ``registration``: the scaled registration network (paper §3.3, spec §1.5, §4.6).
+"""Stage ``registration``: the scaled registration network (paper §3.3, docs/networks.md "Registration").
 
 Trained on the frozen deformation net's outputs (the paper's second stage): per instance
 
@@ -22,23 +22,23 @@ Writes ``model.pt`` (kind ``registration``, extra ``scaling_factors``, ``full_po
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from drpose.data import collate_instances
 from drpose.models import (MODEL_REGISTRY, RegistrationConfig, RegistrationNet, build_from_checkpoint,
-                           coarse_nocs_targets, registration_loss, save_checkpoint)
+                           coarse_nocs_targets, registration_loss)
 from drpose.models.registration import RegistrationLossConfig
 from pipelines.config import PipelineConfig, RegistrationStage
 from pipelines.runner import StageContext
-from pipelines.stages import (MIN_POINTS, category_names, evenly_spaced, finalize_weights, freeze, instance_dataset,
-                              iterate_batches, load_priors, model_config, train_stage, write_stage_json)
+from pipelines.stages import MIN_POINTS, category_names, freeze, instance_dataset, load_priors, model_config
+from pipelines.stages.skeleton import Checkpoint, Trained, TrainingStage, run_training, split_validation, validate
 from pipelines.stages.deformation import InstancePoints, load_completion
 
-__all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "Upstream",
-           "CachedTargets"]
+__all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "checkpoint_extra",
+           "Upstream", "CachedTargets"]
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> RegistrationConfig:
@@ -121,22 +121,11 @@ class CachedTargets(nn.Module):
         return torch.stack([self.cache[i] for i in samples])
 
 
-def _val_fn(ds: Any, idx: Sequence[int], batch_size: int, target: Callable[[nn.Module, dict], Tensor],
-            loss_cfg: RegistrationLossConfig, pick: Callable[[nn.Module], nn.Module] = lambda m: m):
-    """Validation over ``ds[idx]``: mean of every loss term (per-instance weighted)."""
-    def val_fn(model: nn.Module) -> dict[str, float]:
-        dev = next(model.parameters()).device
-        sums: dict[str, float] = {}
-        n = 0
-        for batch in iterate_batches(ds, idx, batch_size, dev):
-            terms = registration_terms(pick(model), batch, target(model, batch), loss_cfg)
-            b = len(batch["category"])
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v) * b
-            n += b
-        return {k: v / max(n, 1) for k, v in sums.items()}
-
-    return val_fn
+def checkpoint_extra(cfg: PipelineConfig, min_points: int) -> dict[str, Any]:
+    """What ``model.pt`` of a registration net records for the estimator."""
+    sec = cfg.registration
+    return {"scaling_factors": sec.scaling_factors, "full_points": sec.full_points, "min_points": min_points,
+            "points": cfg.deformation.points}
 
 
 def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
@@ -162,35 +151,16 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     if sec.cache_targets:
         target = CachedTargets(upstream, instance_dataset(ctx, sec.split, augment=False, **opts),
                                sec.train.batch_size)
-    val_fn = None
-    if sec.val_split is not None:
-        val_ds = instance_dataset(ctx, sec.val_split, augment=False, **opts)
-        val_idx = evenly_spaced(len(val_ds), sec.val_max)
-        if val_idx:
-            val_fn = _val_fn(val_ds, val_idx, sec.train.batch_size, lambda m, b: upstream(b), loss_cfg)
+    val = split_validation(ctx, sec, lambda net, b: registration_terms(net, b, upstream(b), loss_cfg), **opts)
 
-    torch.manual_seed(cfg.seed)
-    model = RegistrationNet(net_cfg)
+    def report(t: Trained) -> tuple[dict, dict]:
+        v = validate(t.model, val) if val else None  # of the final weights (best.pt may predate the last validation)
+        return ({"scaling_factors": sec.scaling_factors, "samples": train_ds.category_counts(), "val": v},
+                {"scaling_factors": sec.scaling_factors, "steps": t.result.step, "weights": t.weights,
+                 "samples": len(train_ds), "val_nocs_error": (v or {}).get("nocs_error")})
 
-    def loss_fn(net, batch):
-        terms = registration_terms(net, batch, target(batch), loss_cfg)
-        return terms.pop("loss"), terms
-
-    result = train_stage(ctx, model, loss_fn, train_ds, val_fn=val_fn, progress=progress)
-    if not ctx.is_main:
-        return {}
-    which = finalize_weights(model, ctx.stage_dir, val_fn is not None)
-    save_checkpoint(ctx.stage_dir / "model.pt", model, net_cfg, "registration",
-                    extra={"scaling_factors": sec.scaling_factors, "full_points": sec.full_points,
-                           "min_points": min_points, "points": cfg.deformation.points, "weights": which,
-                           "step": result.step})
-    val = None
-    if val_fn is not None:  # of the final weights (best.pt may predate the last validation)
-        model.eval()
-        with torch.no_grad():
-            val = val_fn(model)
-    metrics = {"train": result.summary(), "weights": which, "scaling_factors": sec.scaling_factors,
-               "samples": train_ds.category_counts(), "val": val}
-    write_stage_json(ctx, "metrics.json", metrics)
-    return {"scaling_factors": sec.scaling_factors, "steps": result.step, "weights": which,
-            "samples": len(train_ds), "val_nocs_error": (val or {}).get("nocs_error")}
+    return run_training(ctx, TrainingStage(
+        build=lambda: RegistrationNet(net_cfg), train_set=train_ds, val=val, report=report,
+        losses=lambda net, b: registration_terms(net, b, target(b), loss_cfg),
+        checkpoints=[Checkpoint("model.pt", "registration", net_cfg, checkpoint_extra(cfg, min_points))]),
+        progress=progress)

@@ -1,4 +1,8 @@
-"""Stage: evaluate predictions under the NOCS protocol and write metrics, report and plots."""
+"""Score predictions under the NOCS protocol (:mod:`drpose.eval`) and write metrics, report and plots.
+
+Used by ``drpose-pipeline evaluate --predictions/--pickles`` and by the evaluate stage
+(:mod:`pipelines.stages.evaluate`), which first predicts the split (docs/evaluation.md).
+"""
 from __future__ import annotations
 
 from pathlib import Path

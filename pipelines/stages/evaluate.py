@@ -4,11 +4,11 @@ Reads the run directory (``runs/<name>/``): ``prior/priors.pt``, the network che
 (:meth:`drpose.estimator.PoseEstimator.from_run`) and ``data/<evaluate.split>/``.
 Writes into the stage folder:
 
-* ``predictions.jsonl`` -- one line per frame (DESIGN.md format): ``gt_*`` from the shard,
+* ``predictions.jsonl`` -- one line per frame (docs/evaluation.md): ``gt_*`` from the shard,
   ``pred_*`` from the estimator. Instances the estimator flags (too few points, RANSAC
   failure) are written with NaN poses: drpose.eval keeps them as detections that match
   nothing.
-* ``metrics.json``, ``report.md``, ``ap_curves_*.png`` (:func:`pipelines.evaluate.run_evaluate`).
+* ``metrics.json``, ``report.md``, ``ap_curves_*.png`` (:func:`pipelines.scoring.run_evaluate`).
   ``metrics.json`` gains ``chamfer`` (the deformation table), ``oracle`` (the headline
   means of the oracle variant) and ``estimator`` (status counts, stage timings).
 * ``chamfer.json`` -- Chamfer distance x 1e-3 per category between each deformed prior and
@@ -50,11 +50,11 @@ from drpose.eval.protocol import METRIC_KEYS
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
 from drpose.utils.io import write_json_atomic
-from pipelines.evaluate import run_evaluate
+from pipelines.scoring import run_evaluate
 from pipelines.runner import StageContext
 from pipelines.stages import data_dir
 
-__all__ = ["evaluate_stage", "DetectionError", "load_detections", "evaluate_split"]
+__all__ = ["run", "DetectionError", "load_detections", "evaluate_split"]
 
 MIN_MASK_IOU = 0.5
 
@@ -164,7 +164,7 @@ def evaluate_split(
     progress: bool = True,
     log: Any = None,
 ) -> dict[str, Any]:
-    """Predict every frame of ``data_dir`` and evaluate (the body of :func:`evaluate_stage`).
+    """Predict every frame of ``data_dir`` and evaluate (the body of :func:`run`).
 
     Returns the metrics.json dict (with ``chamfer``, ``oracle`` and ``estimator`` added).
     """
@@ -258,7 +258,7 @@ def evaluate_split(
     return metrics
 
 
-def evaluate_stage(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
+def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     """Runner body of ``evaluate``: see the module docstring. Returns the headline summary.
 
     Summary: ``frames``, ``instances``, ``status`` counts, ``legacy``/``correct`` mean
