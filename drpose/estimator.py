@@ -1,4 +1,4 @@
-"""End-to-end DR-Pose inference on one RGB-D frame (docs/networks.md; paper §3).
+"""End-to-end DR-Pose inference on one RGB-D frame (docs/networks.md; paper §III).
 
 Per frame and detected instance:
 

@@ -148,7 +148,7 @@ class PriorStage(_TrainStage):
     points: int = Field(1024, ge=16)  # points per prior shape
 
 
-NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion, as in the DR-Pose code
+NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion (paper §IV-E)
 
 
 class CompletionStage(_InstanceStage):

@@ -7,7 +7,7 @@ normalised with the same (c, D) (``complete_points``; our choice, docs/pipeline.
 DR-Pose's own ground truth was never published). Loss: CD-L1 on the coarse centres and on the fine
 output (:func:`~drpose.models.completion_loss`), as stock PoinTr. Only instances of
 ``completion.enabled_categories`` are used (default bottle, bowl, camera, can; laptop and mug
-skip completion, paper §4.4).
+skip completion, paper §IV-E).
 
 Writes ``model.pt`` (kind ``completion``, extra ``categories``), or, when no category of the
 run is enabled, only ``disabled.json`` (the deformation then gets raw points everywhere).

@@ -1,4 +1,4 @@
-"""Stage ``deformation``: the completion-aided prior deformation network (paper §3.2, docs/networks.md).
+"""Stage ``deformation``: the completion-aided prior deformation network (paper §III-C, docs/networks.md).
 
 Trained with the frozen completion network's outputs, as the paper's cascade: per instance the
 deformation net sees

@@ -1,4 +1,4 @@
-"""Stage ``registration``: the scaled registration network (paper §3.3, docs/networks.md "Registration").
+"""Stage ``registration``: the scaled registration network (paper §III-D, docs/networks.md "Registration").
 
 Trained on the frozen deformation net's outputs (the paper's second stage): per instance
 
@@ -48,7 +48,7 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> Registratio
 
 
 def loss_config(sec: RegistrationStage) -> RegistrationLossConfig:
-    """The section's ``loss`` weights; without scaling factors L_corr = L_corr0 (paper §4.4)."""
+    """The section's ``loss`` weights; without scaling factors L_corr = L_corr0 (paper §IV-E, ablation)."""
     return sec.loss if sec.scaling_factors else sec.loss.model_copy(update={"corr0_weight": 1.0,
                                                                             "corr1_weight": 0.0})
 
