@@ -112,7 +112,7 @@ def test_three_nn_interpolate_values_and_grad():
     assert out.shape == (2, 4, 33)
     for b in range(2):
         d = np.sqrt(brute_d2(unknown[b].numpy(), known[b].numpy()))
-        nn = np.argsort(d, 1)[:, :3]
+        nn = np.argsort(d, 1, kind="stable")[:, :3]  # ties in a fixed order on every SIMD kernel
         w = 1.0 / (np.take_along_axis(d, nn, 1) + 1e-8)
         w /= w.sum(1, keepdims=True)
         f = feats[b].detach().numpy()

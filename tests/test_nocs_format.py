@@ -221,8 +221,13 @@ def test_mug_recentring_puts_origin_on_body_axis():
     assert abs(T0[0]) > 0.05  # the input really was off-axis
     q = s0 * (v + T0)
     body = q[q[:, 0] < 0.2 * s0]  # body vertices (the handle lies at x > 0.3 before scaling)
-    ring = body[np.abs(body[:, 1]).argsort()[-64:]]
-    assert np.allclose(np.hypot(ring[:, 0], ring[:, 2]), 0.3 * s0, atol=1e-6)  # centred on the y axis
+    # The cap vertices (rims and the two cap centres, all at |y| = max): picked by value, not by
+    # argsort, whose order among these ties depends on numpy's SIMD sort kernel.
+    cap = body[np.isclose(np.abs(body[:, 1]), np.abs(body[:, 1]).max(), atol=1e-9)]
+    r = np.hypot(cap[:, 0], cap[:, 2])
+    on_axis = r < 1e-6
+    assert on_axis.sum() == 2 and (~on_axis).sum() > 64  # both cap centres, most of both rims
+    assert np.allclose(r[~on_axis], 0.3 * s0, atol=1e-6)  # rims centred on the y axis
     assert np.linalg.norm(2 * np.abs(q).max(0)) == pytest.approx(1.0)
     assert np.allclose(q, normalize_vertices(v, mug_body_axis=True))
     # Non-mugs: bbox centre and unit diagonal, same as the mesh normaliser.
