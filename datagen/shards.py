@@ -151,17 +151,11 @@ def write_shard(path: Path, frames: list[FrameRecord], models: dict[str, dict], 
     image = build_shard_image(frames, models, attrs)
     digest = hashlib.sha256(image).hexdigest()
     side = sidecar_path(path)
-    try:
-        # A sidecar of an earlier file of this name must not outlive the shard it describes.
-        side.unlink(missing_ok=True)
-        with atomic_path(path, suffix=".h5") as tmp:
-            _write_all(tmp, image)
-    except OSError as e:
-        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
-    try:
-        write_text_atomic(side, digest + "\n")
-    except OSError as e:
-        raise OSError(e.errno, e.strerror or str(e), str(side)) from None
+    # A sidecar of an earlier file of this name must not outlive the shard it describes.
+    side.unlink(missing_ok=True)
+    with atomic_path(path, suffix=".h5") as tmp:  # its OSErrors name ``path``
+        _write_all(tmp, image)
+    write_text_atomic(side, digest + "\n")
     return digest
 
 

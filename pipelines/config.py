@@ -15,7 +15,6 @@ from pydantic import Field, field_validator, model_validator
 from datagen.config import DataConfig
 from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
-from drpose.utils.device import resolve_device  # re-exported for pipelines.runner
 
 __all__ = [
     "ScheduleConfig",
@@ -33,7 +32,6 @@ __all__ = [
     "PipelineConfig",
     "load_pipeline_config",
     "resolve_config_paths",
-    "resolve_device",
     "resolve_threads",
     "lr_factor",
 ]

@@ -40,7 +40,8 @@ import yaml
 
 from drpose.utils.config import config_hash
 from drpose.utils.io import write_json_atomic, write_text_atomic
-from pipelines.config import PipelineConfig, resolve_device, resolve_threads
+from drpose.utils.device import resolve_device
+from pipelines.config import PipelineConfig, resolve_threads
 
 __all__ = [
     "STAGES",

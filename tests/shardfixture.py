@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -544,3 +545,9 @@ def flip_chunk(path: Path, key: str, chunk: int = 0, nbytes: int = 48) -> int:
         data[i] ^= 0xFF
     Path(path).write_bytes(bytes(data))
     return start
+
+
+def copy_dataset(info: FixtureInfo, dest: Path) -> Path:
+    """A fresh copy of a fixture dataset at ``dest`` (for a test to damage); returns ``dest``."""
+    shutil.copytree(info.root, dest)
+    return Path(dest)

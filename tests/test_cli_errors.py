@@ -10,7 +10,6 @@ from __future__ import annotations
 import errno
 import math
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -158,54 +157,7 @@ def test_pipeline_binary_config(tmp_path):
 
 
 # ------------------------------------------------------------------ real read-only folders and full disks
-def _mount(*args: str) -> None:
-    if shutil.which("mount") is None or not hasattr(os, "geteuid") or os.geteuid() != 0:
-        pytest.skip("needs root and mount(8) to make a read-only folder or a small tmpfs (chmod does not "
-                    "stop root)")
-    r = subprocess.run(["mount", *args], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"mounting is not permitted here (mount {' '.join(args)}: {r.stderr.strip()})")
-
-
-def _umount(path: Path) -> None:
-    subprocess.run(["umount", "-l", str(path)], capture_output=True)
-
-
-@pytest.fixture
-def read_only(tmp_path):
-    """(src, ro): ``ro`` shows ``src`` through a read-only bind mount."""
-    src, ro = tmp_path / "src", tmp_path / "ro"
-    src.mkdir()
-    ro.mkdir()
-    _mount("--bind", str(src), str(ro))
-    try:
-        _mount("-o", "remount,bind,ro", str(ro))
-        yield src, ro
-    finally:
-        _umount(ro)
-
-
-@pytest.fixture
-def small_disk(tmp_path):
-    """A function size_bytes -> a tmpfs folder of that size (remountable with a new size)."""
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    mounted = []
-
-    def make(size: int) -> Path:
-        opts = f"size={max(size, 4096)}"
-        if mounted:
-            _mount("-o", f"remount,{opts}", str(mnt))
-        else:
-            _mount("-t", "tmpfs", "-o", opts, "tmpfs", str(mnt))
-            mounted.append(mnt)
-        return mnt
-
-    try:
-        yield make
-    finally:
-        if mounted:
-            _umount(mnt)
+# (fixtures read_only and small_disk: tests/conftest.py)
 
 
 def _run_cli(module: str, *args) -> subprocess.CompletedProcess:

@@ -12,6 +12,7 @@ from drpose.eval.predictions import synthetic_predictions, write_predictions
 from drpose.eval.report import chamfer_table, render_chamfer_markdown, render_report
 from pipelines.cli import app
 from pipelines.scoring import run_evaluate
+from test_eval_predictions import RunsCode  # tests/ is on sys.path
 
 runner = CliRunner()
 
@@ -116,20 +117,10 @@ def _one_error_line(r, *needles):
     return lines[0]
 
 
-class _RunsCode:
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        import os
-
-        return (os.system, (f"touch {self.marker}",))
-
-
 def test_cli_trusted_pickle_that_would_run_code_is_refused(tmp_path):
     d, marker = tmp_path / "pk", tmp_path / "ran"
     d.mkdir()
-    (d / "results_0000.pkl").write_bytes(pickle.dumps({"gt_class_ids": np.array([1]), "x": _RunsCode(marker)}))
+    (d / "results_0000.pkl").write_bytes(pickle.dumps({"gt_class_ids": np.array([1]), "x": RunsCode(marker)}))
     r = runner.invoke(app, ["evaluate", "--pickles", str(d), "--out", str(tmp_path / "o"), "--trust-pickles"])
     _one_error_line(r, "results_0000.pkl: refused", "system")
     assert not marker.exists() and not (tmp_path / "o").exists()

@@ -161,7 +161,7 @@ def test_binary_file_is_not_a_text_file(tmp_path):
         read_predictions(tmp_path)
 
 
-class _RunsCode:
+class RunsCode:
     """A pickle payload that would run a shell command when unpickled."""
 
     def __init__(self, marker):
@@ -175,7 +175,7 @@ class _RunsCode:
 
 def test_trusted_pickles_never_run_code(tmp_path):
     marker = tmp_path / "ran"
-    (tmp_path / "results_a.pkl").write_bytes(pickle.dumps({**_spd_result(), "image_path": _RunsCode(marker)}))
+    (tmp_path / "results_a.pkl").write_bytes(pickle.dumps({**_spd_result(), "image_path": RunsCode(marker)}))
     with pytest.raises(PredictionFormatError, match=r"results_a\.pkl: refused: the pickle refers to \w+\.system"):
         read_result_pickles(tmp_path, trust_pickles=True)
     assert not marker.exists()

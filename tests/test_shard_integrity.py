@@ -8,7 +8,6 @@ import hashlib
 import json
 import os
 import shutil
-import subprocess
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
@@ -40,9 +39,7 @@ def base(tmp_path_factory) -> sf.FixtureInfo:
 @pytest.fixture
 def ds(base, tmp_path) -> Path:
     """A fresh copy of the fixture dataset to damage."""
-    root = tmp_path / "ds"
-    shutil.copytree(base.root, root)
-    return root
+    return sf.copy_dataset(base, tmp_path / "ds")
 
 
 def tiny_config(**over) -> DataConfig:
@@ -339,30 +336,23 @@ def test_full_disk_while_rendering_then_resume_equals_uninterrupted(tmp_path, mo
     assert got == ref
 
 
-def test_full_disk_on_a_real_small_tmpfs(tmp_path):
+def test_full_disk_on_a_real_small_tmpfs(small_disk):
     """A 2 MiB tmpfs: the first shard fits, the second (incompressible pixels) does not."""
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"mount -t tmpfs is not permitted here (needs root with CAP_SYS_ADMIN): {r.stderr.strip()}")
-    try:
-        small, models, attrs = _records(n=2)
-        first = mnt / "shard-00000.h5"
-        digest = write_shard(first, small, models, attrs)
-        big, _, _ = _records(n=2)
-        rng = np.random.default_rng(1)
-        for f in big:  # 640x480 noise: ~0.9 MiB a frame even after LZF
-            f.color = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
-            f.depth_mm = rng.integers(0, 65535, (480, 640), dtype=np.uint16)
-            f.mask = np.zeros((480, 640), np.uint8)
-            f.nocs = np.zeros((480, 640, 3), np.float32)
-        shard = mnt / "shard-00001.h5"
-        with pytest.raises(OSError) as e:
-            write_shard(shard, big, models, {**attrs, "width": 640, "height": 480})
-        assert type(e.value) is OSError and e.value.errno == errno.ENOSPC and e.value.filename == str(shard)
-        assert not list(mnt.glob(".tmp-*")) and not shard.exists()
-        assert sha256_file(first) == digest  # intact
-        assert shutil.disk_usage(mnt).used < 1 << 20  # the partial temp file's space is free again
-    finally:
-        subprocess.run(["umount", str(mnt)], check=False)
+    mnt = small_disk(2 << 20)
+    small, models, attrs = _records(n=2)
+    first = mnt / "shard-00000.h5"
+    digest = write_shard(first, small, models, attrs)
+    big, _, _ = _records(n=2)
+    rng = np.random.default_rng(1)
+    for f in big:  # 640x480 noise: ~0.9 MiB a frame even after LZF
+        f.color = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+        f.depth_mm = rng.integers(0, 65535, (480, 640), dtype=np.uint16)
+        f.mask = np.zeros((480, 640), np.uint8)
+        f.nocs = np.zeros((480, 640, 3), np.float32)
+    shard = mnt / "shard-00001.h5"
+    with pytest.raises(OSError) as e:
+        write_shard(shard, big, models, {**attrs, "width": 640, "height": 480})
+    assert type(e.value) is OSError and e.value.errno == errno.ENOSPC and e.value.filename == str(shard)
+    assert not list(mnt.glob(".tmp-*")) and not shard.exists()
+    assert sha256_file(first) == digest  # intact
+    assert shutil.disk_usage(mnt).used < 1 << 20  # the partial temp file's space is free again

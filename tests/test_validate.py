@@ -21,9 +21,7 @@ def base(tmp_path_factory) -> sf.FixtureInfo:
 @pytest.fixture
 def ds(base, tmp_path) -> Path:
     """A fresh copy of the fixture dataset to corrupt."""
-    root = tmp_path / "ds"
-    shutil.copytree(base.root, root)
-    return root
+    return sf.copy_dataset(base, tmp_path / "ds")
 
 
 def _validate(root: Path, **kw):

@@ -214,7 +214,7 @@ def verify_shards(root: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """Check every shard listed in ``root/dataset.json`` against its recorded SHA-256.
 
     Each file is hashed at most once per process while its size, mtime and inode stay the same
-    (a later stage of the same run pays nothing). Cost: about 1 GB/s on the development machine,
+    (a later stage of the same run pays nothing). Cost: about 1 GB/s on an AMD EPYC (2 cores),
     0.5 s for configs/small.yaml's two splits (docs/shard-format.md).
 
     Returns:

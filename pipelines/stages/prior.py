@@ -22,7 +22,7 @@ from torch import Tensor
 from torch.utils.data import Dataset, default_collate
 
 from drpose.data import ShardFormatError, read_dataset
-from drpose.data.shards import resample_indices
+from drpose.data.observed import resample_indices
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
 from drpose.models import ShapePriorAE, ShapePriorConfig, category_prior, prior_loss

@@ -3,7 +3,6 @@ attention, scale-factor head and soft assignment (docs/networks.md, Registration
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import replace
 from typing import NamedTuple
