@@ -119,17 +119,18 @@ def build(network: str, preset: str, device: torch.device, seed: int = 0):
         def make(b):
             src = [_sphere_cap(int(n), 0.08, (0.05 * i, 0, 0.7), g) for i, n in
                    enumerate(torch.randint(2000, 6001, (b,), generator=g))]
-            nocs = [(s - s.mean(0)) / 0.4 for s in src]
-            return {"src": src, "tgt": _nocs_shape(b, 1024, g), "nocs": nocs}
+            nocs, _ = M.pad_clouds([(s - s.mean(0)) / 0.4 for s in src])
+            src, lengths = M.pad_clouds(src)
+            return {"src": src, "lengths": lengths, "tgt": _nocs_shape(b, 1024, g), "nocs": nocs}
 
         def loss(m, x):
-            out = m([s.to(device) for s in x["src"]], x["tgt"].to(device))
-            gt = M.coarse_nocs_targets(out, [n.to(device) for n in x["nocs"]])
+            out = m(x["src"].to(device), x["tgt"].to(device), source_lengths=x["lengths"].to(device))
+            gt = M.coarse_nocs_targets(out, x["nocs"].to(device), x["lengths"].to(device))
             losses = M.registration_loss(out, gt)
             return losses["loss"] if "loss" in losses else losses["total"]
 
         def infer(m, x):
-            return m([s.to(device) for s in x["src"]], x["tgt"].to(device))
+            return m(x["src"].to(device), x["tgt"].to(device), source_lengths=x["lengths"].to(device))
     else:
         raise ValueError(f"unknown network {network!r}")
     return net.to(device), make, loss, infer
@@ -225,7 +226,7 @@ def measure_end_to_end(preset: str, device: torch.device, instances: int, runs: 
         _nocs_shape(6, 1024, torch.Generator().manual_seed(0)), cats,
         M.CompletionNet(M.CompletionConfig.preset(preset)), M.DeformationNet(M.DeformationConfig.preset(preset)),
         M.RegistrationNet(M.RegistrationConfig.preset(preset)), completion_categories=cats[:4], device=device,
-        n_full_points=full_points)
+        max_source_points=full_points)
     depth, inst, K = synthetic_frame(instances)
     ids = np.array([1 + (k * 5) % 6 for k in range(instances)])  # alternates completion / raw categories
     est.estimate(depth, inst, ids, None, K)  # warm-up

@@ -25,6 +25,17 @@ prior:
     overrides: {latent_dim: 32, local_dims: [16, 32], global_dims: [32, 64], decoder_dims: [64, 128]}
   train: {steps: 80, batch_size: 16, lr: 1.0e-3, checkpoint_every: 40, log_every: 10, num_workers: 0}
 
+segment:
+  scale: 0.25            # 640x480 frames -> 160x120 network input
+  crop: [96, 128]
+  model:
+    preset: small
+    overrides: {stem_width: 8, encoder_widths: [8, 16, 16], aspp_width: 16, decoder_width: 16, skip_widths: [8, 8],
+                dual_decoder: false,
+                head_width: 16, instance_head_width: 8, center_sigma: 2.0, min_area: 8}
+  train: {steps: 40, batch_size: 4, checkpoint_every: 20, log_every: 10, num_workers: 0}
+  val_max: 8
+
 completion:
   points: 256
   model:
@@ -60,10 +71,10 @@ deformation:
   train: {steps: 40, batch_size: 8, lr: 1.0e-3, checkpoint_every: 20, log_every: 10, num_workers: 0}
 
 registration:
-  full_points: 512
   model:
     preset: small
-    overrides: {first_feats_dim: 16, d_model: 24, num_heads: 2, global_dim: 32, scale_hidden: [16], max_neighbors: 12}
+    overrides: {first_feats_dim: 16, d_model: 24, num_heads: 2, global_dim: 32, scale_hidden: [16], max_neighbors: 12,
+                max_source_points: 512}
   train: {steps: 40, batch_size: 4, checkpoint_every: 20, log_every: 10, num_workers: 0}
 
 evaluate:

@@ -37,6 +37,15 @@ prior:
     val_every: 5000
     num_workers: 4
 
+segment:
+  # the `paper` segmentation preset (ResNet-34-like encoder, Panoptic-DeepLab's dual decoder) on
+  # whole full-resolution 640x480 frames; Adam 1e-3 with the poly decay, as Panoptic-DeepLab
+  model: {preset: paper}
+  scale: 1.0
+  crop: [480, 640]
+  train: {steps: 30000, batch_size: 16, checkpoint_every: 2000, val_every: 5000, num_workers: 6}
+  val_max: 200
+
 completion:
   points: 1024
   model: {preset: paper}
@@ -67,7 +76,6 @@ deformation:
     num_workers: 6
 
 registration:
-  full_points: 6000
   scaling_factors: true
   model: {preset: paper}
   train:

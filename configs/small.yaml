@@ -5,9 +5,10 @@
 # Measured on a 2-core CPU (README, bench:pipeline), every stage from scratch, 2 torch threads,
 # nothing else running: data 57 s (-j 2), prior 443 s (1200 steps), completion 728 s (2000),
 # deformation 233 s (300), registration 4061 s (6800 steps, 1.67 steps/s with its target cache),
-# evaluate 39 s: 92.7 min in all.
+# evaluate 39 s: 92.7 min in all (Intel Xeon). The segment stage adds 23.8 min (2500 steps, measured on
+# an AMD EPYC 2-core machine), 116.5 min in all; evaluate with detected masks also evaluates GT masks.
 # Deviation from the reference for CPU time: registration sources are capped at 2000
-# observed points (reference 6000).
+# observed points (reference 6000; registration.model.overrides.max_source_points).
 seed: 0
 device: auto
 data:
@@ -34,6 +35,20 @@ prior:
   train: {steps: 1200, batch_size: 32, lr: 1.0e-3, checkpoint_every: 250, val_every: 600, log_every: 50,
           num_workers: 0}
 
+segment:
+  # the `small` segmentation preset (docs/networks.md, Segmentation), from scratch on 2 CPU cores:
+  # whole frames at 160x120 (scale 0.25; at 0.5 a step costs 2.5x and 400 steps learned nothing), flips,
+  # colour and scale jitter, extra depth noise. Plain cross-entropy over every pixel and lr 3e-3: in
+  # 600-step probes, hard-pixel mining (0.2) and lr 1e-3 kept the semantic head at the background
+  # prior (docs/status.md). 2500 steps of 8 fit the stage's 25 min.
+  model: {preset: small}
+  scale: 0.25
+  crop: [120, 160]
+  hard_pixel_fraction: 1.0
+  train: {steps: 2500, batch_size: 8, lr: 3.0e-3, checkpoint_every: 250, val_every: 500, log_every: 50,
+          num_workers: 0}
+  val_max: 60
+
 completion:
   points: 1024
   model: {preset: small}
@@ -51,8 +66,8 @@ deformation:
   val_max: 128
 
 registration:
-  full_points: 2000
-  model: {preset: small}
+  # max_source_points: registration sources capped at 2000 observed points (reference 6000) for CPU time
+  model: {preset: small, overrides: {max_source_points: 2000}}
   # Adam 1e-3 instead of the Lepard SGD recipe (0.015, momentum 0.93): in a 600-step probe on CI-width
   # nets it reached val NOCS error 0.22 vs 0.24 and 10deg5cm 16 % vs 0 % (docs/status.md). The small
   # preset also learns a logit scale for A (learn_temperature; docs/networks.md). The last 30 % of

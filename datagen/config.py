@@ -134,6 +134,13 @@ class NoiseConfig(StrictModel):
     holes: int = Field(3, ge=0)  # random elliptical holes per frame
     hole_radius: Range = (3.0, 12.0)  # pixels
 
+    @field_validator("hole_radius")
+    @classmethod
+    def _radius(cls, v: Range) -> Range:
+        if not 0 < v[0] <= v[1]:
+            raise ValueError(f"hole_radius {list(v)}: need 0 < min <= max pixels")
+        return v
+
 
 class RenderConfig(StrictModel):
     platform: Literal["egl", "osmesa"] = "egl"

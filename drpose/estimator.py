@@ -3,8 +3,8 @@
 Per frame and detected instance:
 
 1. **Points** (:func:`drpose.data.observed.observed_points`, the rule training uses;
-   docs/networks.md): pixels with mask and depth > 0; at most ``n_full_points``
-   (6000) of them, drawn at random without replacement, back-projected to metres in the
+   docs/networks.md): pixels with mask and depth > 0; at most ``max_source_points``
+   (the registration net's, 6000 in the paper preset) of them, drawn at random without replacement, back-projected to metres in the
    camera frame ("full points", the registration source); resampled to exactly
    ``n_points`` (1024; random subset, or cyclic ``wrap`` padding) for completion and
    deformation. Fewer than ``min_points`` (32) pixels: status ``too_few_points``.
@@ -41,7 +41,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import TYPE_CHECKING, Any, Literal, Sequence
 
 import numpy as np
 import torch
@@ -49,17 +49,23 @@ from torch import Tensor, nn
 
 from drpose.data.observed import observed_points
 from drpose.geometry import ransac_umeyama, similarity_matrix
+from drpose.inference import INFERENCE_SPEC, InferenceSpec, read_inference_spec
 from drpose.models import (
     MODEL_REGISTRY,
     CompletionNet,
     DeformationNet,
     RegistrationNet,
     build_from_checkpoint,
+    pad_clouds,
 )
 from drpose.models.points import denormalize_points, normalize_points
 from drpose.models.prior import PriorsFileError, load_priors
 from drpose.utils.device import resolve_device
 from drpose.utils.errors import strip_torch_advice
+
+if TYPE_CHECKING:
+    from drpose.models.segmentation import Detections
+    from drpose.segmenter import Segmenter
 
 __all__ = [
     "InstanceResult",
@@ -173,10 +179,11 @@ class PoseEstimator:
             ``categories`` are ignored, so a config default listing all NOCS categories works).
         device: 'auto' (CUDA when available), 'cpu', 'cuda', or a torch.device.
         n_points: points for completion/deformation (1024).
-        n_full_points: cap on the registration source (6000).
+        max_source_points: cap on the registration source (None: the registration net's
+            ``max_source_points``, the cap it was trained with).
         min_points: fewer valid pixels -> 'too_few_points' (32; raised to the
             registration net's ``min_source_points`` if that is larger).
-        completion_output: 'fine' (predicted + input copy, spec's CAMERA25 rule) or 'pred'
+        completion_output: 'fine' (predicted + input copy, the CAMERA25 rule of docs/networks.md) or 'pred'
             (predicted only, the REAL275 rule).
         use_scaling_factors: fit on gamma-scaled NOCS (True) or the unscaled A @ P.
         ransac_iters, ransac_threshold, ransac_confidence, ransac_min_inlier_ratio,
@@ -199,7 +206,7 @@ class PoseEstimator:
         completion_categories: Sequence[str] = (),
         device: str | torch.device = "auto",
         n_points: int = 1024,
-        n_full_points: int = 6000,
+        max_source_points: int | None = None,
         min_points: int = 32,
         completion_output: Literal["fine", "pred"] = "fine",
         use_scaling_factors: bool = True,
@@ -224,7 +231,9 @@ class PoseEstimator:
         if len(set(self.categories)) != len(self.categories):
             raise EstimatorInputError(f"duplicate category names: {self.categories}")
         self.priors = pri.to(self.device, torch.float32)
-        for name, v in (("n_points", n_points), ("n_full_points", n_full_points), ("min_points", min_points),
+        if max_source_points is None:
+            max_source_points = int(getattr(registration.config, "max_source_points", 6000))
+        for name, v in (("n_points", n_points), ("max_source_points", max_source_points), ("min_points", min_points),
                         ("ransac_iters", ransac_iters), ("ransac_sample_size", ransac_sample_size)):
             if int(v) < 1:
                 raise EstimatorInputError(f"{name} must be >= 1, got {v}")
@@ -243,7 +252,7 @@ class PoseEstimator:
         self.completion = completion.to(self.device).eval() if completion is not None else None
         self.deformation = deformation.to(self.device).eval()
         self.registration = registration.to(self.device).eval()
-        self.n_points, self.n_full_points = int(n_points), int(n_full_points)
+        self.n_points, self.max_source_points = int(n_points), int(max_source_points)
         reg_min = int(getattr(registration.config, "min_source_points", 1))
         self.min_points = max(int(min_points), reg_min)
         self.completion_output = completion_output
@@ -258,51 +267,68 @@ class PoseEstimator:
         self.size_quantile = float(size_quantile)
         self._uses_completion = torch.tensor([c in self.completion_categories for c in self.categories])
         self.last_timings: dict[str, float] = {}
+        self.spec: InferenceSpec | None = None  # set by from_run
+        self.segmenter: Segmenter | None = None  # set by from_run when the run has a segmenter
 
     # ------------------------------------------------------------------ loading
     @classmethod
     def from_run(cls, run_dir: str | Path, device: str | torch.device = "auto", **kwargs: Any) -> PoseEstimator:
         """Load a trained run directory (``runs/<name>/``).
 
-        Reads ``prior/priors.pt`` ({'categories', 'priors' (C, Np, 3)}),
-        ``completion/model.pt`` (optional), ``deformation/model.pt`` (extra
-        ``completion_categories``) and ``registration/model.pt`` (extra ``scaling_factors``),
-        all with ``weights_only=True``. ``kwargs`` go to the constructor and override what
-        the checkpoints say (e.g. ``completion_output='pred'``, ``seed=1``).
+        Settings come from the run's inference spec, ``inference.json``
+        (:class:`drpose.inference.InferenceSpec`: categories, completion categories, point count,
+        scaling factors, size quantile); the networks from ``prior/priors.pt``,
+        ``completion/model.pt`` (when a category uses completion), ``deformation/model.pt`` and
+        ``registration/model.pt`` (its network config holds the source-point limits), all read
+        with ``weights_only=True``. ``kwargs`` go to the constructor and override the spec (e.g.
+        ``completion_output='pred'``, ``seed=1``). The spec is kept as :attr:`spec`.
 
         Raises:
-            FileNotFoundError / drpose.models.CheckpointError / EstimatorInputError, naming the file.
+            FileNotFoundError / drpose.models.CheckpointError / EstimatorInputError /
+            drpose.inference.InferenceSpecError, naming the file.
         """
         run = Path(run_dir)
         dev = resolve_device(device)
+        spec = read_inference_spec(run)
         try:
             priors, categories = load_priors(run / "prior" / "priors.pt")
         except PriorsFileError as e:  # without torch's weights_only advice (wrong for a corrupt file)
             raise EstimatorInputError(strip_torch_advice(str(e))) from None
-        deformation, dckpt = build_from_checkpoint(run / "deformation" / "model.pt", MODEL_REGISTRY, dev,
-                                                   kind="deformation")
+        if list(categories) != spec.categories:
+            raise EstimatorInputError(f"{run / 'prior' / 'priors.pt'}: categories {list(categories)} differ from "
+                                      f"{run / INFERENCE_SPEC}'s {spec.categories} (a stale run: re-run its stages)")
+        deformation, _ = build_from_checkpoint(run / "deformation" / "model.pt", MODEL_REGISTRY, dev,
+                                               kind="deformation")
         registration, rckpt = build_from_checkpoint(run / "registration" / "model.pt", MODEL_REGISTRY, dev,
                                                     kind="registration")
-        comp_cats = [c for c in dckpt["extra"].get("completion_categories", []) if c in categories]
+        trained_scaling = rckpt["extra"].get("scaling_factors", spec.scaling_factors)
+        if bool(trained_scaling) != spec.scaling_factors:
+            raise EstimatorInputError(f"{run / 'registration' / 'model.pt'}: trained with scaling_factors="
+                                      f"{bool(trained_scaling)}, {run / INFERENCE_SPEC} says {spec.scaling_factors} "
+                                      "(a stale run: re-run its registration stage)")
+        comp_cats = list(kwargs.get("completion_categories", spec.completion_categories))
         comp_path = run / "completion" / "model.pt"
         completion = None
         if comp_path.exists():
             completion, _ = build_from_checkpoint(comp_path, MODEL_REGISTRY, dev, kind="completion")
-        elif comp_cats and "completion_categories" not in kwargs:
-            raise FileNotFoundError(
-                f"{comp_path}: missing, but {run / 'deformation' / 'model.pt'} lists completion categories {comp_cats}")
+        elif [c for c in comp_cats if c in spec.categories]:
+            raise FileNotFoundError(f"{comp_path}: missing, but {run / INFERENCE_SPEC} lists completion "
+                                    f"categories {comp_cats}")
         opts: dict[str, Any] = {
-            "completion_categories": comp_cats,
-            "use_scaling_factors": bool(rckpt["extra"].get("scaling_factors", True)),
+            "completion_categories": spec.completion_categories,
+            "use_scaling_factors": spec.scaling_factors,
+            "n_points": spec.points,
+            "size_quantile": spec.size_quantile,
+            **kwargs,
         }
-        # Infer with the point counts the networks were trained with (recorded by the stages).
-        for key, extra in (("n_points", dckpt["extra"].get("points")),
-                           ("n_full_points", rckpt["extra"].get("full_points")),
-                           ("min_points", rckpt["extra"].get("min_points"))):
-            if extra is not None:
-                opts[key] = int(extra)
-        opts.update(kwargs)
-        return cls(priors, categories, completion, deformation, registration, device=dev, **opts)
+        est = cls(priors, categories, completion, deformation, registration, device=dev, **opts)
+        est.spec = spec
+        seg_path = run / "segment" / "model.pt"
+        if spec.segmenter is not None and seg_path.exists():
+            from drpose.segmenter import Segmenter
+
+            est.segmenter = Segmenter.from_checkpoint(seg_path, spec.categories, spec.segmenter, dev)
+        return est
 
     # ------------------------------------------------------------------ inputs
     def _check_frame(
@@ -389,7 +415,7 @@ class PoseEstimator:
         counts: list[int] = []
         valid: list[int] = []
         for i in range(n):
-            obs = observed_points(d, m[i], k, rng, cap=self.n_full_points, n_points=self.n_points)
+            obs = observed_points(d, m[i], k, rng, cap=self.max_source_points, n_points=self.n_points)
             f = obs.full
             counts.append(obs.num_valid)
             full.append(f)
@@ -413,6 +439,30 @@ class PoseEstimator:
         self.last_timings = timings
         return results  # type: ignore[return-value]
 
+    def detect(self, color: np.ndarray | None, depth: Tensor | np.ndarray) -> Detections:
+        """Instance masks, category ids and scores of one frame from the run's segmenter
+        (:class:`drpose.segmenter.Segmenter`): color (H, W, 3) uint8 RGB, depth (H, W) float metres."""
+        if self.segmenter is None:
+            raise EstimatorInputError("no segmenter: the run has no segment/model.pt (train its segment stage) "
+                                      "or pass masks and categories")
+        d = depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
+        return self.segmenter(color, d)
+
+    def estimate_rgbd(
+        self,
+        color: np.ndarray | None,
+        depth: Tensor | np.ndarray,
+        K: Tensor | np.ndarray,
+        *,
+        seed: int | None = None,
+    ) -> tuple[Detections, list[InstanceResult]]:
+        """A frame in, poses out: :meth:`detect`, then :meth:`estimate` on its masks, categories and
+        scores. Returns the detections and one :class:`InstanceResult` per detection (same order)."""
+        dets = self.detect(color, depth)
+        if not len(dets):
+            return dets, []
+        return dets, self.estimate(depth, dets.masks, dets.class_ids, dets.scores, K, seed=seed)
+
     def estimate_from_nocs(
         self,
         depth: Tensor | np.ndarray,
@@ -427,7 +477,7 @@ class PoseEstimator:
     ) -> list[InstanceResult]:
         """Oracle: fit each pose from per-pixel ground-truth NOCS, skipping the networks.
 
-        Same point extraction (<= ``n_full_points`` random pixels) and the same RANSAC as
+        Same point extraction (<= ``max_source_points`` random pixels) and the same RANSAC as
         :meth:`estimate`, with source = the pixels' NOCS and target = their back-projected
         points; it recovers the pose exactly when the NOCS are exact.
 
@@ -450,7 +500,7 @@ class PoseEstimator:
         rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         results = []
         for i in range(n):
-            obs = observed_points(d, m[i], k, rng, cap=self.n_full_points, n_points=None)
+            obs = observed_points(d, m[i], k, rng, cap=self.max_source_points, n_points=None)
             f, pix, count = obs.full, obs.pixels, obs.num_valid
             rs = int(rng.integers(0, 2**62))
             src = nc[pix[:, 0], pix[:, 1]]
@@ -496,9 +546,10 @@ class PoseEstimator:
         timings["deformation"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        sources = [f.to(dev, torch.float32) for f in full]
+
+        sources, lengths = pad_clouds([f.to(dev, torch.float32) for f in full])  # (B, Lmax, 3), (B,)
         targets = torch.stack(deformed)  # type: ignore[arg-type]
-        reg = self.registration(sources, targets)
+        reg = self.registration(sources, targets, source_lengths=lengths)
         res = []
         for i in range(b):
             inst = reg.instance(i)

@@ -249,6 +249,41 @@ def draw_pose(
     return np.asarray(pil)
 
 
+def mask_outline(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool -> (H, W) bool: the mask's pixels with a 4-neighbour outside it (or the border)."""
+    m = np.asarray(mask, bool)
+    p = np.pad(m, 1, constant_values=False)
+    inner = p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+    return m & ~inner
+
+
+def draw_masks(image: np.ndarray, masks: np.ndarray, colors: np.ndarray, labels: Sequence[str] = (),
+               *, alpha: float = 0.35) -> np.ndarray:
+    """Instance masks on a copy of ``image`` (H, W, 3) uint8: each filled at ``alpha`` and outlined
+    in its colour, ``labels[k]`` written at the top-left of mask k's bounding box.
+
+    masks: (N, H, W) bool; colors: (N, 3) uint8.
+    """
+    img = np.asarray(image, np.uint8).copy()
+    m = np.asarray(masks, bool)
+    if m.ndim != 3 or m.shape[1:] != img.shape[:2]:
+        raise ValueError(f"masks must be (N, {img.shape[0]}, {img.shape[1]}), got {m.shape}")
+    out = img.astype(np.float64)
+    for k in range(m.shape[0]):
+        c = np.asarray(colors[k], np.float64)
+        out[m[k]] = (1 - alpha) * out[m[k]] + alpha * c
+        out[mask_outline(m[k])] = c
+    img = np.round(out).astype(np.uint8)
+    h, w = img.shape[:2]
+    for k, text in enumerate(labels[: m.shape[0]]):
+        ys, xs = np.nonzero(m[k])
+        if not len(xs) or not text:
+            continue
+        xy = (int(np.clip(xs.min(), 0, max(w - 6 * len(text) - 2, 0))), int(np.clip(ys.min() - 12, 0, max(h - 12, 0))))
+        img = draw_text(img, text, xy=xy, color=tuple(int(v) for v in colors[k]))
+    return img
+
+
 def draw_text(image: np.ndarray, text: str, *, xy: tuple[int, int] = (2, 1), color=(255, 255, 255)) -> np.ndarray:
     """Write ``text`` on a dark box at ``xy`` (top-left) of a copy of ``image``."""
     pil = Image.fromarray(np.asarray(image, np.uint8).copy())

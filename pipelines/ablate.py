@@ -261,8 +261,8 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
     say = echo or (lambda m: None)
     scale = cfg.ablate.train_scale
     run_dir = root / cfg.name
-    say(f"== base run {run_dir}" + (f" (data and prior; training steps x {scale:g} below)" if scale < 1 else ""))
-    run_stages(cfg, run_dir, STAGES if scale == 1.0 else ("data", "prior"), registry=make(), echo=echo)
+    say(f"== base run {run_dir}" + (f" (data, prior and segment; training steps x {scale:g} below)" if scale < 1 else ""))
+    run_stages(cfg, run_dir, STAGES if scale == 1.0 else ("data", "prior", "segment"), registry=make(), echo=echo)
     if scale < 1:  # every row, the base included, trains on the shortened schedules
         if main:
             linked = link_shared_stages(run_dir, base.run_dir, cfg, base.cfg)

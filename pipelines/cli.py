@@ -1,6 +1,6 @@
 """``drpose-pipeline``: one command per pipeline stage (thin: parse, call the stage function).
 
-Run commands (``all``, ``data``, ``prior``, ``completion``, ``deformation``, ``registration``,
+Run commands (``all``, ``data``, ``prior``, ``segment``, ``completion``, ``deformation``, ``registration``,
 ``evaluate --config/--run``) take the run from ``--config X`` (``runs/<name>/``) or ``--run RUN``
 (a run folder or a name under ``--runs-root``, using its recorded ``config.yaml``), skip what is
 done, and accept ``--force STAGE`` (repeatable; ``all`` = every stage). Under torchrun the
@@ -16,6 +16,8 @@ from typing import Any, Optional
 
 import typer
 
+from pipelines.ablations import ABLATION_VARIANTS
+
 app = typer.Typer(name="drpose-pipeline", no_args_is_help=True, add_completion=False,
                   help="drpose pipeline stages.")
 
@@ -25,7 +27,7 @@ DIST_TIMEOUT_S = 6 * 3600.0
 
 @app.callback()
 def _main() -> None:
-    """drpose pipeline stages (data, prior, completion, deformation, registration, evaluate)."""
+    """drpose pipeline stages (data, prior, segment, completion, deformation, registration, evaluate)."""
 
 
 def _names(value: Optional[str]) -> Optional[list[str]]:
@@ -160,7 +162,7 @@ _PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars."
 @app.command("all")
 def all_stages(config: Optional[Path] = _CONFIG, run: Optional[str] = _RUN, force: Optional[list[str]] = _FORCE,
                runs_root: Path = _ROOT, workers: int = _WORKERS, progress: bool = _PROGRESS) -> None:
-    """Run every stage (data -> prior, completion -> deformation -> registration -> evaluate); done ones are skipped."""
+    """Run every stage (data -> prior, segment, completion -> deformation -> registration -> evaluate); done ones are skipped."""
     _run(["all"], config, run, force, runs_root, workers, progress)
 
 
@@ -182,6 +184,8 @@ def _stage_command(stage: str, doc: str):
 
 
 _stage_command("prior", "Train the shape-prior autoencoder and write prior/priors.pt (needs data).")
+_stage_command("segment", "Train the instance segmenter on the rendered frames and report its COCO mask AP "
+                          "(needs data).")
 _stage_command("completion", "Train the completion network (needs data).")
 _stage_command("deformation", "Train the deformation network on the frozen completion net's outputs "
                               "(needs data, prior, completion).")
@@ -320,8 +324,8 @@ def _checkpoint_step(path: Path) -> Optional[int]:
 @app.command()
 def ablate(
     config: Path = typer.Option(..., "--config", "-c", help="Base pipeline config."),
-    variants: Optional[str] = typer.Option(None, help="Comma-separated subset of no_completion, completion_all, "
-                                           "no_scaling, joint (default: the config's ablate.variants)."),
+    variants: Optional[str] = typer.Option(None, help=f"Comma-separated subset of {', '.join(ABLATION_VARIANTS)} "
+                                           "(default: the config's ablate.variants)."),
     runs_root: Path = _ROOT,
     workers: int = _WORKERS,
     progress: bool = _PROGRESS,
@@ -345,9 +349,12 @@ def ablate(
 def predict(
     run: str = typer.Option(..., "--run", help="Trained run folder (or its name under --runs-root)."),
     depth: Path = typer.Option(..., "--depth", help="Depth image (16-bit PNG, TIFF) or .npy."),
-    masks: Path = typer.Option(..., "--masks", help="Instance-id image or .npy: 0 background, k = instance k."),
-    categories: str = typer.Option(..., "--categories", help="Comma-separated category of instance 1, 2, ..."),
-    color: Optional[Path] = typer.Option(None, "--color", help="RGB image for the overlay."),
+    masks: Optional[Path] = typer.Option(None, "--masks", help="Instance-id image or .npy: 0 background, k = "
+                                         "instance k (default: the run's segmenter finds the instances)."),
+    categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated category of instance 1, "
+                                             "2, ... (with --masks)."),
+    color: Optional[Path] = typer.Option(None, "--color", help="RGB image (needed without --masks; the overlay's "
+                                         "background)."),
     intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="'fx,fy,cx,cy' (default: the run's camera)."),
     depth_scale: float = typer.Option(0.001, "--depth-scale", help="Metres per raw depth unit."),
     out: Path = typer.Option(Path("prediction.json"), "--out", help="Result JSON."),
@@ -355,21 +362,22 @@ def predict(
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     runs_root: Path = _ROOT,
 ) -> None:
-    """Estimate pose and size of every masked instance in one RGB-D frame."""
+    """Estimate pose and size of every instance in one RGB-D frame (the run's segmenter finds them, or --masks)."""
     run_dir = Path(run)
     if not (run_dir / "config.yaml").is_file() and (runs_root / run / "config.yaml").is_file():
         run_dir = runs_root / run
     try:
         from pipelines.predict import predict_frame
 
-        res = predict_frame(run_dir, depth, masks, _names(categories) or [], color, intrinsics, depth_scale, out, png,
-                            device=device)
+        res = predict_frame(run_dir, depth, masks, _names(categories or "") or None, color, intrinsics, depth_scale,
+                            out, png, device=device)
     except _user_errors() as e:
         _report(e)
     for inst in res.get("instances", []):
         t = inst.get("t") or [None] * 3
         pos = ", ".join("n/a" if v is None else f"{v:.3f}" for v in t)
-        typer.echo(f"  instance {inst.get('instance')}: {inst.get('category')} {inst.get('status')}  t = ({pos}) m")
+        typer.echo(f"  instance {inst.get('instance')}: {inst.get('category')} (score {inst.get('score', 1):.2f}) "
+                   f"{inst.get('status')}  t = ({pos}) m")
     typer.echo(f"wrote {out}" + (f" and {png}" if png else ""))
 
 

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal, NamedTuple, Optional, Union
+from typing import Any, Literal, Optional, Union
 
 from pydantic import Field, field_validator, model_validator
 
 from datagen.config import DataConfig
+from pipelines.ablations import ABLATION_VARIANTS, ABLATIONS, AblationVariant  # noqa: F401 (re-exported)
 from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
 
@@ -46,14 +47,16 @@ class ScheduleConfig(StrictModel):
     * ``exp``: ``max(gamma ** (step / (every * steps)), min_factor)`` (smooth exponential).
     * ``lambda``: ``max(gamma ** floor(step / (every * steps)), min_factor)`` — PoinTr's LambdaLR
       staircase (x0.9 every 21 of 300 epochs, floor 0.02) and Lepard's per-epoch ExponentialLR.
+    * ``poly``: ``max((1 - step / steps) ** power, min_factor)`` (DeepLab's poly decay, power 0.9).
     """
 
-    kind: Literal["none", "step", "exp", "lambda"] = "none"
+    kind: Literal["none", "step", "exp", "lambda", "poly"] = "none"
     milestones: list[float] = Field(default_factory=list)
     factors: list[float] = Field(default_factory=list)
     gamma: float = Field(1.0, gt=0)
     every: float = Field(1.0, gt=0)
     min_factor: float = Field(0.0, ge=0)
+    power: float = Field(0.9, gt=0)
 
     @model_validator(mode="after")
     def _check(self) -> "ScheduleConfig":
@@ -77,6 +80,8 @@ def lr_factor(step: int, schedule: ScheduleConfig, total_steps: int) -> float:
             if step >= m * total_steps:
                 f = fac
         return f
+    if schedule.kind == "poly":
+        return max((1.0 - min(step / max(total_steps, 1), 1.0)) ** schedule.power, schedule.min_factor)
     period = max(schedule.every * total_steps, 1e-12)
     n = step / period if schedule.kind == "exp" else float(int(step // period))
     return max(schedule.gamma**n, schedule.min_factor)
@@ -146,6 +151,42 @@ class PriorStage(_TrainStage):
     points: int = Field(1024, ge=16)  # points per prior shape
 
 
+class SegmentStage(_TrainStage):
+    """Instance segmentation from RGB-D (docs/networks.md, Segmentation): Panoptic-DeepLab's
+    bottom-up heads trained on the rendered frames. Adam 1e-3 with the poly decay
+    (power 0.9) that Panoptic-DeepLab uses; the step count is ours."""
+
+    train: TrainConfig = _train(
+        steps=20000, batch_size=8, lr=1e-3, optimizer="adam", schedule={"kind": "poly", "power": 0.9},
+    )
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    # frames are resized by `scale` before the network, in training and at inference
+    scale: float = Field(0.5, gt=0.0, le=4.0)
+    # training crop (rows, columns) of the resized frame; default: the whole 640x480 frame at 0.5
+    crop: tuple[int, int] = (240, 320)
+    augment: bool = True  # flips, colour jitter, scale jitter, the generator's depth noise
+    scale_jitter: tuple[float, float] = (0.8, 1.25)  # x `scale` per training sample
+    noise_prob: float = Field(0.5, ge=0.0, le=1.0)  # probability of extra depth noise per sample
+    score_threshold: float = Field(0.1, ge=0.0, le=1.0)  # detections below are dropped (evaluate, predict)
+    # cross-entropy over the hardest fraction of pixels (Panoptic-DeepLab: 0.2); 1 = every pixel
+    hard_pixel_fraction: float = Field(0.2, gt=0.0, le=1.0)
+    val_max: int = Field(64, ge=1)  # validation frames
+
+    @field_validator("crop")
+    @classmethod
+    def _crop(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if min(v) < 16:
+            raise ValueError(f"crop {list(v)} must be at least 16 pixels each way")
+        return v
+
+    @field_validator("scale_jitter")
+    @classmethod
+    def _jitter(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0 < v[0] <= v[1]:
+            raise ValueError(f"scale_jitter {list(v)} must be 0 < low <= high")
+        return v
+
+
 NOCS_COMPLETION = ["bottle", "bowl", "camera", "can"]  # laptop and mug skip completion (paper §IV-E)
 
 
@@ -184,7 +225,6 @@ class RegistrationStage(_InstanceStage):
         schedule={"kind": "lambda", "gamma": 0.95, "every": 1 / 30},
     )
     model: ModelSpec = Field(default_factory=ModelSpec)
-    full_points: int = Field(6000, ge=32)  # cap on the observed points of the registration source (docs/networks.md)
     scaling_factors: bool = True
     # True: each training instance's target (the frozen first stage's deformed prior) is computed
     # once, from its un-augmented epoch-0 points, and reused; saves the completion + deformation
@@ -193,45 +233,25 @@ class RegistrationStage(_InstanceStage):
     # loss weights (paper defaults); without scaling factors corr0/corr1 are forced to 1/0
     loss: RegistrationLossConfig = Field(default_factory=RegistrationLossConfig)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "full_points" in data:
+            raise ValueError("'full_points' is now the registration network's 'max_source_points': write "
+                             "registration.model.overrides.max_source_points (docs/pipeline.md, 'Migrating')")
+        return data
+
 
 class EvaluateStage(StrictModel):
     split: str = "val"  # data split evaluated
-    masks: Union[Literal["gt"], Path] = "gt"  # 'gt' masks or a folder of detections
+    # 'predicted': the run's segmenter (GT-mask results beside them); 'gt'; or a folder of detections
+    masks: Union[Literal["gt", "predicted"], Path] = "predicted"
     symmetric: Optional[list[str]] = None  # None: categories with symmetry 'y' in the data config
     # size = 2 * this quantile of |deformed prior| per axis; 1 = the reference's 2 max |S|.
     # Also used by `predict` on the run.
     size_quantile: float = Field(1.0, ge=0.5, le=1.0)
 
 
-class AblationVariant(NamedTuple):
-    """An ablation variant (docs/pipeline.md, "Ablations"; :mod:`pipelines.ablate` makes the change).
-
-    ``name``: its key in ``ablate.variants``; ``label``: its row in ablation.md; ``change``: the
-    change that ablation.md lists (``{categories}``: the run's categories); ``description`` and
-    ``paper``: its row of the docs table.
-    """
-
-    name: str
-    label: str
-    change: str
-    description: str
-    paper: str
-
-
-ABLATIONS = (
-    AblationVariant("no_completion", "w/o completion", "deformation.completion_categories: []",
-                    "`deformation.completion_categories: []`", "Ours_w/o, Tables II–III"),
-    AblationVariant("completion_all", "completion on every category",
-                    "completion.enabled_categories = deformation.completion_categories = {categories}",
-                    "completion trained on and used for every category", "§4.4 (four categories are best)"),
-    AblationVariant("no_scaling", "w/o scaling factors", "registration.scaling_factors: false",
-                    "`registration.scaling_factors: false` (retrains registration only)", "Table IV"),
-    AblationVariant("joint", "joint single-stage", "deformation + registration trained together (summed losses)",
-                    "single-stage baseline: deformation and registration nets trained together, one optimiser on "
-                    "the summed losses, `ablate.joint_train` over the deformation stage's recipe (SGPA-style)",
-                    "Table I"),
-)
-ABLATION_VARIANTS = tuple(v.name for v in ABLATIONS)
 
 
 class AblateConfig(StrictModel):
@@ -266,6 +286,7 @@ class PipelineConfig(StrictModel):
     verify_shards: bool = True
     data: DataConfig = Field(default_factory=DataConfig)
     prior: PriorStage = Field(default_factory=PriorStage)
+    segment: SegmentStage = Field(default_factory=SegmentStage)
     completion: CompletionStage = Field(default_factory=CompletionStage)
     deformation: DeformationStage = Field(default_factory=DeformationStage)
     registration: RegistrationStage = Field(default_factory=RegistrationStage)
@@ -312,7 +333,7 @@ def resolve_config_paths(cfg: PipelineConfig, base: Path, source: str = "<config
     for c in d.categories:
         if c.source == "shapenet" and d.meshes.shapenet_root is None:
             raise ConfigError(f"{source}: data.categories[{c.name}]: source 'shapenet' needs data.meshes.shapenet_root")
-    if cfg.evaluate.masks != "gt":
+    if cfg.evaluate.masks not in ("gt", "predicted"):
         cfg.evaluate.masks = _absolute(Path(cfg.evaluate.masks), base)
     return cfg
 

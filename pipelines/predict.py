@@ -5,21 +5,28 @@ Inputs (every error names the offending file):
 * ``depth``: a single-channel image (16-bit PNG, TIFF, ...) or a ``.npy`` array; metres =
   raw value x ``depth_scale`` (default 0.001: millimetres; pass 1 for depth already in
   metres). 0 / non-finite = no depth.
-* ``masks``: an instance-id image (8- or 16-bit single-channel PNG, or ``.npy``): 0 =
-  background, k = the k-th instance; ``categories[k-1]`` is instance k's category name.
-  Values above ``len(categories)`` are an error; a listed instance with no pixels is
-  reported with status ``too_few_points``.
-* ``color`` (optional): RGB image of the same size, used only for the overlay.
-* ``intrinsics``: ``'fx,fy,cx,cy'``, a 3x3 matrix, or None to take the run's
-  ``config.yaml`` camera (``data.camera``).
+* ``masks`` (optional, with ``categories``): an instance-id image (8- or 16-bit single-channel
+  PNG, or ``.npy``): 0 = background, k = the k-th instance; ``categories[k-1]`` is instance
+  k's category name. Values above ``len(categories)`` are an error; a listed instance with no
+  pixels is reported with status ``too_few_points``. Without masks the run's segmenter
+  (``segment/model.pt``) supplies the instances, their categories and scores; user masks win
+  when given.
+* ``color``: RGB image of the same size; required without masks (the segmenter reads it),
+  else used only for the overlay.
+* ``intrinsics``: ``'fx,fy,cx,cy'``, a 3x3 matrix, or None to take the camera of the run's
+  inference spec (``inference.json``, the data config's camera).
+
+Settings (sizes, completion categories, ...) come from the run's ``inference.json``
+(:class:`drpose.inference.InferenceSpec`) through :meth:`PoseEstimator.from_run`.
 
 Outputs: a JSON object (``out_json``) with the inputs and, per instance, ``instance`` (k),
 ``category``, ``category_id``, ``score``, ``status``, ``sRT`` (4x4, x_cam = s R x_nocs + t,
 metres), ``R``, ``t``, ``scale``, ``size`` (NOCS extents), ``metric_size`` (metres),
 ``num_points``, ``inlier_ratio``, ``centroid`` (mask centroid, pixels u, v); NaN (failed
-fits) are written as null. The overlay PNG
-(``out_png``) draws each fitted instance's 3D box and axes (x red, y green, z blue) on the
-colour image, or on a colour map of the depth when no colour is given.
+fits) are written as null; ``mask_source`` says whose masks they are (``user`` | ``segmenter``).
+The overlay PNG (``out_png``) draws each instance's mask outline, the 3D box and axes (x red,
+y green, z blue) of each fitted one, and its category and score, on the colour image, or on a
+colour map of the depth when no colour is given.
 """
 from __future__ import annotations
 
@@ -30,10 +37,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from drpose.estimator import PoseEstimator
+from drpose.inference import InferenceSpecError, read_inference_spec
 from drpose.utils.io import atomic_path, write_text_atomic
 
 __all__ = ["PredictInputError", "predict_frame", "load_depth", "load_instance_mask", "load_color",
-           "parse_intrinsics", "intrinsics_from_run", "size_quantile_of_run", "render_overlay"]
+           "parse_intrinsics", "intrinsics_from_run", "render_overlay"]
 
 
 class PredictInputError(ValueError):
@@ -128,51 +136,26 @@ def parse_intrinsics(value: str | Sequence[Sequence[float]] | np.ndarray) -> np.
     return K
 
 
-def _run_config(run_dir: str | Path) -> Any:
-    """The run's validated ``config.yaml`` (PipelineConfig), or None when the run has none."""
-    from drpose.utils.config import ConfigError, read_yaml, validate_config
-    from pipelines.config import PipelineConfig
-
-    path = Path(run_dir) / "config.yaml"
-    if not path.is_file():
-        return None
-    try:  # errors name the file and the key, one line each
-        return validate_config(PipelineConfig, read_yaml(path), str(path))
-    except ConfigError as e:
-        raise PredictInputError(str(e)) from None
-
-
-def _intrinsics_of(run_cfg: Any, run_dir: str | Path) -> np.ndarray:
-    if run_cfg is None:
-        raise PredictInputError(f"{Path(run_dir) / 'config.yaml'}: not found; pass intrinsics 'fx,fy,cx,cy'")
-    c = run_cfg.data.camera
-    return np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
-
-
-def _size_quantile_of(run_cfg: Any) -> float:
-    return 1.0 if run_cfg is None else float(run_cfg.evaluate.size_quantile)
-
-
 def intrinsics_from_run(run_dir: str | Path) -> np.ndarray:
-    """(3, 3) camera of the run's data config (``config.yaml`` -> ``data.camera``)."""
-    return _intrinsics_of(_run_config(run_dir), run_dir)
+    """(3, 3) camera of the run's inference spec (``inference.json`` -> ``camera``, the data config's)."""
+    try:
+        spec = read_inference_spec(run_dir)
+    except InferenceSpecError as e:
+        raise PredictInputError(f"{e}; or pass intrinsics 'fx,fy,cx,cy'") from None
+    return np.array(spec.camera.matrix())
 
 
-def size_quantile_of_run(run_dir: str | Path) -> float:
-    """The run's ``evaluate.size_quantile`` (1, the reference's rule, when the run has no config.yaml),
-    so that ``predict`` sizes boxes as the run's evaluation did."""
-    return _size_quantile_of(_run_config(run_dir))
+def render_overlay(base: np.ndarray, K: np.ndarray, instances: list[dict[str, Any]], results: list,
+                   masks: np.ndarray | None = None) -> np.ndarray:
+    """Draw each instance on ``base`` (H, W, 3) uint8: its mask outline (``masks`` (N, H, W) bool,
+    when given), the 3D box and axes of fitted instances and a label (category, score, status)."""
+    from drpose.viz import draw_masks, draw_pose, draw_text, instance_colors
 
-
-def render_overlay(base: np.ndarray, K: np.ndarray, instances: list[dict[str, Any]], results: list) -> np.ndarray:
-    """Draw boxes/axes of fitted instances and a label per instance on ``base`` (H, W, 3) uint8."""
-    from drpose.viz import draw_pose, draw_text, instance_colors
-
-    img = base.copy()
     colors = instance_colors(max(len(results), 1))
+    img = base.copy() if masks is None else draw_masks(base, masks, colors, alpha=0.2)
     h, w = img.shape[:2]
     for k, (info, r) in enumerate(zip(instances, results)):
-        label = f"{info['instance']}:{r.category}" + ("" if r.ok else f" ({r.status})")
+        label = f"{info['instance']}:{r.category} {r.score:.2f}" + ("" if r.ok else f" ({r.status})")
         if r.ok:
             img = draw_pose(img, K, r.scale, r.R, r.t, r.size, color=tuple(int(c) for c in colors[k]), width=2)
             z = r.t[2]
@@ -188,8 +171,8 @@ def render_overlay(base: np.ndarray, K: np.ndarray, instances: list[dict[str, An
 def predict_frame(
     run_dir: str | Path,
     depth_path: str | Path,
-    masks_path: str | Path,
-    categories: Sequence[str],
+    masks_path: str | Path | None = None,
+    categories: Sequence[str] | None = None,
     color_path: str | Path | None = None,
     intrinsics: str | Sequence[Sequence[float]] | np.ndarray | None = None,
     depth_scale: float = 0.001,
@@ -201,49 +184,66 @@ def predict_frame(
     seed: int = 0,
     estimator: PoseEstimator | None = None,
 ) -> dict[str, Any]:
-    """Estimate the pose and size of every masked instance of one frame.
+    """Estimate the pose and size of every instance of one frame.
 
     Args:
         run_dir: trained run directory (``runs/<name>/``).
         depth_path, masks_path, color_path: input files (see the module docstring).
-        categories: category name of each mask instance (instance k -> categories[k-1]).
+        masks_path, categories: the user's instance masks and the category name of each
+            (instance k -> categories[k-1]); both or neither. Without them the run's segmenter
+            finds the instances (masks, categories, scores) in the colour + depth frame.
         intrinsics: 'fx,fy,cx,cy', 3x3, or None (the run's camera).
         depth_scale: metres per raw depth unit.
         out_json, out_png: where to write the result JSON and the overlay (None: skip).
-        scores: per-instance scores (default 1).
+        scores: per-instance scores of the user's masks (default 1).
         estimator: a loaded estimator to reuse (else loaded from ``run_dir``).
 
     Returns:
         The JSON object (also written to ``out_json``).
     """
-    cats = [str(c).strip() for c in categories]
-    if not cats:
-        raise PredictInputError("categories: give one category name per mask instance")
+    if (masks_path is None) != (not categories):
+        raise PredictInputError("give --masks and --categories together (user masks), or neither (the run's "
+                                "segmenter finds the instances)")
     depth = load_depth(depth_path, depth_scale)
-    inst = load_instance_mask(masks_path, len(cats), depth.shape)
     color = load_color(color_path, depth.shape) if color_path is not None else None
-    run_cfg = _run_config(run_dir) if intrinsics is None or estimator is None else None  # read once
-    K = _intrinsics_of(run_cfg, run_dir) if intrinsics is None else parse_intrinsics(intrinsics)
-    est = estimator if estimator is not None else PoseEstimator.from_run(
-        run_dir, device=device, seed=seed, size_quantile=_size_quantile_of(run_cfg))
-    unknown = [c for c in cats if c not in est.categories]
-    if unknown:
-        raise PredictInputError(f"categories {unknown} are not categories of the run {Path(run_dir)} "
-                                f"({', '.join(est.categories)})")
-    ids = np.array([est.categories.index(c) + 1 for c in cats], np.int64)
-    if scores is not None and len(scores) != len(cats):
-        raise PredictInputError(f"{len(scores)} scores for {len(cats)} instances")
-    results = est.estimate(depth, inst, ids, scores, K, seed=seed)
+    est = estimator if estimator is not None else PoseEstimator.from_run(run_dir, device=device, seed=seed)
+    if intrinsics is not None:
+        K = parse_intrinsics(intrinsics)
+    else:
+        K = np.array(est.spec.camera.matrix()) if est.spec is not None else intrinsics_from_run(run_dir)
+    if masks_path is not None:
+        cats = [str(c).strip() for c in categories]
+        inst = load_instance_mask(masks_path, len(cats), depth.shape)
+        unknown = [c for c in cats if c not in est.categories]
+        if unknown:
+            raise PredictInputError(f"categories {unknown} are not categories of the run {Path(run_dir)} "
+                                    f"({', '.join(est.categories)})")
+        ids = np.array([est.categories.index(c) + 1 for c in cats], np.int64)
+        if scores is not None and len(scores) != len(cats):
+            raise PredictInputError(f"{len(scores)} scores for {len(cats)} instances")
+        masks = inst[None] == np.arange(1, len(cats) + 1)[:, None, None]
+        results = est.estimate(depth, inst, ids, scores, K, seed=seed)
+        source = "user"
+    else:
+        if est.segmenter is None:
+            raise PredictInputError(f"{Path(run_dir) / 'segment' / 'model.pt'}: missing, so the run cannot find "
+                                    "instances itself; train its segment stage or pass --masks and --categories")
+        if color is None and est.segmenter.inputs != "depth":
+            raise PredictInputError("--color is required without --masks (the run's segmenter reads colour)")
+        dets, results = est.estimate_rgbd(color, depth, K, seed=seed)
+        masks = dets.masks
+        source = "segmenter"
 
     instances = []
     for k, r in enumerate(results, 1):
-        ys, xs = np.nonzero(inst == k)
+        ys, xs = np.nonzero(masks[k - 1])
         centroid = (float(xs.mean()), float(ys.mean())) if len(xs) else (0.0, 0.0)
         instances.append({"instance": k, **r.to_json(), "centroid": list(centroid)})
     out: dict[str, Any] = {
         "run": str(run_dir),
         "depth": str(depth_path),
-        "masks": str(masks_path),
+        "masks": None if masks_path is None else str(masks_path),
+        "mask_source": source,
         "color": None if color_path is None else str(color_path),
         "depth_scale": float(depth_scale),
         "K": K.tolist(),
@@ -258,7 +258,7 @@ def predict_frame(
         from drpose.viz import depth_to_rgb
 
         base = color if color is not None else depth_to_rgb(depth)
-        img = render_overlay(base, K, instances, results)
+        img = render_overlay(base, K, instances, results, masks)
         with atomic_path(out_png, suffix=".png") as tmp:
             Image.fromarray(img).save(tmp, format="PNG")
     return out

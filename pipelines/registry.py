@@ -17,6 +17,7 @@ __all__ = ["STAGE_FUNCTIONS", "build_registry", "stage_function"]
 STAGE_FUNCTIONS: dict[str, tuple[str, str]] = {
     "data": ("pipelines.stages.data", "run"),
     "prior": ("pipelines.stages.prior", "run"),
+    "segment": ("pipelines.stages.segment", "run"),
     "completion": ("pipelines.stages.completion", "run"),
     "deformation": ("pipelines.stages.deformation", "run"),
     "registration": ("pipelines.stages.registration", "run"),
@@ -26,6 +27,7 @@ STAGE_FUNCTIONS: dict[str, tuple[str, str]] = {
 _OPTIONS: dict[str, tuple[str, ...]] = {
     "data": ("workers", "progress"),
     "prior": ("progress",),
+    "segment": ("progress",),
     "completion": ("progress",),
     "deformation": ("progress",),
     "registration": ("progress",),

@@ -1,6 +1,6 @@
 """Run directory, stage registry, completion markers and staleness (docs/pipeline.md).
 
-``runs/<name>/`` holds ``config.yaml`` (the resolved config) and one folder per stage. A stage's
+``runs/<name>/`` holds ``config.yaml`` (the resolved config), ``inference.json`` (the settings inference reads) and one folder per stage. A stage's
 *input hash* is the hash of its own config section (plus the run seed for training stages) and
 of the input hashes of the stages it depends on, so any upstream config change makes every
 downstream stage stale. Markers inside a stage folder:
@@ -39,7 +39,7 @@ import torch
 import yaml
 
 from drpose.utils.config import config_hash
-from drpose.utils.io import write_json_atomic, write_text_atomic
+from drpose.utils.io import write_json_atomic, write_text_if_changed
 from drpose.utils.device import resolve_device
 from pipelines.config import PipelineConfig, resolve_threads
 
@@ -60,17 +60,18 @@ __all__ = [
     "read_marker",
 ]
 
-STAGES = ["data", "prior", "completion", "deformation", "registration", "evaluate"]
+STAGES = ["data", "prior", "segment", "completion", "deformation", "registration", "evaluate"]
 # Direct dependencies (listed before the stage in STAGES). Transitive ones follow via the hashes.
 DEPENDENCIES: dict[str, tuple[str, ...]] = {
     "data": (),
     "prior": ("data",),
+    "segment": ("data",),
     "completion": ("data",),
     "deformation": ("data", "prior", "completion"),
     "registration": ("data", "deformation"),
-    "evaluate": ("data", "completion", "deformation", "registration"),
+    "evaluate": ("data", "segment", "completion", "deformation", "registration"),
 }
-TRAINING_STAGES = ("prior", "completion", "deformation", "registration")
+TRAINING_STAGES = ("prior", "segment", "completion", "deformation", "registration")
 DONE = "DONE.json"
 STARTED = "STARTED.json"
 LOG = "log.jsonl"
@@ -283,16 +284,16 @@ def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
 
 # --------------------------------------------------------------------------- running
 def write_run_config(cfg: PipelineConfig, run_dir: str | Path) -> Path:
-    """Write ``run_dir/config.yaml`` (resolved, atomic); rewritten only when it changed."""
+    """Write ``run_dir/config.yaml`` (resolved, atomic) and the inference spec derived from it,
+    ``run_dir/inference.json`` (:func:`pipelines.spec.inference_spec`); each is rewritten only
+    when it changed. Returns the config's path."""
+    from drpose.inference import write_inference_spec
+    from pipelines.spec import inference_spec  # imports the stage modules, which import this one
+
+    write_inference_spec(run_dir, inference_spec(cfg))
     path = Path(run_dir) / "config.yaml"
-    text = "# resolved drpose pipeline config (written by the runner)\n" + yaml.safe_dump(
-        cfg.model_dump(mode="json"), sort_keys=False)
-    try:
-        if path.read_text() == text:
-            return path
-    except OSError:
-        pass
-    write_text_atomic(path, text)
+    write_text_if_changed(path, "# resolved drpose pipeline config (written by the runner)\n" + yaml.safe_dump(
+        cfg.model_dump(mode="json"), sort_keys=False))
     return path
 
 

@@ -45,3 +45,23 @@ def run_evaluate(predictions: Path | None, out: Path, categories: list[str] | No
     write_text_atomic(out / "report.md", render_report(metrics, source=preds.source, chamfer=chamfer))
     write_json_atomic(out / "metrics.json", metrics)
     return metrics
+
+
+def score_masks(gt_frames: Sequence[Any], det_frames: Sequence[Any], names: list[str], out: Path,
+                prefix: str = "") -> dict[str, Any]:
+    """COCO mask AP of detections (docs/evaluation.md, "Mask AP").
+
+    Writes ``out/<prefix>gt_instances.json`` (COCO instances) and ``out/<prefix>detections.json``
+    (COCO results, RLE masks), then scores exactly those files with pycocotools
+    (:func:`drpose.eval.coco.mask_ap`), so any COCO tool re-scoring them gets the same numbers.
+    ``gt_frames`` / ``det_frames``: :class:`drpose.eval.coco.GtFrame` / ``DetFrame`` per image.
+    Returns the mask AP dict with ``files`` (the two names) added.
+    """
+    from drpose.eval.coco import coco_ground_truth, coco_results, mask_ap, write_coco
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    gt_path, det_path = out / f"{prefix}gt_instances.json", out / f"{prefix}detections.json"
+    write_coco(gt_path, coco_ground_truth(gt_frames, names))
+    write_coco(det_path, coco_results(det_frames))
+    return {**mask_ap(gt_path, det_path, names=names), "files": [gt_path.name, det_path.name]}

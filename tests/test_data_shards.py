@@ -133,7 +133,7 @@ def test_resampling_wrap_padding_and_full_cap(fixture_ds):
     reps = s["points"].reshape(-1, 3)
     assert torch.equal(reps[:L], s["full_points"])  # all pixels in order, then cyclic repetition
     assert torch.equal(reps[L:2 * L], s["full_points"][: min(L, 8000 - L)])
-    capped = InstanceDataset([root], n_full_points=50, n_points=20)
+    capped = InstanceDataset([root], max_source_points=50, n_points=20)
     c = capped[small]
     assert c["full_points"].shape == (50, 3) and c["points"].shape == (20, 3)
     assert rows_are_members(c["points"], c["full_points"])

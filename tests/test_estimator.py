@@ -18,6 +18,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from drpose.data import FrameDataset  # noqa: E402
 from drpose.estimator import EstimatorInputError, PoseEstimator, prior_size  # noqa: E402
+from drpose.inference import (  # noqa: E402
+    CameraSpec, InferenceSpec, InferenceSpecError, read_inference_spec, write_inference_spec)
 from drpose.eval.protocol import METRIC_KEYS  # noqa: E402
 from drpose.models import (  # noqa: E402
     CheckpointError,
@@ -61,13 +63,13 @@ def make_run(run_dir: Path, categories: list[str], completion_categories: list[s
     r = RegistrationConfig.preset("small")
     save_checkpoint(run_dir / "registration" / "model.pt", RegistrationNet(r), r, "registration",
                     extra={"scaling_factors": True})
-    if data_cfg is not None:
-        import yaml
-
-        from pipelines.config import PipelineConfig
-
-        cfg = PipelineConfig.model_validate({"name": run_dir.name, "device": "cpu", "data": data_cfg.model_dump()})
-        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    cam = data_cfg.camera if data_cfg is not None else None
+    camera = (CameraSpec(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height)
+              if cam is not None else CameraSpec(fx=K_SMALL[0, 0], fy=K_SMALL[1, 1], cx=K_SMALL[0, 2],
+                                                 cy=K_SMALL[1, 2], width=320, height=240))
+    write_inference_spec(run_dir, InferenceSpec(
+        categories=list(categories), completion_categories=[c for c in completion_categories if c in categories],
+        points=1024, camera=camera))
     return run_dir
 
 
@@ -93,7 +95,7 @@ def run3(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def est(run3) -> PoseEstimator:
-    return PoseEstimator.from_run(run3, device="cpu", n_full_points=1500)
+    return PoseEstimator.from_run(run3, device="cpu", max_source_points=1500)
 
 
 # ----------------------------------------------------------------------------- unit
@@ -133,7 +135,7 @@ def test_prior_size_quantile_ignores_stray_points():
 
 
 def test_size_quantile_sets_the_reported_size(run3, est):
-    robust = PoseEstimator.from_run(run3, device="cpu", n_full_points=1500, size_quantile=0.9)
+    robust = PoseEstimator.from_run(run3, device="cpu", max_source_points=1500, size_quantile=0.9)
     depth, inst = synthetic_frame([(160, 120, 0.06, 0.7), (280, 30, 0.004, 0.9)])
     r, tiny = robust.estimate(depth, inst, [2, 1], [0.9, 0.9], K_SMALL, seed=1)
     (r_ref, _) = est.estimate(depth, inst, [2, 1], [0.9, 0.9], K_SMALL, seed=1)
@@ -147,10 +149,10 @@ def test_size_quantile_sets_the_reported_size(run3, est):
 
 
 def test_mixed_sizes_flags_and_batch_independence(est):
-    # big (> n_full_points pixels), medium raw (mug: no completion), tiny (< 32 pixels)
+    # big (> max_source_points pixels), medium raw (mug: no completion), tiny (< 32 pixels)
     depth, inst = synthetic_frame([(100, 110, 0.09, 0.6), (230, 120, 0.05, 0.8), (280, 30, 0.004, 0.9)])
     n_pix = [int((inst == k).sum()) for k in (1, 2, 3)]
-    assert n_pix[0] > est.n_full_points and n_pix[2] < 32
+    assert n_pix[0] > est.max_source_points and n_pix[2] < 32
     res = est.estimate(depth, inst, [1, 3, 2], [0.5, 0.7, 0.9], K_SMALL, seed=3)
     assert [r.category for r in res] == ["can", "mug", "camera"]
     assert [r.num_points for r in res] == n_pix
@@ -173,7 +175,7 @@ def test_mixed_sizes_flags_and_batch_independence(est):
 
 
 def test_ransac_failure_is_flagged_with_nan_pose(run3):
-    strict = PoseEstimator.from_run(run3, device="cpu", n_full_points=800, ransac_threshold=1e-9)
+    strict = PoseEstimator.from_run(run3, device="cpu", max_source_points=800, ransac_threshold=1e-9)
     depth, inst = synthetic_frame([(160, 120, 0.06, 0.7)])
     (r,) = strict.estimate(depth, inst, [1], None, K_SMALL)
     assert r.status == "ransac_failed" and not r.ok
@@ -228,6 +230,43 @@ def test_from_run_errors_name_the_file(tmp_path):
         PoseEstimator.from_run(run, device="cpu", completion_categories=[])
 
 
+def test_from_run_reads_settings_from_the_inference_spec_only(tmp_path):
+    run = make_run(tmp_path / "spec", ["can", "mug"], ["can"])
+    spec = read_inference_spec(run)
+    est = PoseEstimator.from_run(run, device="cpu")
+    assert est.spec == spec and est.n_points == 1024 and est.size_quantile == 1.0
+    assert est.max_source_points == est.registration.config.max_source_points == 6000  # the net's own cap
+    write_inference_spec(run, spec.model_copy(update={"points": 512, "size_quantile": 0.9}))
+    est = PoseEstimator.from_run(run, device="cpu")
+    assert est.n_points == 512 and est.size_quantile == 0.9
+    assert PoseEstimator.from_run(run, device="cpu", size_quantile=1.0).size_quantile == 1.0  # kwargs win
+    # a spec that disagrees with what the networks were trained with is a stale run
+    write_inference_spec(run, spec.model_copy(update={"scaling_factors": False}))
+    with pytest.raises(EstimatorInputError, match=r"registration/model\.pt: trained with scaling_factors=True"):
+        PoseEstimator.from_run(run, device="cpu")
+    write_inference_spec(run, spec.model_copy(update={"categories": ["can", "bowl"], "completion_categories": []}))
+    with pytest.raises(EstimatorInputError, match=r"priors\.pt: categories \['can', 'mug'\] differ"):
+        PoseEstimator.from_run(run, device="cpu")
+    # missing or malformed files name the file and the key
+    (run / "inference.json").unlink()
+    with pytest.raises(InferenceSpecError, match=r"inference\.json: missing"):
+        PoseEstimator.from_run(run, device="cpu")
+    (run / "inference.json").write_text("{not json")
+    with pytest.raises(InferenceSpecError, match=r"inference\.json: not valid JSON"):
+        PoseEstimator.from_run(run, device="cpu")
+    bad = spec.model_dump(mode="json")
+    bad["points"] = 0
+    (run / "inference.json").write_text(json.dumps(bad))
+    with pytest.raises(InferenceSpecError, match=r"inference\.json: points: "):
+        PoseEstimator.from_run(run, device="cpu")
+    bad["points"], bad["version"] = 1024, 7
+    (run / "inference.json").write_text(json.dumps(bad))
+    with pytest.raises(InferenceSpecError, match="version: 7 is not supported"):
+        PoseEstimator.from_run(run, device="cpu")
+    with pytest.raises(ValueError, match=r"completion_categories \['bowl'\] are not among"):
+        InferenceSpec(categories=["can"], completion_categories=["bowl"], points=8, camera=spec.camera)
+
+
 # ----------------------------------------------------------------------------- rendered data
 @pytest.fixture(scope="module")
 def rendered_run(tmp_path_factory):
@@ -280,8 +319,16 @@ def test_evaluate_stage_writes_predictions_metrics_chamfer_and_oracle(rendered_r
     from pipelines.stages.evaluate import run as evaluate_stage
 
     run, data_cfg = rendered_run
-    cfg = PipelineConfig.model_validate({"name": run.name, "device": "cpu", "data": data_cfg.model_dump()})
+    cfg = PipelineConfig.model_validate({"name": run.name, "device": "cpu", "data": data_cfg.model_dump(),
+                                         "evaluate": {"masks": "predicted"}})
     stage_dir = run / "evaluate"
+    from pipelines.stages import StageError
+
+    ctx = StageContext(stage="evaluate", run_dir=run, stage_dir=stage_dir, cfg=cfg, device=torch.device("cpu"),
+                       log=lambda *a, **k: None)
+    with pytest.raises(StageError, match=r"segment/model\.pt: missing; evaluate\.masks: predicted needs"):
+        evaluate_stage(ctx)  # this run has no segmenter
+    cfg.evaluate.masks = "gt"
     stage_dir.mkdir()
     ctx = StageContext(stage="evaluate", run_dir=run, stage_dir=stage_dir, cfg=cfg, device=torch.device("cpu"),
                        log=JsonlLogger(stage_dir / "log.jsonl", stage="evaluate"))
@@ -317,7 +364,7 @@ def test_evaluate_split_with_a_detections_folder(rendered_run, tmp_path):
     from pipelines.stages.evaluate import DetectionError, evaluate_split
 
     run, _ = rendered_run
-    est = PoseEstimator.from_run(run, device="cpu", n_full_points=1500)
+    est = PoseEstimator.from_run(run, device="cpu", max_source_points=1500)
     ds = FrameDataset(run / "data" / "val")
     det = tmp_path / "det"
     det.mkdir()

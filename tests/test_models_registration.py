@@ -16,6 +16,7 @@ from drpose.models.registration import (
     coarse_nocs_targets,
     correspondence_loss,
     matching_loss,
+    pad_clouds,
     prepare_registration_batch,
     registration_loss,
 )
@@ -37,6 +38,17 @@ def _observe(nocs: torch.Tensor, seed: int, s: float = 0.2):
     R = random_rotation(1, g)[0]
     t = torch.tensor([0.1, -0.05, 0.7]) + 0.05 * torch.randn(3, generator=g)
     return part @ R.T * s + t, part, R, t
+
+
+def _run(net, sources, targets):
+    """The network on lists of (Ni, 3) clouds, padded with pad_clouds (its inputs are padded + lengths)."""
+    (src, sl), (tgt, tl) = pad_clouds(sources), pad_clouds(targets)
+    return net(src, tgt, source_lengths=sl, target_lengths=tl)
+
+
+def _gt(out, nocs):
+    """coarse_nocs_targets of a list of per-source GT NOCS (Ni, 3)."""
+    return coarse_nocs_targets(out, *pad_clouds(nocs))
 
 
 @pytest.fixture(scope="module")
@@ -109,69 +121,124 @@ def test_forward_shapes_single_odd_instance(small_net):
     src = src[:33]
     tgt = _shape(101, 2)
     with torch.no_grad():
-        out = small_net([src], [tgt])
+        out = _run(small_net, [src], [tgt])
     _check_output(out, [src], [tgt])
-    # The same single instance given as plain (N, 3) tensors.
+    # The same single instance as a dense (1, N, 3) batch (lengths None: all points real).
     with torch.no_grad():
-        out2 = small_net(src, tgt)
-    assert torch.allclose(out2.nocs, out.nocs, atol=1e-6)
+        out2 = small_net(src[None], tgt[None])
+    assert torch.equal(out2.nocs, out.nocs)
 
 
 def test_forward_mixed_sizes_and_batch_independence(small_net):
     sources = [_observe(_shape(n, s), s + 10)[0] for n, s in ((90, 0), (400, 1), (250, 2))]
     targets = [_shape(m, s + 20) for m, s in ((300, 0), (64, 1), (211, 2))]
     with torch.no_grad():
-        out = small_net(sources, targets)
-        alone = small_net(sources[1:2], targets[1:2])
+        out = _run(small_net, sources, targets)
+        alone = _run(small_net, sources[1:2], targets[1:2])
     _check_output(out, sources, targets)
     # Per-cloud instance norm: an instance's result does not depend on its batch-mates.
     a, b = out.instance(1), alone.instance(0)
     for k in ("nocs", "assignment", "gamma", "source_points"):
         assert torch.allclose(a[k], b[k], atol=1e-4), k
-    # Stacked points with lengths and a prepared batch give the same result.
-    stacked = torch.cat(sources)
-    lengths = torch.tensor([s.shape[0] for s in sources])
-    batch = prepare_registration_batch(stacked, targets, small_net.config, source_lengths=lengths)
+    # A prepared batch gives the same result.
+    (src, sl), (tgt, tl) = pad_clouds(sources), pad_clouds(targets)
+    batch = prepare_registration_batch(src, tgt, small_net.config, source_lengths=sl, target_lengths=tl)
     with torch.no_grad():
         out3 = small_net(batch.to("cpu"))
-    assert torch.allclose(out3.nocs, out.nocs, atol=1e-6)
+    assert torch.equal(out3.nocs, out.nocs)
+
+
+def _garbage_padded(clouds, extra: int = 0, fill: float = float("nan")):
+    """pad_clouds, but with ``fill`` (never read) past each cloud's length and ``extra`` more rows."""
+    zero, lengths = pad_clouds(clouds)
+    out = torch.full((zero.shape[0], zero.shape[1] + extra, 3), fill)
+    for i, c in enumerate(clouds):
+        out[i, : c.shape[0]] = c
+    return out, lengths
+
+
+def test_pad_clouds():
+    a, b = torch.rand(3, 3), torch.rand(5, 3)
+    padded, lengths = pad_clouds([a, b])
+    assert padded.shape == (2, 5, 3) and lengths.dtype == torch.int64 and lengths.tolist() == [3, 5]
+    assert torch.equal(padded[0, :3], a) and torch.equal(padded[0, 3:], torch.zeros(2, 3))
+    assert torch.equal(padded[1], b)
+    with pytest.raises(TypeError, match="non-empty list"):
+        pad_clouds([])
+    with pytest.raises(TypeError, match="non-empty list"):
+        pad_clouds(torch.rand(2, 5, 3))
+    with pytest.raises(ValueError, match="dtype"):
+        pad_clouds([a, b.double()])
 
 
 def test_padded_clouds_with_lengths(small_net):
-    """(B, N, 3) padded + (B,) lengths, as PyTorch3D takes them, is the same input as the list."""
+    """(B, N, 3) padded + (B,) lengths, as PyTorch3D takes them: rows past a cloud's length are
+    never read, so garbage padding gives exactly the result of the unpadded clouds."""
     obs = [_observe(_shape(n, s), s + 90) for n, s in ((150, 0), (300, 1))]
     sources, nocs = [o[0] for o in obs], [o[1] for o in obs]
     targets = [_shape(m, s + 95) for m, s in ((128, 0), (64, 1))]
-
-    def padded(clouds):
-        out = torch.full((len(clouds), max(c.shape[0] for c in clouds), 3), float("nan"))  # never read
-        for i, c in enumerate(clouds):
-            out[i, : c.shape[0]] = c
-        return out, torch.tensor([c.shape[0] for c in clouds])
-
-    (src, sl), (tgt, tl) = padded(sources), padded(targets)
+    (src, sl), (tgt, tl) = _garbage_padded(sources, 7), _garbage_padded(targets, 3, 1e6)
     with torch.no_grad():
-        ref = small_net(sources, targets)
+        ref = _run(small_net, sources, targets)
         out = small_net(src, tgt, source_lengths=sl, target_lengths=tl)
-    for name in ("nocs", "assignment", "gamma", "matched_index"):
+        alone = small_net(sources[0][None], targets[0][None])  # one cloud, unpadded
+        one = small_net(src[:1], tgt[:1], source_lengths=sl[:1], target_lengths=tl[:1])  # padded with garbage
+    for name in ("nocs", "assignment", "gamma", "matched_index", "matched_points", "source_points"):
         assert torch.equal(getattr(out, name), getattr(ref, name)), name
-    assert torch.equal(coarse_nocs_targets(out, padded(nocs)[0]), coarse_nocs_targets(ref, nocs))
-    with pytest.raises(ValueError, match="do not fit"):
+    for name in ("nocs", "assignment", "gamma", "matched_index", "source_points", "target_points"):
+        assert torch.equal(getattr(one, name), getattr(alone, name)), name
+    gt_nocs, _ = _garbage_padded(nocs, 7)
+    assert torch.equal(coarse_nocs_targets(out, gt_nocs, sl), _gt(ref, nocs))
+    with pytest.raises(ValueError, match="pass the source's lengths"):
+        coarse_nocs_targets(out, pad_clouds(nocs)[0])  # None: all rows real, not the source's lengths
+
+
+def test_lengths_are_checked(small_net):
+    (src, sl), (tgt, tl) = pad_clouds([torch.rand(40, 3), torch.rand(50, 3)]), pad_clouds([_shape(64, 0)] * 2)
+    with pytest.raises(ValueError, match=r"source_lengths \[41, 51\] must lie in 1\.\.50"):
         small_net(src, tgt, source_lengths=sl + 1, target_lengths=tl)
+    with pytest.raises(ValueError, match="must lie in"):
+        small_net(src, tgt, source_lengths=torch.tensor([0, 50]))
+    with pytest.raises(TypeError, match="integer"):
+        small_net(src, tgt, source_lengths=sl.float())
+    with pytest.raises(TypeError, match="integer tensor or None"):
+        small_net(src, tgt, source_lengths=[40, 50])
+    with pytest.raises(ValueError, match=r"must be \(2,\)"):
+        small_net(src, tgt, source_lengths=sl[:1])
+    with pytest.raises(ValueError, match="on meta"):
+        small_net(src, tgt, source_lengths=sl.to("meta"))
+    out = small_net(src, tgt, source_lengths=sl.int())  # any integer dtype
+    assert out.batch.source_lengths.dtype == torch.int64
+
+
+def test_lists_and_stacked_clouds_are_rejected(small_net):
+    """One convention at the boundary: lists and stacked (sum Ni, 3) clouds name it and pad_clouds."""
+    sources, targets = [torch.rand(40, 3), torch.rand(50, 3)], [_shape(64, 0), _shape(48, 1)]
+    with pytest.raises(TypeError, match=r"source must be a tensor, got a list.*\(B, N, 3\) with lengths.*pad_clouds"):
+        small_net(sources, targets)
+    with pytest.raises(TypeError, match="pad_clouds"):
+        prepare_registration_batch(sources, targets, small_net.config)
+    with pytest.raises(ValueError, match=r"\(B, N, 3\), got \(90, 3\).*pad_clouds"):
+        small_net(torch.cat(sources), pad_clouds(targets)[0], source_lengths=torch.tensor([40, 50]))
+    with pytest.raises(ValueError, match=r"target must be \(B, N, 3\), got \(64, 3\)"):
+        small_net(sources[0][None], targets[0])
+    out = _run(small_net, sources, targets)
+    with pytest.raises(TypeError, match="pad_clouds"):
+        coarse_nocs_targets(out, sources)
 
 
 def test_forward_rejects_bad_input(small_net):
     tgt = _shape(64, 0)
     with pytest.raises(ValueError, match="fewer than 32"):
-        small_net([torch.rand(31, 3)], [tgt])
+        _run(small_net, [torch.rand(31, 3)], [tgt])
     with pytest.raises(ValueError, match="NaN"):
-        small_net([torch.full((40, 3), float("nan"))], [tgt])
+        _run(small_net, [torch.full((40, 3), float("nan"))], [tgt])
     with pytest.raises(ValueError, match="target clouds"):
-        small_net([torch.rand(40, 3), torch.rand(40, 3)], [tgt])
+        _run(small_net, [torch.rand(40, 3), torch.rand(40, 3)], [tgt])
     with pytest.raises(ValueError, match="degenerate"):
-        small_net([torch.ones(40, 3)], [tgt])
+        _run(small_net, [torch.ones(40, 3)], [tgt])
     with pytest.raises(ValueError, match="last dim 3"):
-        small_net([torch.rand(40, 2)], [tgt])
+        _run(small_net, [torch.rand(40, 2)], [tgt])
 
 
 def test_paper_preset_forward_tiny_batch():
@@ -181,7 +248,7 @@ def test_paper_preset_forward_tiny_batch():
     sources = [src[:40], src[40:100]]
     targets = [_shape(64, 5), _shape(48, 6)]
     with torch.no_grad():
-        out = net(sources, targets)
+        out = _run(net, sources, targets)
     _check_output(out, sources, targets)
     assert out.assignment.shape[2] == max(int(m) for m in out.target_mask.sum(1))
 
@@ -192,8 +259,8 @@ def test_paper_preset_forward_tiny_batch():
 def test_gradients_reach_every_parameter(small_net):
     obs = [_observe(_shape(300, s), s + 30) for s in (0, 1)]
     targets = [_shape(200, 40), _shape(256, 41)]
-    out = small_net([o[0] for o in obs], targets)
-    gt = coarse_nocs_targets(out, [o[1] for o in obs])
+    out = _run(small_net, [o[0] for o in obs], targets)
+    gt = _gt(out, [o[1] for o in obs])
     small_net.zero_grad()
     registration_loss(out, gt)["loss"].backward()
     for name, p in small_net.named_parameters():
@@ -215,8 +282,8 @@ def test_backward_is_reproducible_with_two_threads(small_net):
         grads = []
         for _ in range(2):
             small_net.zero_grad()
-            out = small_net([o[0] for o in obs], targets)
-            registration_loss(out, coarse_nocs_targets(out, [o[1] for o in obs]))["loss"].backward()
+            out = _run(small_net, [o[0] for o in obs], targets)
+            registration_loss(out, _gt(out, [o[1] for o in obs]))["loss"].backward()
             grads.append({n: p.grad.clone() for n, p in small_net.named_parameters()})
     finally:
         torch.set_num_threads(before)
@@ -229,8 +296,9 @@ def test_overfits_one_small_batch():
     net = RegistrationNet(RegistrationConfig.preset("small"))
     targets = [_shape(300, 50), _shape(250, 51)]
     obs = [_observe(t, 60 + i) for i, t in enumerate(targets)]
-    batch = net.prepare([o[0] for o in obs], targets)
-    gt = coarse_nocs_targets(batch, [o[1] for o in obs])
+    (src, sl), (tgt, tl) = pad_clouds([o[0] for o in obs]), pad_clouds(targets)
+    batch = net.prepare(src, tgt, source_lengths=sl, target_lengths=tl)
+    gt = _gt(batch, [o[1] for o in obs])
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     first, last, steps = None, None, 0  # at most 300 steps; speed is benchmarks/bench_models.py's business
     while steps < 300:
@@ -255,8 +323,9 @@ def test_coarse_gt_equals_hand_barycentres(small_net):
     sources = [torch.rand(150, 3, generator=g) * 0.3, torch.rand(80, 3, generator=g) * 0.2 + 1.0]
     nocs = [torch.randn(150, 3, generator=g), torch.randn(80, 3, generator=g)]
     targets = [_shape(64, 8), _shape(64, 9)]
-    batch = prepare_registration_batch(sources, targets, cfg)
-    gt = coarse_nocs_targets(batch, nocs)
+    (src, sl), (tgt, tl) = pad_clouds(sources), pad_clouds(targets)
+    batch = prepare_registration_batch(src, tgt, cfg, source_lengths=sl, target_lengths=tl)
+    gt = _gt(batch, nocs)
     assert cfg.coarse_layer == 1  # one voxel level between raw points and coarse points
     for i in range(2):
         # By hand: normalise like the network, group by voxel, average NOCS.
@@ -275,7 +344,7 @@ def test_coarse_gt_equals_hand_barycentres(small_net):
         assert torch.allclose(gt[i, :n], bary_n[match], atol=1e-5)
         assert torch.equal(gt[i, n:], torch.zeros_like(gt[i, n:]))
     with pytest.raises(ValueError, match="lengths"):
-        coarse_nocs_targets(batch, [nocs[0], nocs[1][:-1]])
+        _gt(batch, [nocs[0], nocs[1][:-1]])
 
 
 def test_coarse_gt_consistent_with_known_similarity(small_net):
@@ -285,8 +354,8 @@ def test_coarse_gt_consistent_with_known_similarity(small_net):
     s, t = 0.25, torch.tensor([0.05, 0.1, 0.8])
     source = target @ R.T * s + t
     with torch.no_grad():
-        out = small_net([source], [target])
-    gt = coarse_nocs_targets(out, [target])[0, : int(out.source_mask[0].sum())]
+        out = small_net(source[None], target[None])
+    gt = coarse_nocs_targets(out, target[None])[0, : int(out.source_mask[0].sum())]
     coarse = out.instance(0)["source_points"]
     assert torch.allclose(gt, (coarse - t) @ R / s, atol=1e-4)
     # Coarse targets are the subsampled prior, in NOCS units: same geometry as the GT.
@@ -309,8 +378,8 @@ def test_correspondence_loss_piecewise_and_entropy():
 
 def test_registration_loss_components(small_net):
     obs = _observe(_shape(200, 13), 14)
-    out = small_net([obs[0]], [_shape(128, 15)])
-    gt = coarse_nocs_targets(out, [obs[1]])
+    out = small_net(obs[0][None], _shape(128, 15)[None])
+    gt = coarse_nocs_targets(out, obs[1][None])
     cfg = RegistrationLossConfig()
     loss = registration_loss(out, gt, cfg)
     assert set(loss) == {"loss", "corr0", "corr1", "corr", "entropy"}
@@ -368,8 +437,8 @@ def test_match_weight_and_learnt_temperature(small_net):
     assert not hasattr(paper, "log_logit_scale")  # the reference has no temperature
     obs = _observe(_shape(200, 13), 14)
     target = _shape(128, 15)
-    out = small_net([obs[0]], [target])
-    gt = coarse_nocs_targets(out, [obs[1]])
+    out = small_net(obs[0][None], target[None])
+    gt = coarse_nocs_targets(out, obs[1][None])
     plain = registration_loss(out, gt)
     both = registration_loss(out, gt, RegistrationLossConfig(match_weight=0.5))
     assert "match" not in plain and both["match"].item() > 0
@@ -378,7 +447,7 @@ def test_match_weight_and_learnt_temperature(small_net):
     # a larger logit scale sharpens A (lower entropy) without changing its argmax
     with torch.no_grad():
         small_net.log_logit_scale.fill_(2.0)
-        sharp = small_net([obs[0]], [target])
+        sharp = small_net(obs[0][None], target[None])
         small_net.log_logit_scale.fill_(0.0)
     ent = lambda o: assignment_entropy(o.log_assignment, o.source_mask).item()  # noqa: E731
     assert ent(sharp) < ent(out)
@@ -389,12 +458,12 @@ def test_a_differentiable_target_gets_the_loss_gradient(small_net):
     """Joint training: A @ P is differentiable in the deformed prior; the neighbourhoods are not."""
     obs = [_observe(_shape(300, s), s + 70) for s in (0, 1)]
     targets = [_shape(200, 80).requires_grad_(True), _shape(256, 81).requires_grad_(True)]
-    out = small_net([o[0] for o in obs], targets)
+    out = _run(small_net, [o[0] for o in obs], targets)  # pad_clouds keeps the targets' graph
     with torch.no_grad():
-        ref = small_net([o[0] for o in obs], [t.detach() for t in targets])
+        ref = _run(small_net, [o[0] for o in obs], [t.detach() for t in targets])
     assert out.batch.target_raw is not None and ref.batch.target_raw is None
     assert torch.allclose(out.nocs, ref.nocs, atol=1e-6) and torch.allclose(out.target_points, ref.target_points)
-    gt = coarse_nocs_targets(out, [o[1] for o in obs])
+    gt = _gt(out, [o[1] for o in obs])
     small_net.zero_grad()
     registration_loss(out, gt)["loss"].backward()
     for t in targets:

@@ -131,7 +131,7 @@ def test_dataset_and_estimator_extract_the_same_points(fixture_root, monkeypatch
     ds_calls, est_calls = [], []
     monkeypatch.setattr(shards_mod, "observed_points", spy(ds_calls))
     monkeypatch.setattr(estimator_mod, "observed_points", spy(est_calls))
-    ds = InstanceDataset([fixture_root], n_points=n_points, n_full_points=cap, seed=seed)
+    ds = InstanceDataset([fixture_root], n_points=n_points, max_source_points=cap, seed=seed)
     sample = ds[0]  # epoch 0, sample 0: default_rng([seed, 0, 0])
     ds.close()
 
@@ -146,7 +146,7 @@ def test_dataset_and_estimator_extract_the_same_points(fixture_root, monkeypatch
         torch.rand(len(cats), 64, 3) - 0.5, cats, None,
         DeformationNet(DeformationConfig.preset("small", num_categories=len(cats))),
         RegistrationNet(RegistrationConfig.preset("small")), device="cpu",
-        n_points=n_points, n_full_points=cap, seed=seed)
+        n_points=n_points, max_source_points=cap, seed=seed)
     fed = {}
 
     def run_networks(points, full, ids, timings):

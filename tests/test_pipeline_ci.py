@@ -16,6 +16,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from drpose.inference import read_inference_spec
 from drpose.models import MODEL_REGISTRY, build_from_checkpoint, load_checkpoint
 from pipelines.cli import app
 from pipelines.runner import STAGES, read_marker
@@ -69,7 +70,12 @@ def test_ci_all_stages_and_run_directory_contract(ci_run):
     assert dk["extra"]["completion_categories"] == ["bottle", "bowl", "camera", "can"]
     assert dk["extra"]["points"] == 256 and dk["config"]["num_categories"] == 6
     _, rk = build_from_checkpoint(run / "registration" / "model.pt", MODEL_REGISTRY, kind="registration")
-    assert rk["extra"]["scaling_factors"] is True and rk["extra"]["full_points"] == 512
+    assert rk["extra"]["scaling_factors"] is True and rk["config"]["max_source_points"] == 512
+    # the run's inference settings, in one typed file
+    spec = read_inference_spec(run)
+    assert spec.categories == CATS and spec.completion_categories == ["bottle", "bowl", "camera", "can"]
+    assert spec.points == 256 and spec.scaling_factors and spec.size_quantile == 1.0
+    assert (spec.camera.width, spec.camera.height) == (640, 480)
     for s in ("prior", "completion", "deformation", "registration"):
         assert (run / s / "last.pt").exists() and (run / s / "best.pt").exists(), s
         summary = read_marker(run / s / "DONE.json")["summary"]
@@ -90,6 +96,37 @@ def test_ci_all_stages_and_run_directory_contract(ci_run):
     assert (run / "evaluate" / "report.md").read_text().count("|") > 20
     # the oracle (GT NOCS through the same pose fitting) isolates the fitting: near perfect
     assert m["oracle"]["mean"]["correct"]["10deg5cm"] > 90
+
+    # segment: a checkpoint, its COCO mask AP on val and a preview
+    sm = json.loads((run / "segment" / "metrics.json").read_text())
+    assert set(sm["mask_ap"]["per_category"]) == set(CATS) and sm["mask_ap"]["files"] == [
+        "val_gt_instances.json", "val_detections.json"]
+    assert (run / "segment" / "val_preview.png").stat().st_size > 0
+    assert load_checkpoint(run / "segment" / "model.pt", kind="segmentation")["extra"]["categories"] == CATS
+    # evaluate with the run's own masks (the default) beside GT masks, both IoU conventions
+    assert m["estimator"]["masks"] == "predicted" and "segment_seconds_per_frame" in m["estimator"]
+    assert set(m["gt_masks"]["mean"]) == {"legacy", "correct"}
+    gm = json.loads((run / "evaluate" / "gt_masks" / "metrics.json").read_text())
+    assert gm["mean"] == m["gt_masks"]["mean"] and gm["estimator"]["masks"] == "gt"
+    report = (run / "evaluate" / "report.md").read_text()
+    assert "## Detected masks vs ground-truth masks" in report and "| gt | correct |" in report
+    # the mask AP in metrics.json is pycocotools' score of exactly the two files written
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    from drpose.eval.coco import mask_ap
+
+    gt_file, det_file = run / "evaluate" / "gt_instances.json", run / "evaluate" / "detections.json"
+    assert m["segmentation"]["files"] == [gt_file.name, det_file.name]
+    again = mask_ap(gt_file, det_file)
+    assert {k: again[k] for k in ("AP", "AP50", "AP75")} == {k: m["segmentation"][k] for k in ("AP", "AP50", "AP75")}
+    dets = json.loads(det_file.read_text())
+    if dets:  # an independent COCOeval over the same files agrees
+        coco = COCO(str(gt_file))
+        ev = COCOeval(coco, coco.loadRes(str(det_file)), "segm")
+        ev.evaluate(), ev.accumulate(), ev.summarize()
+        assert ev.stats[1] * 100 == pytest.approx(m["segmentation"]["AP50"], abs=1e-9)
+        assert set(dets[0]) >= {"image_id", "category_id", "score", "segmentation"}
 
 
 @pytest.mark.slow
@@ -113,7 +150,7 @@ def test_ci_predict_and_evaluate_stage_commands(ci_run, tmp_path):
 
     run, _ = ci_run
     with h5py.File(run / "data" / "val" / "shard-00000.h5", "r") as f:
-        depth, mask = f["depth"][0], f["mask"][0]
+        depth, mask, color = f["depth"][0], f["mask"][0], f["color"][0]
         g = f["instances"]
         rows = np.flatnonzero((g["frame"][...] == 0) & (g["category"][...] > 0))
         ks, cids = g["index"][...][rows], g["category"][...][rows]
@@ -131,6 +168,22 @@ def test_ci_predict_and_evaluate_stage_commands(ci_run, tmp_path):
     res = json.loads((tmp_path / "p.json").read_text())
     assert [i["category"] for i in res["instances"]] == cats.split(",")
     assert (tmp_path / "p.png").stat().st_size > 0
+    # without masks: the run's segmenter finds the instances (colour needed), the overlay shows them
+    Image.fromarray(color).save(tmp_path / "color.png")
+    r = cli.invoke(app, ["predict", "--run", str(run), "--depth", str(tmp_path / "depth.png"), "--color",
+                         str(tmp_path / "color.png"), "--out", str(tmp_path / "auto.json"), "--png",
+                         str(tmp_path / "auto.png"), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    auto = json.loads((tmp_path / "auto.json").read_text())
+    assert auto["mask_source"] == "segmenter" and auto["masks"] is None
+    assert all(i["category"] in CATS and 0 <= i["score"] <= 1 for i in auto["instances"])
+    assert np.asarray(Image.open(tmp_path / "auto.png")).shape == (480, 640, 3)
+    r = cli.invoke(app, ["predict", "--run", str(run), "--depth", str(tmp_path / "depth.png"), "--out",
+                         str(tmp_path / "x.json"), "--device", "cpu"])
+    assert r.exit_code == 2 and "--color is required without --masks" in r.output, r.output
+    r = cli.invoke(app, ["predict", "--run", str(run), "--depth", str(tmp_path / "depth.png"), "--masks",
+                         str(tmp_path / "masks.png"), "--out", str(tmp_path / "x.json"), "--device", "cpu"])
+    assert r.exit_code == 2 and "give --masks and --categories together" in r.output, r.output
     # the evaluate command's stage mode (done: skipped) and its error when both modes are given
     r = cli.invoke(app, ["evaluate", "--run", str(run), "--no-progress"])
     assert r.exit_code == 0 and "[evaluate] done (inputs unchanged), skipped" in r.output, r.output

@@ -70,7 +70,7 @@ def test_first_run_then_everything_skipped(tmp_path):
     assert again == cfg
     # context: transitive upstream folders, device
     ctx = rec.ctx["evaluate"]
-    assert set(ctx.inputs) == {"data", "prior", "completion", "deformation", "registration"}
+    assert set(ctx.inputs) == {"data", "prior", "segment", "completion", "deformation", "registration"}
     assert ctx.inputs["prior"] == run_dir / "prior" and ctx.device == torch.device("cpu")
     assert ctx.section == cfg.evaluate and not ctx.resume
 
@@ -84,12 +84,12 @@ def test_upstream_change_makes_downstream_stale(tmp_path):
     run_stages(cfg, tmp_path, STAGES, registry=rec.registry())
     changed = config(prior={"train": {"lr": 3e-4}})
     st = stage_status(tmp_path, changed)
-    assert st == {"data": "done", "prior": "stale", "completion": "done", "deformation": "stale",
+    assert st == {"data": "done", "prior": "stale", "segment": "done", "completion": "done", "deformation": "stale",
                   "registration": "stale", "evaluate": "stale"}
     rec2 = Recorder()
     res = run_stages(changed, tmp_path, STAGES, registry=rec2.registry())
     assert rec2.calls == ["prior", "deformation", "registration", "evaluate"]
-    assert res["data"] == res["completion"] == "skipped"
+    assert res["data"] == res["segment"] == res["completion"] == "skipped"
     assert (tmp_path / "prior.prev" / "out.txt").exists()  # the old output is kept, one generation
     assert stage_status(tmp_path, changed) == {s: "done" for s in STAGES}
     # seed affects training stages, not data; device affects nothing
@@ -163,8 +163,8 @@ def test_errors(tmp_path):
 
 
 def test_dependency_graph():
-    assert upstream_of("evaluate") == ["data", "prior", "completion", "deformation", "registration"]
-    assert upstream_of("completion") == ["data"]
+    assert upstream_of("evaluate") == ["data", "prior", "segment", "completion", "deformation", "registration"]
+    assert upstream_of("completion") == ["data"] and upstream_of("segment") == ["data"]
     for s, deps in DEPENDENCIES.items():
         assert all(STAGES.index(d) < STAGES.index(s) for d in deps)
 
@@ -186,7 +186,7 @@ def test_config_file_errors_and_defaults(tmp_path):
     assert cfg.completion.train.optimizer == "adamw" and cfg.completion.train.lr == 5e-4
     assert cfg.registration.train.optimizer == "sgd" and cfg.registration.train.momentum == 0.93
     assert cfg.deformation.completion_categories == ["bottle", "bowl", "camera", "can"]
-    assert cfg.evaluate.masks == "gt"
+    assert cfg.evaluate.masks == "predicted"
 
 
 def test_lr_factor_kinds():

@@ -31,10 +31,11 @@ TINY_TRAIN = {"batch_size": 4, "checkpoint_every": 2, "log_every": 2, "num_worke
 def tiny_config(categories: list[dict], steps: int = 3) -> dict:
     """ci.yaml's tiny networks on a few 320x240 frames, ``steps`` per training stage."""
     base = yaml.safe_load(CI.read_text())
-    cfg = {k: base[k] for k in ("prior", "completion", "deformation", "registration")}
-    for k in ("prior", "completion", "deformation", "registration"):
+    cfg = {k: base[k] for k in ("prior", "segment", "completion", "deformation", "registration")}
+    for k in ("prior", "segment", "completion", "deformation", "registration"):
         cfg[k]["train"] = {**cfg[k]["train"], **TINY_TRAIN, "steps": steps}
     cfg["prior"]["train"]["steps"] = 2 * steps
+    cfg["segment"]["crop"] = [48, 64]  # of the 80x60 frames at scale 0.25
     cfg["data"] = {"seed": 1, "frames": {"train": 6, "val": 3}, "frames_per_shard": 3, "categories": categories,
                    "camera": {"width": 320, "height": 240, "fx": 288.75, "fy": 288.75, "cx": 159.5, "cy": 119.5,
                               "distance": [0.45, 0.7]},
@@ -68,20 +69,27 @@ class Killed(BaseException):
     """Stands in for SIGKILL: not an Exception, so nothing on the way catches it."""
 
 
+def kill_at_call(monkeypatch, module, name: str, n: int):
+    """Make ``module.name`` raise :class:`Killed` on its ``n``-th call; returns the original."""
+    real = getattr(module, name)
+    calls = {"n": 0}
+
+    def dying(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise Killed
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, dying)
+    return real
+
+
 def test_killed_training_stage_resumes_to_the_same_result(tiny, monkeypatch):
     path, _, run = tiny
     cfg = load_pipeline_config(path)
     straight = torch.load(run / "prior" / "priors.pt", weights_only=True)["priors"]
-    calls = {"n": 0}
-    real = prior_stage.prior_loss
-
-    def dying(recon, gt):
-        calls["n"] += 1
-        if calls["n"] == 4:  # mid-run, after the step-2 checkpoint, before the step-4 one
-            raise Killed
-        return real(recon, gt)
-
-    monkeypatch.setattr(prior_stage, "prior_loss", dying)
+    # mid-run, after the step-2 checkpoint, before the step-4 one
+    real = kill_at_call(monkeypatch, prior_stage, "prior_loss", 4)
     with pytest.raises(Killed):
         run_stages(cfg, run, ["prior"], force=["prior"], registry=build_registry(progress=False))
     assert stage_status(run, cfg)["prior"] == "partial"
@@ -110,8 +118,8 @@ def test_config_edit_makes_stages_stale_and_status_reports_it(tiny, tmp_path):
     r = cli.invoke(app, ["status", "--config", str(edited), "--runs-root", str(root)])
     assert r.exit_code == 0, r.output
     st = {ln.split()[0]: ln.split()[1] for ln in r.output.splitlines()[1:]}
-    assert st == {"data": "done", "prior": "stale", "completion": "missing", "deformation": "missing",
-                  "registration": "missing", "evaluate": "missing"}
+    assert st == {"data": "done", "prior": "stale", "segment": "missing", "completion": "missing",
+                  "deformation": "missing", "registration": "missing", "evaluate": "missing"}
     assert "inputs changed" in r.output
     # the run's own recorded config is unchanged: by it, prior is done
     r = cli.invoke(app, ["status", "tiny", "--runs-root", str(root)])
@@ -247,8 +255,8 @@ def test_joint_baseline_backpropagates_registration_into_deformation():
     g = torch.Generator().manual_seed(1)
     pts = torch.rand(2, 128, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 0.7])
     prior = torch.rand(2, 256, 3, generator=g) - 0.5
-    _, r = net(pts - pts.mean(1, keepdim=True), prior, torch.zeros(2, dtype=torch.long), list(pts))
-    loss = registration_loss(r, coarse_nocs_targets(r, list(torch.rand(2, 128, 3, generator=g) - 0.5)))["loss"]
+    _, r = net(pts - pts.mean(1, keepdim=True), prior, torch.zeros(2, dtype=torch.long), pts)  # dense sources
+    loss = registration_loss(r, coarse_nocs_targets(r, torch.rand(2, 128, 3, generator=g) - 0.5))["loss"]
     loss.backward()
     grads = [p.grad for p in net.deformation.parameters() if p.requires_grad]
     assert sum(float(gr.abs().sum()) for gr in grads if gr is not None) > 0  # the coupling exists
@@ -375,7 +383,7 @@ def test_cached_targets_are_computed_once_per_sample_from_unaugmented_points(tin
     from pipelines.stages.registration import CachedTargets
 
     _, _, run = tiny
-    opts = dict(categories=["bottle", "camera", "mug"], n_points=64, n_model_points=16, n_full_points=128)
+    opts = dict(categories=["bottle", "camera", "mug"], n_points=64, n_model_points=16, max_source_points=128)
     plain = InstanceDataset([run / "data" / "train"], augment=False, **opts)
     augmented = InstanceDataset([run / "data" / "train"], augment=True, **opts)
     augmented.set_epoch(3)  # later epoch: other resampling and jitter than the cache's source

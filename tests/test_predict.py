@@ -13,7 +13,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from test_estimator import K_SMALL, make_run, synthetic_frame  # noqa: E402
 
-from pipelines.predict import PredictInputError, parse_intrinsics, predict_frame, size_quantile_of_run  # noqa: E402
+from drpose.inference import InferenceSpecError, read_inference_spec, write_inference_spec  # noqa: E402
+from pipelines.predict import PredictInputError, parse_intrinsics, predict_frame  # noqa: E402
 
 CATS = ["can", "camera", "mug"]
 
@@ -45,7 +46,7 @@ def test_predict_writes_json_and_overlay(files, tmp_path):
                         color_path=files["color"], out_json=out_json, out_png=out_png, device="cpu")
     data = json.loads(out_json.read_text())  # strict JSON: NaN written as null
     assert data == json.loads(json.dumps(res))
-    np.testing.assert_allclose(data["K"], K_SMALL)  # from the run's config.yaml
+    np.testing.assert_allclose(data["K"], K_SMALL)  # from the run's inference.json
     inst = data["instances"]
     assert [i["instance"] for i in inst] == [1, 2, 3]
     assert [i["category"] for i in inst] == ["can", "mug", "camera"]
@@ -105,31 +106,22 @@ def test_errors_name_the_bad_file(files, tmp_path):
         parse_intrinsics("0,1,2,3")
     norun = tmp_path / "norun"
     norun.mkdir()
-    with pytest.raises(PredictInputError, match="config.yaml: not found"):
+    with pytest.raises(InferenceSpecError, match=r"norun/inference\.json: missing \(not a drpose run\?\)"):
         predict_frame(norun, depth, masks, three, device="cpu")
 
 
 def test_predict_sizes_boxes_with_the_runs_size_quantile(files, tmp_path):
     import shutil
 
-    import yaml
-
     run = tmp_path / "robust"
     shutil.copytree(files["run"], run)
-    cfg = yaml.safe_load((run / "config.yaml").read_text())
-    assert size_quantile_of_run(run) == 1.0  # the default: the reference's 2 max |S|
-    cfg["evaluate"]["size_quantile"] = 0.9
-    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
-    assert size_quantile_of_run(run) == 0.9
+    spec = read_inference_spec(run)
+    assert spec.size_quantile == 1.0  # the default: the reference's 2 max |S|
+    write_inference_spec(run, spec.model_copy(update={"size_quantile": 0.9}))
     res = predict_frame(run, files["depth"], files["masks"], ["can", "mug", "camera"], device="cpu")
     ref = predict_frame(files["run"], files["depth"], files["masks"], ["can", "mug", "camera"], device="cpu")
     for a, b in zip(res["instances"][:2], ref["instances"][:2]):
         assert (np.array(a["size"]) < np.array(b["size"])).all()
-    assert size_quantile_of_run(tmp_path / "no_config") == 1.0
-    cfg["evaluate"]["size_quantile"] = 0.1
-    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
-    with pytest.raises(PredictInputError, match="size_quantile"):
-        size_quantile_of_run(run)
 
 
 def _one_error_line(r, expected):
@@ -168,8 +160,8 @@ def test_cli_errors_are_one_line(files, tmp_path):
     assert lines[0].startswith(f"error: {run / 'prior' / 'priors.pt'}: cannot read priors (corrupt or not a torch file): ")
     assert "weights_only" not in r.output and "Traceback" not in r.output
 
-    (run / "config.yaml").write_bytes(b"\x89PNG\r\n")
-    _one_error_line(predict(run, tmp_path / "p.json"), f"{run / 'config.yaml'}: not a text file "
+    (run / "inference.json").write_bytes(b"\x89PNG\r\n")
+    _one_error_line(predict(run, tmp_path / "p.json"), f"{run / 'inference.json'}: not a text file "
                                                        "(line 1, byte 0x89 is not UTF-8)")
     assert not (tmp_path / "p.json").exists()
 

@@ -6,11 +6,14 @@ must not pull in torch and h5py through this package.
 
 __all__ = [
     "DatasetIndex",
+    "DepthNoise",
     "FrameDataset",
     "InstanceDataset",
     "ObservedPoints",
+    "SegmentationDataset",
     "ShardFormatError",
     "ShardInfo",
+    "add_depth_noise",
     "collate_instances",
     "normalize_observed",
     "observed_points",
@@ -19,6 +22,7 @@ __all__ = [
     "verify_shards",
 ]
 _OBSERVED = {"ObservedPoints", "observed_points", "resample_indices"}
+_NOISE = {"DepthNoise", "add_depth_noise"}
 
 
 def __getattr__(name):
@@ -26,6 +30,14 @@ def __getattr__(name):
         from drpose.data import observed
 
         return getattr(observed, name)
+    if name in _NOISE:
+        from drpose.data import noise
+
+        return getattr(noise, name)
+    if name == "SegmentationDataset":
+        from drpose.data import segmentation
+
+        return segmentation.SegmentationDataset
     if name in __all__:
         from drpose.data import shards
 

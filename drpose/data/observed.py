@@ -63,7 +63,7 @@ def observed_points(
         mask: (H, W) bool.
         K: (3, 3) intrinsics.
         rng: the caller's generator.
-        cap: most points kept (``n_full_points``), >= 1.
+        cap: most points kept (the registration net's ``max_source_points``), >= 1.
         n_points: size of the resampled set; None skips the resampling.
 
     Returns:

@@ -90,6 +90,17 @@ def _shard_error(path: Path, why: str) -> ShardFormatError:
 _AS_STR = object()  # _read's selector for a whole string column, decoded to str
 
 
+def checked_categories(idx: DatasetIndex, info: ShardInfo, table: dict[str, np.ndarray]) -> np.ndarray:
+    """A shard's ``instances/category`` (M,) int64, each 0 (distractor) or an id of dataset.json."""
+    cat = table["category"].astype(np.int64)
+    ids = [0] + [int(c["id"]) for c in idx.categories]
+    bad = np.setdiff1d(cat, ids)
+    if bad.size:
+        raise _shard_error(info.path, f"'instances/category' has ids {bad.tolist()} that are neither 0 "
+                                      f"(distractor) nor in dataset.json's categories {ids[1:]}")
+    return cat
+
+
 def _read(f: h5py.File, path: Path, key: str, sel: Any = Ellipsis, frame: int | None = None) -> np.ndarray:
     """``f[key][sel]``; a damaged chunk becomes a ShardFormatError naming shard, key and frame.
 
@@ -334,7 +345,8 @@ class InstanceDataset(Dataset):
             categories are left out. ``None``: every category of the roots, in order of first
             appearance (first root's order first).
         n_points: observed points per sample (``points``/``nocs``).
-        n_full_points: cap on the registration point set (``full_points``/``full_nocs``).
+        max_source_points: cap on the registration point set (``full_points``/``full_nocs``), the
+            registration net's ``max_source_points``.
         n_model_points: size of the ``model_points``/``complete_points`` subsample.
         min_points: instances with fewer valid pixels (mask and depth > 0) are left out
             (the reference's 32-pixel validity rule).
@@ -349,7 +361,7 @@ class InstanceDataset(Dataset):
     Sample (torch tensors, float32 unless stated; the points by
     :func:`drpose.data.observed.observed_points`, as the estimator extracts them):
         points (n_points,3) metric camera frame; nocs (n_points,3) their GT NOCS;
-        full_points, full_nocs (L,3) with L = min(valid pixels, n_full_points) (variable: batch
+        full_points, full_nocs (L,3) with L = min(valid pixels, max_source_points) (variable: batch
         with :func:`collate_instances`); category () int64 0-based; symmetric () bool;
         model_points (n_model_points,3) complete surface points in NOCS;
         complete_points (n_model_points,3) = ((s R model_points + t) - c) / D, the complete shape
@@ -364,7 +376,7 @@ class InstanceDataset(Dataset):
         *,
         categories: Sequence[str] | None = None,
         n_points: int = 1024,
-        n_full_points: int = 6000,
+        max_source_points: int = 6000,
         n_model_points: int = 1024,
         min_points: int = 32,
         augment: bool = False,
@@ -375,13 +387,13 @@ class InstanceDataset(Dataset):
             roots = [roots]
         if not roots:
             raise ValueError("InstanceDataset needs at least one dataset directory")
-        for name, v in (("n_points", n_points), ("n_full_points", n_full_points),
+        for name, v in (("n_points", n_points), ("max_source_points", max_source_points),
                         ("n_model_points", n_model_points), ("min_points", min_points)):
             if int(v) < 1:
                 raise ValueError(f"{name} must be >= 1, got {v}")
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        self.n_points, self.n_full_points, self.n_model_points = int(n_points), int(n_full_points), int(n_model_points)
+        self.n_points, self.max_source_points, self.n_model_points = int(n_points), int(max_source_points), int(n_model_points)
         self.min_points, self.augment, self.seed = int(min_points), bool(augment), int(seed)
         self.canonical_symmetry = bool(canonical_symmetry)
         self.epoch = 0
@@ -421,13 +433,7 @@ class InstanceDataset(Dataset):
             for info, tab in zip(idx.shards, tables):
                 si = len(self.shards)
                 self.shards.append(info)
-                cat = tab["category"].astype(np.int64)
-                ids = [0] + [int(c["id"]) for c in idx.categories]
-                bad = np.setdiff1d(cat, ids)
-                if bad.size:
-                    raise _shard_error(info.path, f"'instances/category' has ids {bad.tolist()} that are neither 0 "
-                                                  f"(distractor) nor in dataset.json's categories {ids[1:]}")
-                label = lut[cat]
+                label = lut[checked_categories(idx, info, tab)]
                 keep = np.flatnonzero((label >= 0) & (tab["visible_pixels"] >= self.min_points))
                 mids = np.array([key_ids.setdefault(m, len(key_ids)) for m in tab["model"][keep]], np.int64)
                 cols["root"].append(np.full(len(keep), ri, np.int32))
@@ -494,7 +500,7 @@ class InstanceDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, i])
         obs = observed_points(torch.from_numpy(depth.astype(np.float64) * info.depth_unit),
                               torch.from_numpy(mask == k), torch.from_numpy(info.K), rng,
-                              cap=self.n_full_points, n_points=self.n_points)
+                              cap=self.max_source_points, n_points=self.n_points)
         if obs.num_valid == 0:
             raise _shard_error(info.path, f"frame {fr} instance {k}: no pixels with depth, "
                                           "but the instance table says it is visible")

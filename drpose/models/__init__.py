@@ -1,5 +1,6 @@
 """Networks of the DR-Pose pipeline: shape-prior autoencoder, completion (PoinTr variant),
-completion-aided deformation, and the shared checkpoint helpers.
+completion-aided deformation, scaled registration, the instance segmenter, and the shared
+checkpoint helpers.
 
 ``MODEL_REGISTRY`` maps a checkpoint ``kind`` to its network class, for
 :func:`build_from_checkpoint`.
@@ -35,9 +36,11 @@ from .registration import (
     RegistrationNet,
     RegistrationOutput,
     coarse_nocs_targets,
+    pad_clouds,
     prepare_registration_batch,
     registration_loss,
 )
+from .segmentation import Detections, SegmentationConfig, SegmentationNet, SegmentationOutput, segmentation_loss
 
 # kind -> network class (built as cls(config), config type in cls.config_class) or
 # (config class, factory).
@@ -46,6 +49,7 @@ MODEL_REGISTRY: dict[str, object] = {
     "completion": CompletionNet,
     "deformation": DeformationNet,
     "registration": (RegistrationConfig, RegistrationNet),
+    "segmentation": SegmentationNet,
 }
 
 __all__ = [
@@ -65,6 +69,11 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationNet",
     "RegistrationOutput",
+    "Detections",
+    "SegmentationConfig",
+    "SegmentationNet",
+    "SegmentationOutput",
+    "segmentation_loss",
     "ShapePriorAE",
     "ShapePriorConfig",
     "apply_normalization",
@@ -77,6 +86,7 @@ __all__ = [
     "load_checkpoint",
     "normalize_points",
     "prior_loss",
+    "pad_clouds",
     "prepare_registration_batch",
     "coarse_nocs_targets",
     "registration_loss",

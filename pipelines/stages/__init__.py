@@ -1,5 +1,5 @@
-"""Bodies of the pipeline stages, one module per stage (data, prior, completion, deformation,
-registration, evaluate); each exposes ``run(ctx) -> dict`` (the summary that goes into the
+"""Bodies of the pipeline stages, one module per stage (data, prior, segment, completion,
+deformation, registration, evaluate); each exposes ``run(ctx) -> dict`` (the summary that goes into the
 stage's DONE.json). :mod:`pipelines.stages.joint` holds the ablation's joint baseline, bodies
 for the deformation and registration stages. The training stages declare themselves to the one
 skeleton in :mod:`pipelines.stages.skeleton`.
@@ -9,12 +9,15 @@ Run-directory contract (what :class:`drpose.estimator.PoseEstimator` and the eva
 * ``data/<split>/``: shard datasets (``val`` renders the held-out mesh instances).
 * ``prior/priors.pt``: ``{'categories': [names], 'priors': (C, P, 3) float32}`` and
   ``prior/model.pt`` (kind ``prior``).
+* ``segment/model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``).
 * ``completion/model.pt`` (kind ``completion``, extra ``categories``), or
   ``completion/disabled.json`` when no category is completed.
 * ``deformation/model.pt`` (kind ``deformation``, extra ``completion_categories``,
   ``categories``, ``points``).
-* ``registration/model.pt`` (kind ``registration``, extra ``scaling_factors``,
-  ``full_points``, ``min_points``, ``points``).
+* ``registration/model.pt`` (kind ``registration``, extra ``scaling_factors``, ``points``; its
+  network config holds ``min_source_points`` / ``max_source_points``).
+* ``inference.json`` (beside ``config.yaml``, written by the runner): the settings the estimator
+  reads (:mod:`drpose.inference`, :func:`pipelines.spec.inference_spec`).
 
 ``model.pt`` holds the final weights: the best validation checkpoint when the stage validates,
 else the last. ``last.pt`` / ``best.pt`` (training state) and ``metrics.json`` sit beside it.
@@ -109,17 +112,18 @@ def validate_pipeline(cfg: PipelineConfig, source: str = "<config>") -> None:
     Called before anything runs, so a typo in ``deformation.model.overrides`` fails at once
     instead of after rendering and three training stages.
     """
-    from pipelines.stages import completion, deformation, prior, registration
+    from pipelines.stages import completion, deformation, prior, registration, segment
 
     cats = category_names(cfg)
     prior.network_config(cfg, source)
+    segment.network_config(cfg, source)
     completion.network_config(cfg, source)
     deformation.network_config(cfg, source)
     registration.network_config(cfg, source)
     enabled = select_categories(cfg.completion.enabled_categories, cats, f"{source}: completion.enabled_categories")
     deformation.completion_categories(cfg, enabled, source)
     frames = cfg.data.frames
-    for stage in ("prior", "completion", "deformation", "registration"):
+    for stage in ("prior", "segment", "completion", "deformation", "registration"):
         sec = getattr(cfg, stage)
         if frames.get(sec.split, 0) < 1:
             raise ConfigError(f"{source}: {stage}.split: split '{sec.split}' has no frames in data.frames "
@@ -153,7 +157,7 @@ def data_dir(ctx: StageContext, split: str) -> Path:
 
 
 def instance_dataset(ctx: StageContext, split: str, *, n_points: int, n_model_points: int,
-                     categories: Optional[Sequence[str]] = None, n_full_points: int = 6000,
+                     categories: Optional[Sequence[str]] = None, max_source_points: int = 6000,
                      min_points: int = MIN_POINTS, augment: bool = False) -> InstanceDataset:
     """:class:`InstanceDataset` over ``run_dir/data/<split>`` with labels in run-category order.
 
@@ -161,7 +165,7 @@ def instance_dataset(ctx: StageContext, split: str, *, n_points: int, n_model_po
     ``category`` labels are still 0-based into the run's full category list.
     """
     names = category_names(ctx.cfg)
-    ds = InstanceDataset([data_dir(ctx, split)], categories=names, n_points=n_points, n_full_points=n_full_points,
+    ds = InstanceDataset([data_dir(ctx, split)], categories=names, n_points=n_points, max_source_points=max_source_points,
                          n_model_points=n_model_points, min_points=min_points, augment=augment, seed=ctx.cfg.seed)
     if categories is not None:
         keep = set(names.index(c) for c in categories)

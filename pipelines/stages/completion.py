@@ -64,7 +64,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
         ctx.log("disabled", categories=category_names(cfg))
         return {"enabled_categories": [], "trained": False}
     net_cfg = network_config(cfg)
-    opts = dict(n_points=sec.points, n_model_points=sec.points, n_full_points=max(sec.points, 1), categories=enabled)
+    opts = dict(n_points=sec.points, n_model_points=sec.points, max_source_points=max(sec.points, 1), categories=enabled)
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
     val = split_validation(ctx, sec, _val_terms, _val_total, **opts)
 

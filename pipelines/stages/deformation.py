@@ -163,7 +163,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     names = category_names(cfg)
     net_cfg = network_config(cfg)
     comp_cats, feed, priors = inputs(ctx)
-    opts = dict(n_points=sec.points, n_model_points=priors.shape[1], n_full_points=sec.points)
+    opts = dict(n_points=sec.points, n_model_points=priors.shape[1], max_source_points=sec.points)
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
     terms = deformation_terms(feed, priors)
     val = split_validation(ctx, sec, terms, **opts)

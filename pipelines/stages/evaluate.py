@@ -22,7 +22,15 @@ Writes into the stage folder:
 
 Masks (``evaluate.masks``):
 
-* ``gt`` (default): one detection per annotated instance, its GT mask and class, score 1.
+* ``predicted`` (default): the run's segmenter (``segment/model.pt``,
+  :meth:`~drpose.estimator.PoseEstimator.detect`) gives each frame's masks, categories and
+  scores; the pose metrics match them to GT as the NOCS protocol does. Beside them the split
+  is also evaluated with GT masks into ``gt_masks/`` (``metrics.json`` key ``gt_masks``, a
+  side-by-side table at the end of ``report.md``). The detections are written as a COCO results
+  file, ``detections.json`` (RLE masks), with the split's GT as ``gt_instances.json``; the
+  ``segmentation`` block of ``metrics.json`` (COCO mask AP, AP50, AP75, per category) is
+  pycocotools' score of exactly these two files.
+* ``gt``: one detection per annotated instance, its GT mask and class, score 1.
 * a folder of detections: per frame ``<folder>/<frame_index:06d>.npz`` (``frame_index`` =
   the frame's id in the split, as in ``predictions.jsonl``) holding ``masks`` ((N, H, W)
   bool, or an (H, W) integer map with 0 = background and k = detection k), ``class_ids``
@@ -36,6 +44,7 @@ Under torch.distributed only rank 0 evaluates (the other ranks return at once).
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -49,14 +58,16 @@ from drpose.eval.predictions import write_predictions
 from drpose.eval.protocol import METRIC_KEYS
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
-from drpose.utils.io import write_json_atomic
-from pipelines.scoring import run_evaluate
+from drpose.utils.io import write_json_atomic, write_text_atomic
+from drpose.eval.coco import DetFrame, GtFrame
+from pipelines.scoring import run_evaluate, score_masks
 from pipelines.runner import StageContext
-from pipelines.stages import data_dir
+from pipelines.stages import StageError, data_dir
 
 __all__ = ["run", "DetectionError", "load_detections", "evaluate_split"]
 
 MIN_MASK_IOU = 0.5
+GT_MASKS = "gt_masks"  # sub-folder of the GT-mask evaluation beside a detected-mask one
 
 
 class DetectionError(ValueError):
@@ -173,13 +184,14 @@ def evaluate_split(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cats = estimator.categories
-    ds = FrameDataset(data_dir, load_nocs=oracle)
+    predicted = str(masks) == "predicted"
+    ds = FrameDataset(data_dir, load_nocs=oracle, load_color=predicted)
     # dataset category id -> estimator category id (by name)
     lut: dict[int, int] = {}
     for c in ds.categories:
         if c["name"] in cats:
             lut[int(c["id"])] = cats.index(c["name"]) + 1
-    det_dir = None if str(masks) == "gt" else Path(masks)
+    det_dir = None if str(masks) in ("gt", "predicted") else Path(masks)
     if det_dir is not None and not det_dir.is_dir():
         raise DetectionError(f"{det_dir}: evaluate.masks is neither 'gt' nor a folder of detections")
     models = _ModelPoints(ds)
@@ -188,6 +200,8 @@ def evaluate_split(
     status = {s: 0 for s in STATUSES}
     stage_t: dict[str, float] = {}
     n_inst = 0
+    coco_gt, coco_det = [], []
+    seg_seconds = 0.0
     try:
         for i in tqdm(range(len(ds)), desc="evaluate", unit="frame", disable=not progress, dynamic_ncols=True):
             fr = ds[i]
@@ -205,7 +219,15 @@ def evaluate_split(
             }
             gt_masks = (fr["mask"][None] == inst["index"][:, None, None].to(fr["mask"].dtype)).numpy() \
                 if len(gt["class_ids"]) else np.zeros((0, *fr["depth"].shape), bool)
-            if det_dir is None:
+            if predicted:
+                t0 = time.perf_counter()
+                det = estimator.detect(fr["color"].numpy(), fr["depth"])
+                seg_seconds += time.perf_counter() - t0
+                dm, did, dsc = det.masks, det.class_ids, det.scores
+                coco_gt.append(GtFrame(int(fr["frame_index"]), *gt_masks.shape[1:], f"{fr['shard']}#{fr['shard_frame']}",
+                                       gt_masks, gt["class_ids"]))
+                coco_det.append(DetFrame(int(fr["frame_index"]), dm, did, dsc))
+            elif det_dir is None:
                 dm, did, dsc = gt_masks, gt["class_ids"], np.ones(len(gt["class_ids"]))
             else:
                 dm, did, dsc = load_detections(det_dir / f"{int(fr['frame_index']):06d}.npz",
@@ -218,8 +240,8 @@ def evaluate_split(
             for r in res:
                 status[r.status] += 1
             records.append(_record(fr["frame_index"], gt, res))
-            pairs = {j: j for j in range(len(res))} if det_dir is None else _match_masks(dm, did, dsc, gt_masks,
-                                                                                         gt["class_ids"])
+            pairs = ({j: j for j in range(len(res))} if det_dir is None and not predicted
+                     else _match_masks(dm, did, dsc, gt_masks, gt["class_ids"]))
             for j, g in pairs.items():
                 if res[j].deformed_prior is None:
                     continue
@@ -244,14 +266,18 @@ def evaluate_split(
     write_predictions(out_dir / "predictions.jsonl", records)
     metrics = run_evaluate(out_dir / "predictions.jsonl", out_dir, cats, symmetric, plots=plots, chamfer=table)
     metrics["chamfer"] = table
+    if predicted:
+        metrics["segmentation"] = score_masks(coco_gt, coco_det, cats, out_dir)
     if oracle_mean is not None:
         metrics["oracle"] = oracle_mean
     metrics["estimator"] = {
-        "masks": "gt" if det_dir is None else str(det_dir),
+        "masks": "predicted" if predicted else "gt" if det_dir is None else str(det_dir),
         "instances": n_inst,
         "status": status,
         "seconds_per_instance": {k: v / max(n_inst, 1) for k, v in stage_t.items()},
     }
+    if predicted:
+        metrics["estimator"]["segment_seconds_per_frame"] = seg_seconds / max(len(records), 1)
     write_json_atomic(out_dir / "metrics.json", metrics)
     if log is not None:
         log("evaluated", frames=len(records), instances=n_inst, **{f"status_{k}": v for k, v in status.items()})
@@ -277,8 +303,24 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
         symmetric = list(ev.symmetric)
     else:
         symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in cats]
+    gt_block = None
+    if str(ev.masks) == "predicted":
+        if estimator.segmenter is None:
+            raise StageError(f"{ctx.run_dir / 'segment' / 'model.pt'}: missing; evaluate.masks: predicted needs the "
+                             "segment stage (or set evaluate.masks: gt)")
+        gm = evaluate_split(estimator, split_dir, ctx.stage_dir / GT_MASKS, masks="gt", symmetric=symmetric,
+                            oracle=False, plots=False, progress=progress, log=ctx.log)
+        gt_block = {"mean": gm["mean"], "metrics": f"{GT_MASKS}/metrics.json"}
     metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
                              progress=progress and ctx.is_main, log=ctx.log)
+    if gt_block is not None:
+        metrics["gt_masks"] = gt_block
+        # the deformation's quality is a property of the instances, not of the masks: the headline
+        # table is the GT-mask one (every instance); the detected-mask pairs keep theirs beside it
+        metrics["chamfer_detected"], metrics["chamfer"] = metrics["chamfer"], gm["chamfer"]
+        write_json_atomic(ctx.stage_dir / "metrics.json", metrics)
+        report = (ctx.stage_dir / "report.md").read_text()
+        write_text_atomic(ctx.stage_dir / "report.md", report.rstrip("\n") + "\n\n" + masks_markdown(metrics) + "\n")
     summary: dict[str, Any] = {
         "frames": metrics["num_frames"],
         "instances": metrics["estimator"]["instances"],
@@ -289,4 +331,32 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     if "oracle" in metrics:
         summary["oracle_correct"] = {k: metrics["oracle"]["mean"]["correct"][k] for k in METRIC_KEYS}
     summary["chamfer_mean"] = metrics["chamfer"]["mean"]
+    if gt_block is not None:
+        summary["gt_masks"] = {conv: {k: gt_block["mean"][conv][k] for k in METRIC_KEYS}
+                               for conv in metrics["iou_conventions"]}
+        summary["mask_ap"] = {k: metrics["segmentation"][k] for k in ("AP", "AP50", "AP75")}
     return json.loads(json.dumps(summary))
+
+
+def masks_markdown(metrics: dict[str, Any]) -> str:
+    """Pose accuracy with detected masks beside GT masks (both IoU conventions), and the mask AP."""
+    fmt = lambda v: "–" if v is None else f"{v:.1f}"  # noqa: E731
+    lines = ["## Detected masks vs ground-truth masks", "",
+             "Pose metrics (%) with the run's own segmenter's masks, categories and scores (`detected`) and "
+             "with the ground-truth masks at score 1 (`gt`, in `gt_masks/`).", "",
+             "| masks | IoU convention | " + " | ".join(METRIC_KEYS) + " |",
+             "|---|---|" + "---|" * len(METRIC_KEYS)]
+    for label, mean in (("detected", metrics["mean"]), ("gt", metrics["gt_masks"]["mean"])):
+        for conv in metrics["iou_conventions"]:
+            lines.append(f"| {label} | {conv} | " + " | ".join(fmt(mean[conv][k]) for k in METRIC_KEYS) + " |")
+    lines += ["", "The Chamfer table above pairs detections with GT instances (mask IoU >= 0.5); "
+                  "`metrics.json` → `chamfer` is the GT-mask table of every instance (`gt_masks/report.md`)."]
+    seg = metrics.get("segmentation")
+    if seg:
+        lines += ["", f"COCO mask AP (pycocotools, `{seg['files'][0]}` / `{seg['files'][1]}`): "
+                      f"AP {fmt(seg['AP'])}, AP50 {fmt(seg['AP50'])}, AP75 {fmt(seg['AP75'])}.", "",
+                  "| category | AP | AP50 | AP75 | GT | detections |", "|---|---|---|---|---|---|"]
+        for name, c in seg["per_category"].items():
+            lines.append(f"| {name} | {fmt(c['AP'])} | {fmt(c['AP50'])} | {fmt(c['AP75'])} | {c['gt']} | "
+                         f"{c['detections']} |")
+    return "\n".join(lines)

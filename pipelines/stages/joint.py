@@ -39,19 +39,21 @@ class JointNet(nn.Module):
         super().__init__()
         self.deformation, self.registration = deformation, registration
 
-    def forward(self, points: Tensor, prior: Tensor, category: Tensor, sources: list[Tensor]):
+    def forward(self, points: Tensor, prior: Tensor, category: Tensor, sources: Tensor,
+                source_lengths: Tensor | None = None):
+        """``sources`` (B, L, 3) padded registration sources with ``source_lengths`` (B,) (None: all L real)."""
         d = self.deformation(points, prior, category)
-        return d, self.registration(sources, d.deformed)
+        return d, self.registration(sources, d.deformed, source_lengths=source_lengths)
 
 
 def joint_terms(feed: nn.Module, priors: Tensor, reg_loss_cfg: Any) -> TermsFn:
     """(net, batch) -> ``loss`` = ``deformation`` + ``registration`` loss, with ``chamfer`` and ``corr``."""
     def terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         cat = batch["category"]
-        src, nocs = registration_stage.split_sources(batch)
-        d, r = net(feed(batch), priors[cat], cat, src)
+        lengths = batch["full_lengths"]
+        d, r = net(feed(batch), priors[cat], cat, batch["full_points"], lengths)
         dl = deformation_loss(d, batch["model_points"])
-        rl = registration_loss(r, coarse_nocs_targets(r, nocs), reg_loss_cfg)
+        rl = registration_loss(r, coarse_nocs_targets(r, batch["full_nocs"], lengths), reg_loss_cfg)
         return {"loss": dl["loss"] + rl["loss"], "deformation": dl["loss"], "registration": rl["loss"],
                 "chamfer": dl["chamfer"], "corr": rl["corr"]}
 
@@ -75,7 +77,7 @@ def joint_deformation_stage(ctx: StageContext, *, progress: bool = True) -> dict
     comp_cats, feed, priors = deformation_stage.inputs(ctx)
     terms = joint_terms(feed, priors, registration_stage.loss_config(cfg.registration))
     min_points = max(MIN_POINTS, r_cfg.min_source_points)
-    opts = dict(n_points=dsec.points, n_model_points=priors.shape[1], n_full_points=cfg.registration.full_points,
+    opts = dict(n_points=dsec.points, n_model_points=priors.shape[1], max_source_points=r_cfg.max_source_points,
                 min_points=min_points)
     train_ds = instance_dataset(ctx, dsec.split, augment=dsec.augment, **opts)
     val = split_validation(ctx, dsec, terms, **opts)
@@ -87,7 +89,7 @@ def joint_deformation_stage(ctx: StageContext, *, progress: bool = True) -> dict
                  "chamfer_mean": r["table"]["mean"] if r else None})
 
     extra_d = {"completion_categories": comp_cats, "categories": names, "points": dsec.points, "joint": True}
-    extra_r = {**registration_stage.checkpoint_extra(cfg, min_points), "joint": True}
+    extra_r = {**registration_stage.checkpoint_extra(cfg), "joint": True}
     return run_training(ctx, TrainingStage(
         build=lambda: JointNet(DeformationNet(d_cfg), RegistrationNet(r_cfg)), train_set=train_ds, losses=terms,
         val=val, report=report,

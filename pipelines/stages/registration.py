@@ -2,7 +2,7 @@
 
 Trained on the frozen deformation net's outputs (the paper's second stage): per instance
 
-* source = its observed "full points" (at most ``registration.full_points``, metres, camera
+* source = its observed "full points" (at most the network's ``max_source_points``, metres, camera
   frame; the variable-size set of :class:`~drpose.data.InstanceDataset`);
 * target = the deformed prior S of the frozen deformation net (fed as at inference: completed
   points for the completion categories, see :mod:`pipelines.stages.deformation`);
@@ -17,8 +17,8 @@ Loss: :func:`~drpose.models.registration_loss` (0.6 L_corr0 + 0.4 L_corr1 + 1e-4
 ``registration.scaling_factors: false`` is the paper's Table IV ablation: gamma is fixed at 1
 (the network's ``scale_clamp`` = 0) and the correspondence loss is L_corr0 alone.
 
-Writes ``model.pt`` (kind ``registration``, extra ``scaling_factors``, ``full_points``,
-``min_points``, ``points``) and ``metrics.json`` (validation loss terms and NOCS error).
+Writes ``model.pt`` (kind ``registration``, extra ``scaling_factors``, ``points``; the source-point
+limits are part of its network config) and ``metrics.json`` (validation loss terms and NOCS error).
 """
 from __future__ import annotations
 
@@ -37,8 +37,8 @@ from pipelines.stages import MIN_POINTS, category_names, freeze, instance_datase
 from pipelines.stages.skeleton import Checkpoint, Trained, TrainingStage, run_training, split_validation, validate
 from pipelines.stages.deformation import InstancePoints, load_completion
 
-__all__ = ["run", "network_config", "loss_config", "split_sources", "registration_terms", "checkpoint_extra",
-           "Upstream", "CachedTargets"]
+__all__ = ["run", "network_config", "loss_config", "registration_terms", "checkpoint_extra", "Upstream",
+           "CachedTargets"]
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> RegistrationConfig:
@@ -53,23 +53,17 @@ def loss_config(sec: RegistrationStage) -> RegistrationLossConfig:
                                                                             "corr1_weight": 0.0})
 
 
-def split_sources(batch: dict[str, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
-    """Padded ``full_points`` / ``full_nocs`` (B, L, 3) -> per-instance lists of (Ni, 3)."""
-    lengths = batch["full_lengths"].tolist()
-    return ([batch["full_points"][i, :n] for i, n in enumerate(lengths)],
-            [batch["full_nocs"][i, :n] for i, n in enumerate(lengths)])
-
-
 def registration_terms(net: nn.Module, batch: dict[str, Tensor], deformed: Tensor,
                        loss_cfg: RegistrationLossConfig) -> dict[str, Tensor]:
-    """Loss terms of one batch: sources from the batch, targets ``deformed`` (B, P, 3) NOCS.
+    """Loss terms of one batch: sources the batch's padded ``full_points`` (B, L, 3) with
+    ``full_lengths`` (B,) and their GT ``full_nocs`` (B, L, 3); targets ``deformed`` (B, P, 3) NOCS.
 
     Adds ``nocs_error``: mean Euclidean distance of the predicted to the GT NOCS of the coarse
     source points (NOCS units; no gradient).
     """
-    src, nocs = split_sources(batch)
-    out = net(src, deformed)
-    gt = coarse_nocs_targets(out, nocs)
+    lengths = batch["full_lengths"]
+    out = net(batch["full_points"], deformed, source_lengths=lengths)
+    gt = coarse_nocs_targets(out, batch["full_nocs"], lengths)
     terms = dict(registration_loss(out, gt, loss_cfg))
     with torch.no_grad():
         mask = out.source_mask
@@ -121,11 +115,10 @@ class CachedTargets(nn.Module):
         return torch.stack([self.cache[i] for i in samples])
 
 
-def checkpoint_extra(cfg: PipelineConfig, min_points: int) -> dict[str, Any]:
+def checkpoint_extra(cfg: PipelineConfig) -> dict[str, Any]:
     """What ``model.pt`` of a registration net records for the estimator."""
     sec = cfg.registration
-    return {"scaling_factors": sec.scaling_factors, "full_points": sec.full_points, "min_points": min_points,
-            "points": cfg.deformation.points}
+    return {"scaling_factors": sec.scaling_factors, "points": cfg.deformation.points}
 
 
 def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
@@ -144,7 +137,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     upstream = Upstream(feed, freeze(deform), priors).to(dev)
 
     min_points = max(MIN_POINTS, net_cfg.min_source_points)
-    opts = dict(n_points=cfg.deformation.points, n_model_points=16, n_full_points=sec.full_points,
+    opts = dict(n_points=cfg.deformation.points, n_model_points=16, max_source_points=net_cfg.max_source_points,
                 min_points=min_points)
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
     target: nn.Module = upstream
@@ -162,5 +155,5 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     return run_training(ctx, TrainingStage(
         build=lambda: RegistrationNet(net_cfg), train_set=train_ds, val=val, report=report,
         losses=lambda net, b: registration_terms(net, b, target(b), loss_cfg),
-        checkpoints=[Checkpoint("model.pt", "registration", net_cfg, checkpoint_extra(cfg, min_points))]),
+        checkpoints=[Checkpoint("model.pt", "registration", net_cfg, checkpoint_extra(cfg))]),
         progress=progress)

@@ -71,7 +71,7 @@ def validate(model: nn.Module, val: Validation) -> dict[str, float]:
     try:
         with torch.no_grad():
             for batch in iterate_batches(val.dataset, val.indices, val.batch_size, dev, val.collate):
-                b = len(batch["category"])
+                b = len(next(v for v in batch.values() if isinstance(v, Tensor)))
                 for k, v in val.terms(model, batch).items():
                     sums[k] = sums.get(k, 0.0) + (float(v.sum()) if v.dim() else float(v) * b)
                 n += b

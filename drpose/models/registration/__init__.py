@@ -10,8 +10,11 @@ to the coarse level (:mod:`drpose.models.kpconv`) -> sinusoidal position code ad
 -> self then cross attention (:mod:`drpose.models.transformer`) -> scale branch (gamma)
 and projected dot-product similarity -> row softmax.
 
-Modules: :mod:`.config` (presets, network and loss configs), :mod:`.batch` (input layouts,
-source normalisation, neighbourhood pyramid), :mod:`.heads` (global features, scale head,
+Inputs are padded + lengths as in PyTorch3D: (B, N, 3) clouds with (B,) int64 lengths (None:
+all N points real); :func:`pad_clouds` pads a list of (Ni, 3).
+
+Modules: :mod:`.config` (presets, network and loss configs), :mod:`.batch` (padding and
+lengths, source normalisation, neighbourhood pyramid), :mod:`.heads` (global features, scale head,
 soft assignment), :mod:`.net` (the network and its output), :mod:`.losses` (coarse ground
 truth, losses).
 
@@ -25,7 +28,7 @@ Choices that differ from the reference (all documented in docs/networks.md):
 - KPConv divides by the number of real neighbours.
 """
 
-from .batch import RegistrationBatch, prepare_registration_batch
+from .batch import RegistrationBatch, pad_clouds, prepare_registration_batch
 from .config import REGISTRATION_PRESETS, RegistrationConfig, RegistrationLossConfig
 from .losses import (
     assignment_entropy,
@@ -42,6 +45,7 @@ __all__ = [
     "RegistrationBatch",
     "RegistrationOutput",
     "RegistrationNet",
+    "pad_clouds",
     "prepare_registration_batch",
     "coarse_nocs_targets",
     "correspondence_loss",

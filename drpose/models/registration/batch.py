@@ -1,9 +1,10 @@
 """Registration input: clouds of any sizes -> one stacked batch, normalised sources and the
 neighbourhood pyramid (docs/networks.md, Registration).
 
-Clouds enter as a list of (Ni, 3), as (B, N, 3) (all N points real, or padded with
-``lengths`` as PyTorch3D takes them), or stacked (sum Ni, 3) with ``lengths``; inside the
-package they are stacked + lengths, the layout of :class:`~drpose.models.neighborhood.Pyramid`.
+One convention at the boundary, PyTorch3D's: clouds (B, N, 3) padded, with ``lengths`` (B,)
+int64 (None: every cloud has all N points, a dense batch). :func:`pad_clouds` builds it from a
+list of (Ni, 3). Inside the package clouds are stacked (sum Ni, 3) + lengths, the layout of
+:class:`~drpose.models.neighborhood.Pyramid`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from torch import Tensor
 from ..neighborhood import Pyramid, build_pyramid, segment_ids
 from .config import RegistrationConfig
 
-__all__ = ["RegistrationBatch", "stack_clouds", "pad_stacked", "normalise_source", "prepare_registration_batch"]
+__all__ = ["RegistrationBatch", "pad_clouds", "check_lengths", "unpad_clouds", "pad_stacked", "normalise_source",
+           "prepare_registration_batch"]
 
 
 @dataclass(frozen=True)
@@ -63,47 +65,83 @@ class RegistrationBatch:
         )
 
 
-def stack_clouds(x: Tensor | Sequence[Tensor], lengths: Tensor | None, name: str) -> tuple[Tensor, Tensor]:
-    """Any accepted cloud layout -> stacked points and lengths.
+_CONVENTION = (
+    "clouds of different sizes are passed padded, (B, N, 3) with lengths (B,) int64 as PyTorch3D takes "
+    "them (lengths None: all N points real); pad_clouds(list of (Ni, 3)) -> (padded, lengths) builds that form"
+)
+
+
+def pad_clouds(clouds: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
+    """Clouds of different sizes -> the padded + lengths batch the registration API takes.
 
     Args:
-        x: a list of (Ni, 3); (B, N, 3), all real with ``lengths`` None or padded with
-            ``lengths``; (N, 3) one cloud; or stacked (sum Ni, 3) with ``lengths``.
-        lengths: (B,) points per cloud, or None.
-        name: argument name for the error messages.
+        clouds: B >= 1 tensors (Ni, C), one dtype and device (C = 3 for points and NOCS).
 
     Returns:
-        (sum Ni, 3) float points and (B,) long lengths. Padding rows are dropped unread.
+        (B, max Ni, C) zero-padded (differentiable in the clouds) and (B,) int64 lengths,
+        on the clouds' device.
     """
-    if isinstance(x, Tensor):
-        if x.dim() == 3:
-            b, n, _ = x.shape
-            if lengths is None:
-                lengths = torch.full((b,), n, dtype=torch.long, device=x.device)
-                x = x.reshape(b * n, x.shape[-1])
-            else:
-                lengths = torch.as_tensor(lengths, device=x.device).long()
-                if lengths.shape != (b,) or bool((lengths < 0).any()) or bool((lengths > n).any()):
-                    raise ValueError(f"{name}: lengths {lengths.tolist()} do not fit a padded {tuple(x.shape)} tensor")
-                x = x[torch.arange(n, device=x.device) < lengths[:, None]]
-        elif x.dim() == 2 and lengths is None:
-            lengths = torch.tensor([x.shape[0]], device=x.device)
-        elif x.dim() != 2:
-            raise ValueError(f"{name} must be (N, 3), (B, N, 3) or a list of (Ni, 3), got {tuple(x.shape)}")
-        pts = x
-    else:
-        clouds = list(x)
-        if not clouds or not all(isinstance(c, Tensor) and c.dim() == 2 for c in clouds):
-            raise ValueError(f"{name} must be a non-empty list of (Ni, 3) tensors")
-        if lengths is not None:
-            raise ValueError(f"{name}: lengths must be None for a list of clouds")
-        pts = torch.cat(clouds, 0)
-        lengths = torch.tensor([c.shape[0] for c in clouds], device=pts.device)
-    if pts.shape[-1] != 3 or not pts.is_floating_point():
-        raise ValueError(f"{name} must hold float xyz points (last dim 3), got {pts.dtype} {tuple(pts.shape)}")
-    lengths = torch.as_tensor(lengths, device=pts.device).long()
-    if lengths.dim() != 1 or int(lengths.sum()) != pts.shape[0]:
-        raise ValueError(f"{name}: lengths {lengths.tolist()} do not sum to {pts.shape[0]} points")
+    if isinstance(clouds, Tensor) or not isinstance(clouds, Sequence) or not clouds:
+        raise TypeError(f"pad_clouds takes a non-empty list of (Ni, C) tensors, got {type(clouds).__name__}")
+    if not all(isinstance(c, Tensor) and c.dim() == 2 for c in clouds):
+        raise ValueError("pad_clouds: every cloud must be an (Ni, C) tensor, got "
+                         f"{[tuple(c.shape) if isinstance(c, Tensor) else type(c).__name__ for c in clouds]}")
+    first = clouds[0]
+    odd = [i for i, c in enumerate(clouds)
+           if c.shape[1] != first.shape[1] or c.dtype != first.dtype or c.device != first.device]
+    if odd:
+        raise ValueError(f"pad_clouds: clouds {odd} differ from cloud 0 ({first.shape[1]} channels, {first.dtype}, "
+                         f"{first.device}) in channels, dtype or device")
+    lengths = torch.tensor([c.shape[0] for c in clouds], dtype=torch.long, device=first.device)
+    return torch.nn.utils.rnn.pad_sequence(list(clouds), batch_first=True), lengths
+
+
+def check_lengths(lengths: Tensor | None, b: int, n: int, device: torch.device, name: str) -> Tensor:
+    """(B,) points per padded cloud, checked: integer, on ``device``, 1 <= lengths <= N.
+
+    ``lengths`` None means every cloud has all N points. Returns (B,) int64.
+    """
+    if lengths is None:
+        return torch.full((b,), n, dtype=torch.long, device=device)
+    if not isinstance(lengths, Tensor):
+        raise TypeError(f"{name} must be a (B,) integer tensor or None, got {type(lengths).__name__}")
+    if lengths.dtype.is_floating_point or lengths.dtype.is_complex or lengths.dtype == torch.bool:
+        raise TypeError(f"{name} must be an integer tensor (int64), got {lengths.dtype}")
+    if lengths.device != device:
+        raise ValueError(f"{name} is on {lengths.device} but its clouds on {device}")
+    if lengths.shape != (b,):
+        raise ValueError(f"{name} must be ({b},), one length per cloud, got {tuple(lengths.shape)}")
+    lengths = lengths.long()
+    if bool((lengths < 1).any()) or bool((lengths > n).any()):
+        raise ValueError(f"{name} {lengths.tolist()} must lie in 1..{n} for a padded (B={b}, N={n}) batch")
+    return lengths
+
+
+def unpad_clouds(x: Tensor, lengths: Tensor | None, name: str, lengths_name: str = "lengths") -> tuple[Tensor, Tensor]:
+    """Padded clouds -> the package's stacked layout (the :class:`~drpose.models.neighborhood.Pyramid`'s).
+
+    Args:
+        x: (B, N, 3) float clouds; rows past each cloud's length are padding, never read.
+        lengths: (B,) integer points per cloud, or None (every cloud has N points).
+        name, lengths_name: argument names for the error messages.
+
+    Returns:
+        (sum Ni, 3) stacked real rows in cloud order, and (B,) int64 lengths.
+    """
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a tensor, got a {type(x).__name__}: {_CONVENTION}")
+    if x.dim() != 3:
+        raise ValueError(f"{name} must be (B, N, 3), got {tuple(x.shape)} (stacked or single clouds are not "
+                         f"accepted): {_CONVENTION}")
+    b, n, c = x.shape
+    if c != 3 or not x.is_floating_point():
+        raise ValueError(f"{name} must hold float xyz points (last dim 3), got {x.dtype} {tuple(x.shape)}")
+    lengths = check_lengths(lengths, b, n, x.device, lengths_name)
+    if int(lengths.sum()) == b * n:
+        pts = x.reshape(b * n, c)
+    else:  # index_select: its backward sums in a fixed order (a differentiable target)
+        keep = (torch.arange(n, device=x.device) < lengths[:, None]).flatten().nonzero().flatten()
+        pts = x.reshape(b * n, c).index_select(0, keep)
     if not bool(torch.isfinite(pts).all()):
         raise ValueError(f"{name} contains NaN or inf")
     return pts, lengths
@@ -151,8 +189,8 @@ def normalise_source(pts: Tensor, lengths: Tensor, mode: str) -> tuple[Tensor, T
 
 
 def prepare_registration_batch(
-    source: Tensor | Sequence[Tensor],
-    target: Tensor | Sequence[Tensor],
+    source: Tensor,
+    target: Tensor,
     config: RegistrationConfig,
     *,
     source_lengths: Tensor | None = None,
@@ -161,18 +199,19 @@ def prepare_registration_batch(
     """Stack, normalise and build the neighbourhood pyramid (runs on the points' device).
 
     Args:
-        source: observed points per instance, metres: list of (Ni, 3), (B, N, 3) (padded if
-            ``source_lengths`` is given), or stacked (sum Ni, 3) with ``source_lengths``.
-            Each Ni >= config.min_source_points.
-        target: deformed prior per instance, NOCS units, same forms (e.g. (B, 1024, 3)).
+        source: (B, N, 3) observed points per instance, metres, camera frame; padded past
+            ``source_lengths`` (the rows there are never read). Each Ni >= config.min_source_points.
+        target: (B, M, 3) deformed prior per instance, NOCS units, padded past ``target_lengths``
+            (e.g. a dense (B, 1024, 3)).
         config: network config (radii, grids, neighbours, normalisation).
-        source_lengths, target_lengths: (B,) points per cloud, or None.
+        source_lengths, target_lengths: (B,) int64 points per cloud, on the clouds' device;
+            None: all N (M) points are real. Lists of (Ni, 3): :func:`pad_clouds`.
 
     Returns:
         :class:`RegistrationBatch`.
     """
-    src, sl = stack_clouds(source, source_lengths, "source")
-    tgt, tl = stack_clouds(target, target_lengths, "target")
+    src, sl = unpad_clouds(source, source_lengths, "source", "source_lengths")
+    tgt, tl = unpad_clouds(target, target_lengths, "target", "target_lengths")
     if sl.numel() != tl.numel():
         raise ValueError(f"{sl.numel()} source clouds but {tl.numel()} target clouds")
     if src.device != tgt.device:
@@ -182,8 +221,6 @@ def prepare_registration_batch(
         raise ValueError(
             f"source clouds {small} have fewer than {config.min_source_points} points ({sl[small].tolist()})"
         )
-    if int(tl.min()) < 1:
-        raise ValueError(f"every target cloud needs points, got lengths {tl.tolist()}")
     src = src.detach()
     target_raw = tgt.to(src.dtype) if tgt.requires_grad else None  # a differentiable prior (joint training)
     tgt = tgt.detach().to(src.dtype)

@@ -71,6 +71,9 @@ class RegistrationConfig(PresetConfig):
     # inputs
     source_normalization: Literal["center_scale", "center", "none"] = "center_scale"
     min_source_points: int = Field(32, ge=1)
+    # The observed-point rule's cap (drpose.data.observed): at most this many of an instance's
+    # valid pixels form its source cloud, in training and at inference (docs/networks.md).
+    max_source_points: int = Field(6000, ge=1)
 
     @model_validator(mode="after")
     def _check(self) -> RegistrationConfig:
@@ -84,6 +87,9 @@ class RegistrationConfig(PresetConfig):
             raise ValueError(
                 f"base_radius ({self.base_radius}) must exceed sqrt(3)/2 * base_grid ({self.base_grid})"
             )
+        if self.max_source_points < self.min_source_points:
+            raise ValueError(f"max_source_points ({self.max_source_points}) must be >= min_source_points "
+                             f"({self.min_source_points})")
         if any(h < 1 for h in self.scale_hidden):
             raise ValueError("scale_hidden sizes must be >= 1")
         return self

@@ -8,13 +8,12 @@ loss averages over an instance's real points, then over instances.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
 from ..neighborhood import carry_to_layer
-from .batch import RegistrationBatch, pad_stacked, stack_clouds
+from .batch import RegistrationBatch, pad_stacked, unpad_clouds
 from .config import RegistrationLossConfig
 from .net import RegistrationOutput
 
@@ -29,7 +28,8 @@ __all__ = [
 
 def coarse_nocs_targets(
     output: RegistrationOutput | RegistrationBatch,
-    source_nocs: Tensor | Sequence[Tensor],
+    source_nocs: Tensor,
+    lengths: Tensor | None = None,
 ) -> Tensor:
     """Ground-truth NOCS of the coarse source points, through the same subsampling.
 
@@ -38,19 +38,18 @@ def coarse_nocs_targets(
 
     Args:
         output: network output (or the prepared batch) of these clouds.
-        source_nocs: GT NOCS of every raw source point, in input order: list of (Ni, 3),
-            (B, N, 3) padded (rows past each source's length are ignored) or stacked (sum Ni, 3).
+        source_nocs: (B, N, 3) GT NOCS of every raw source point, in input order, padded like
+            the source (rows past ``lengths`` are never read).
+        lengths: (B,) int64, the source's lengths; None: all N rows real.
 
     Returns:
-        (B, N, 3) padded like ``output.nocs`` (zeros on padding). No gradient.
+        (B, N', 3) padded like ``output.nocs`` (zeros on padding). No gradient.
     """
     batch = output.batch if isinstance(output, RegistrationOutput) else output
-    if isinstance(source_nocs, Tensor) and source_nocs.dim() in (2, 3):  # stacked or padded like the source
-        vals, lens = stack_clouds(source_nocs, batch.source_lengths, "source_nocs")
-    else:
-        vals, lens = stack_clouds(source_nocs, None, "source_nocs")
+    vals, lens = unpad_clouds(source_nocs, lengths, "source_nocs")
     if not torch.equal(lens.cpu(), batch.source_lengths.cpu()):
-        raise ValueError(f"source_nocs lengths {lens.tolist()} differ from the source's {batch.source_lengths.tolist()}")
+        raise ValueError(f"source_nocs lengths {lens.tolist()} differ from the source's {batch.source_lengths.tolist()}"
+                         "; pass the source's lengths")
     pyr = batch.pyramid
     vals = vals.detach().to(device=pyr.points[0].device, dtype=pyr.points[0].dtype)
     n_tgt = pyr.points[0].shape[0] - vals.shape[0]

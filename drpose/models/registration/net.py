@@ -3,7 +3,6 @@ attention, scale-factor head and soft assignment (docs/networks.md, Registration
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import replace
 from typing import NamedTuple
 
@@ -110,9 +109,10 @@ class RegistrationNet(nn.Module):
     Example::
 
         net = RegistrationNet(RegistrationConfig.preset("small"))
-        out = net([obs0, obs1], [prior0, prior1])     # (Ni, 3) metres, (1024, 3) NOCS
-        gt = coarse_nocs_targets(out, [nocs0, nocs1])  # per-raw-point GT NOCS
-        losses = registration_loss(out, gt)          # losses["loss"] is the total
+        src, lengths = pad_clouds([obs0, obs1])          # (Ni, 3) metres -> (2, N, 3), (2,)
+        out = net(src, priors, source_lengths=lengths)   # priors (2, 1024, 3) NOCS
+        gt = coarse_nocs_targets(out, pad_clouds([nocs0, nocs1])[0], lengths)  # per-raw-point GT NOCS
+        losses = registration_loss(out, gt)              # losses["loss"] is the total
     """
 
     config_class = RegistrationConfig
@@ -147,8 +147,8 @@ class RegistrationNet(nn.Module):
 
     def prepare(
         self,
-        source: Tensor | Sequence[Tensor],
-        target: Tensor | Sequence[Tensor],
+        source: Tensor,
+        target: Tensor,
         *,
         source_lengths: Tensor | None = None,
         target_lengths: Tensor | None = None,
@@ -160,16 +160,24 @@ class RegistrationNet(nn.Module):
 
     def forward(
         self,
-        source: Tensor | Sequence[Tensor] | RegistrationBatch,
-        target: Tensor | Sequence[Tensor] | None = None,
+        source: Tensor | RegistrationBatch,
+        target: Tensor | None = None,
         *,
         source_lengths: Tensor | None = None,
         target_lengths: Tensor | None = None,
     ) -> RegistrationOutput:
-        """Run on raw clouds (see :func:`~drpose.models.registration.prepare_registration_batch`)
-        or a prepared batch."""
+        """Run on padded clouds or a prepared batch.
+
+        Args:
+            source: (B, N, 3) observed points, metres, padded past ``source_lengths``; or a
+                :class:`RegistrationBatch` (then nothing else).
+            target: (B, M, 3) deformed priors, NOCS, padded past ``target_lengths``.
+            source_lengths, target_lengths: (B,) int64, or None (all points real). See
+                :func:`~drpose.models.registration.prepare_registration_batch`; lists of
+                (Ni, 3): :func:`~drpose.models.registration.pad_clouds`.
+        """
         if isinstance(source, RegistrationBatch):
-            if target is not None:
+            if target is not None or source_lengths is not None or target_lengths is not None:
                 raise ValueError("pass either a RegistrationBatch or source and target clouds")
             batch = source
         else:
