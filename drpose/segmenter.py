@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from drpose.inference import SegmenterSpec
+from drpose.models import MODEL_REGISTRY
 from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
 from drpose.models.segmentation import Detections, SegmentationNet, detect
 
@@ -56,8 +57,6 @@ class Segmenter:
     def from_checkpoint(cls, path: str | Path, categories: Sequence[str], spec: SegmenterSpec,
                         device: str | torch.device = "cpu") -> Segmenter:
         """Load ``segment/model.pt``; its recorded categories must be ``categories``."""
-        from drpose.models import MODEL_REGISTRY
-
         net, ckpt = build_from_checkpoint(path, MODEL_REGISTRY, device, kind=SEGMENTATION_KIND)
         trained = list(ckpt["extra"].get("categories", []))
         if trained != list(categories):

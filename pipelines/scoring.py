@@ -6,7 +6,7 @@ Used by ``drpose-pipeline evaluate --predictions/--pickles`` and by the evaluate
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 from drpose.eval.plots import plot_ap_curves
 from drpose.eval.predictions import read_predictions, read_result_pickles
@@ -45,6 +45,28 @@ def run_evaluate(predictions: Path | None, out: Path, categories: list[str] | No
     write_text_atomic(out / "report.md", render_report(metrics, source=preds.source, chamfer=chamfer))
     write_json_atomic(out / "metrics.json", metrics)
     return metrics
+
+
+def category_lut(dataset_categories: Sequence[dict], names: Sequence[str]) -> dict[int, int]:
+    """Dataset category id -> 1-based run category id (by name), for the run's categories."""
+    return {int(c["id"]): list(names).index(c["name"]) + 1 for c in dataset_categories if c["name"] in names}
+
+
+def frame_ground_truth(image_id: int, fr: dict[str, Any], lut: Mapping[int, int]) -> Any:
+    """The COCO ground truth (:class:`drpose.eval.coco.GtFrame`) of a :class:`drpose.data.FrameDataset`
+    item: masks (N, H, W) and run category ids of its instances whose category is in ``lut``
+    (distractors and other categories left out), in instance-table order."""
+    import numpy as np
+
+    from drpose.eval.coco import GtFrame
+
+    inst = fr["instances"]
+    keep = [j for j, c in enumerate(inst["category"].tolist()) if int(c) in lut]
+    mask = fr["mask"].numpy()
+    masks = mask[None] == inst["index"].numpy()[keep].astype(mask.dtype)[:, None, None]
+    ids = np.array([lut[int(inst["category"][j])] for j in keep], np.int64)
+    return GtFrame(image_id=int(image_id), height=mask.shape[0], width=mask.shape[1],
+                   file_name=f"{fr['shard']}#{fr['shard_frame']}", masks=masks, category_ids=ids)
 
 
 def score_masks(gt_frames: Sequence[Any], det_frames: Sequence[Any], names: list[str], out: Path,

@@ -59,8 +59,8 @@ from drpose.eval.protocol import METRIC_KEYS
 from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
 from drpose.utils.io import write_json_atomic, write_text_atomic
-from drpose.eval.coco import DetFrame, GtFrame
-from pipelines.scoring import run_evaluate, score_masks
+from drpose.eval.coco import DetFrame
+from pipelines.scoring import category_lut, frame_ground_truth, run_evaluate, score_masks
 from pipelines.runner import StageContext
 from pipelines.stages import StageError, data_dir
 
@@ -186,11 +186,7 @@ def evaluate_split(
     cats = estimator.categories
     predicted = str(masks) == "predicted"
     ds = FrameDataset(data_dir, load_nocs=oracle, load_color=predicted)
-    # dataset category id -> estimator category id (by name)
-    lut: dict[int, int] = {}
-    for c in ds.categories:
-        if c["name"] in cats:
-            lut[int(c["id"])] = cats.index(c["name"]) + 1
+    lut = category_lut(ds.categories, cats)  # dataset category id -> estimator category id
     det_dir = None if str(masks) in ("gt", "predicted") else Path(masks)
     if det_dir is not None and not det_dir.is_dir():
         raise DetectionError(f"{det_dir}: evaluate.masks is neither 'gt' nor a folder of detections")
@@ -211,21 +207,20 @@ def evaluate_split(
                 names = [ds.index.category_name(u) for u in unknown]
                 raise ValueError(f"{data_dir}: frame {fr['frame_index']} has categories {names} that the run's "
                                  f"priors ({cats}) do not cover")
+            gt_frame = frame_ground_truth(fr["frame_index"], fr, lut)  # every instance: all are in lut
             gt = {
-                "class_ids": np.array([lut[int(c)] for c in inst["category"].tolist()], np.int64),
+                "class_ids": gt_frame.category_ids,
                 "RTs": inst["sRT"].numpy(),
                 "scales": inst["size"].numpy(),
                 "handle": inst["handle_visible"].numpy(),
             }
-            gt_masks = (fr["mask"][None] == inst["index"][:, None, None].to(fr["mask"].dtype)).numpy() \
-                if len(gt["class_ids"]) else np.zeros((0, *fr["depth"].shape), bool)
+            gt_masks = gt_frame.masks
             if predicted:
                 t0 = time.perf_counter()
                 det = estimator.detect(fr["color"].numpy(), fr["depth"])
                 seg_seconds += time.perf_counter() - t0
                 dm, did, dsc = det.masks, det.class_ids, det.scores
-                coco_gt.append(GtFrame(int(fr["frame_index"]), *gt_masks.shape[1:], f"{fr['shard']}#{fr['shard_frame']}",
-                                       gt_masks, gt["class_ids"]))
+                coco_gt.append(gt_frame)
                 coco_det.append(DetFrame(int(fr["frame_index"]), dm, did, dsc))
             elif det_dir is None:
                 dm, did, dsc = gt_masks, gt["class_ids"], np.ones(len(gt["class_ids"]))

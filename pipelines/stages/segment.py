@@ -37,11 +37,11 @@ from drpose.models.segmentation import SegmentationConfig, SegmentationNet, pano
 from drpose.segmenter import SEGMENTATION_KIND, Segmenter
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
-from pipelines.scoring import score_masks
+from pipelines.scoring import category_lut, frame_ground_truth, score_masks
 from pipelines.stages import category_names, data_dir, evenly_spaced, model_config, write_stage_json
 from pipelines.stages.skeleton import Checkpoint, Trained, TrainingStage, Validation, run_training
 
-__all__ = ["run", "network_config", "segmenter_spec", "segmentation_terms", "gt_frame", "render_preview",
+__all__ = ["run", "network_config", "segmenter_spec", "segmentation_terms", "mask_report", "render_preview",
            "PREVIEW_FRAMES"]
 
 PREVIEW_FRAMES = 4
@@ -83,24 +83,6 @@ def _dataset(ctx: StageContext, split: str, train: bool) -> SegmentationDataset:
                                scale_jitter=tuple(sec.scale_jitter))
 
 
-def gt_frame(image_id: int, fr: dict[str, Any], lut: dict[int, int]) -> GtFrame:
-    """The COCO ground truth of a :class:`FrameDataset` item: masks of its run-category instances
-    (``lut``: dataset category id -> run category id), distractors and other categories left out."""
-    inst = fr["instances"]
-    keep = [j for j, c in enumerate(inst["category"].tolist()) if int(c) in lut]
-    mask = fr["mask"].numpy()
-    h, w = mask.shape
-    masks = np.stack([mask == int(inst["index"][j]) for j in keep]) if keep else np.zeros((0, h, w), bool)
-    ids = np.array([lut[int(inst["category"][j])] for j in keep], np.int64)
-    return GtFrame(image_id=image_id, height=h, width=w, file_name=f"{fr['shard']}#{fr['shard_frame']}",
-                   masks=masks, category_ids=ids)
-
-
-def category_lut(ds: FrameDataset, names: list[str]) -> dict[int, int]:
-    """Dataset category id -> 1-based run category id, by name."""
-    return {int(c["id"]): names.index(c["name"]) + 1 for c in ds.categories if c["name"] in names}
-
-
 def render_preview(frames: list[tuple[np.ndarray, GtFrame, DetFrame]], names: list[str]) -> np.ndarray:
     """Ground truth (left) beside detections (right) for each (colour, gt, detections) frame."""
     from drpose.viz import draw_masks, instance_colors, montage
@@ -127,12 +109,12 @@ def mask_report(segmenter: Segmenter, split_dir, names: list[str], out_dir, max_
 
     ds = FrameDataset(split_dir, load_color=True)
     try:
-        lut = category_lut(ds, names)
+        lut = category_lut(ds.categories, names)
         gts, dets, preview = [], [], []
         idx = evenly_spaced(len(ds), max_frames)
         for i in tqdm(idx, desc="segment val", unit="frame", disable=not progress, dynamic_ncols=True):
             fr = ds[i]
-            gt = gt_frame(int(fr["frame_index"]), fr, lut)
+            gt = frame_ground_truth(fr["frame_index"], fr, lut)
             d = segmenter(fr["color"].numpy(), fr["depth"].numpy())
             det = DetFrame(image_id=gt.image_id, masks=d.masks, category_ids=d.class_ids, scores=d.scores)
             gts.append(gt)
