@@ -1,7 +1,7 @@
 """Speed and memory of the DR-Pose networks and of end-to-end inference (random weights).
 
     .venv/bin/python benchmarks/bench_models.py [--presets small,paper] [--runs 5] [--threads 2]
-        [--device auto|cpu|cuda] [--batch 8] [--instances 4] [--write-readme]
+        [--device auto|cpu|cuda] [--batch 8] [--instances 4] [--baseline REV] [--write-readme]
 
 Per preset and network (prior, completion, deformation, registration):
 
@@ -24,6 +24,11 @@ deformation, registration, RANSAC). Inputs are synthetic point clouds of the ref
 sizes (1024 observed points, <= 6000 registration points, 1024-point priors), so the
 numbers are the cost of the architecture, not of trained weights.
 
+``--baseline REV`` also times the training steps of the same networks at git revision REV (a
+temporary ``git worktree``; each baseline measurement runs just before the one of this tree,
+in the same way), and adds a before/after table with the speed-up: figures from one machine
+in one run.
+
 Targets printed alongside: end-to-end <= 300 ms/instance on 2 CPU cores (small preset),
 <= 25 ms/instance on an H100 (paper preset). ``--write-readme`` puts the table between the
 ``<!-- bench:models -->`` and ``<!-- /bench:models -->`` markers of README.md.
@@ -31,14 +36,16 @@ Targets printed alongside: end-to-end <= 300 ms/instance on 2 CPU cores (small p
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -254,9 +261,13 @@ def _child(spec: dict[str, Any]) -> dict[str, Any]:
     return measure_end_to_end(spec["preset"], device, spec["instances"], spec["runs"], spec.get("full_points", 6000))
 
 
-def run_child(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
-    """Each measurement in a fresh interpreter: clean peak-RSS and no warm caches between them."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_child(spec: dict[str, Any], timeout: float, tree: Path = REPO) -> dict[str, Any]:
+    """Each measurement in a fresh interpreter: clean peak-RSS and no warm caches between them.
+    ``tree``: the checkout whose benchmark (and so whose ``drpose``) runs it."""
+    cmd = [sys.executable, str(tree / "benchmarks" / "bench_models.py"), "--child", json.dumps(spec)]
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -264,6 +275,34 @@ def run_child(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or ["failed"])[-1]}
     return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+@contextlib.contextmanager
+def revision_tree(rev: str) -> Iterator[Path]:
+    """A temporary detached ``git worktree`` of ``rev`` (removed afterwards)."""
+    with tempfile.TemporaryDirectory(prefix="bench-baseline-") as tmp:
+        tree = Path(tmp) / "tree"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), rev], check=True,
+                       capture_output=True, text=True)
+        try:
+            yield tree
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)],
+                           capture_output=True, text=True)
+
+
+def baseline_table(results: dict[str, Any]) -> str:
+    """Training samples/s at the baseline revision and in this tree, and the speed-up."""
+    rev = results["baseline"]
+    lines = ["", f"Training step against `{rev}` (the same machine, measured alternately in this run):", "",
+             f"| preset | network | `{rev}` samples/s | this tree samples/s | speed-up |", "|---|---|---:|---:|---:|"]
+    for preset, per in results["presets"].items():
+        for net, old in per.get("train_baseline", {}).items():
+            a, b = old.get("samples_per_s"), per["train"].get(net, {}).get("samples_per_s")
+            ratio = f"{b / a:.2f}x" if a and b else "n/a"
+            lines.append(f"| {preset} | {net} | {'n/a' if a is None else f'{a:.2f}'} | "
+                         f"{'n/a' if b is None else f'{b:.2f}'} | {ratio} |")
+    return "\n".join(lines)
 
 
 def table(results: dict[str, Any]) -> str:
@@ -288,6 +327,8 @@ def table(results: dict[str, Any]) -> str:
                          f"**{fmt(e2e.get('ms_per_instance'), '.1f')}** |")
             if split:
                 lines.append(f"| | stages (ms/instance) | | | | {split} |")
+    if results.get("baseline"):
+        lines.append(baseline_table(results))
     return "\n".join(lines)
 
 
@@ -304,26 +345,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
     ap.add_argument("--full-points", default="6000,2000",
                     help="registration point caps for the end-to-end rows (6000 = reference, 2000 = configs/small.yaml)")
+    ap.add_argument("--baseline", metavar="REV", help="also time the training steps at this git revision")
     ap.add_argument("--write-readme", action="store_true")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         print(json.dumps(_child(json.loads(args.child))))
         return 0
+    with contextlib.ExitStack() as stack:
+        baseline = stack.enter_context(revision_tree(args.baseline)) if args.baseline else None
+        return _measure(args, baseline)
+
+
+def _measure(args: argparse.Namespace, baseline: Path | None) -> int:
 
     device = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
     device = "cpu" if device == "auto" else device
     results: dict[str, Any] = {"machine": machine_line(), "device": device, "threads": args.threads,
-                               "runs": args.runs, "presets": {}}
+                               "runs": args.runs, "presets": {}, "baseline": args.baseline}
     for preset in [p for p in args.presets.split(",") if p]:
         slow = preset == "paper" and device == "cpu"
         runs = args.paper_cpu_runs if slow else args.runs
         batch = 1 if slow else args.batch
         per: dict[str, Any] = {"train": {}, "infer": {}}
+        if baseline is not None:
+            per["train_baseline"] = {}
         base = {"preset": preset, "device": device, "threads": args.threads}
         for net in [n for n in args.networks.split(",") if n]:
-            per["train"][net] = run_child({**base, "what": "train", "network": net, "batch": batch, "runs": runs},
-                                          args.timeout)
+            train = {**base, "what": "train", "network": net, "batch": batch, "runs": runs}
+            if baseline is not None:
+                per["train_baseline"][net] = run_child(train, args.timeout, baseline)
+            per["train"][net] = run_child(train, args.timeout)
             per["infer"][net] = run_child({**base, "what": "infer", "network": net, "instances": args.instances,
                                            "runs": runs}, args.timeout)
             print(f"[{preset}] {net}: train {per['train'][net]} | infer {per['infer'][net]}", file=sys.stderr)

@@ -45,6 +45,12 @@ segment:
   crop: [480, 640]
   train: {steps: 30000, batch_size: 16, checkpoint_every: 2000, val_every: 5000, num_workers: 6}
   val_max: 200
+  # the instance classifier: the `paper` preset (ResNet-18 layout) on 96x96 crops
+  classifier:
+    model: {preset: paper}
+    crop_size: 96
+    train: {steps: 20000, batch_size: 128, lr: 1.0e-3, checkpoint_every: 2000, val_every: 5000, num_workers: 6}
+    val_max: 2048
 
 completion:
   points: 1024

@@ -7,8 +7,9 @@
 * bowl, mug: thick-walled solids of revolution (outer wall, rim, inner wall), so the open
   cavity is part of one closed surface. The mug handle is a swept elliptical tube whose two
   ends are stitched into holes cut in the outer wall: body + handle is ONE closed manifold.
-* camera: a union of boxes (body, grip, flash hump) built on a shared grid, with a revolved
-  lens stitched into a hole in the front face: one closed manifold.
+* camera: a union of boxes (body, grip or control end, viewfinder hump or finder housing, top
+  controls, back screen) built on a shared grid, with a revolved lens stitched into a hole in the
+  front face: one closed manifold, with no 180-degree symmetry about the lens or the up axis.
 * laptop: the side profile (base + hinged lid, rounded corners) extruded along z: one manifold.
 
 Canonical NOCS frame (docs/datagen.md): right-handed, +y up, tight bbox diagonal 1. bottle/bowl/can/mug have
@@ -579,51 +580,105 @@ def _laptop(rng: np.random.Generator) -> tuple[Mesh, dict]:
     return (v, f), params
 
 
+def _grid_lines(boxes: np.ndarray, keep: tuple, step: float = 0.07) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """box_union grid planes: the boxes' faces plus cuts about every ``step``, for rendering.
+
+    boxes (B,2,3). keep: per axis None or an interval (lo, hi) whose ends become planes and whose
+    inside stays uncut (the lens cell, one face). Returns three sorted (L,) arrays.
+    """
+    lines = []
+    for ax in range(3):
+        g = np.unique(np.concatenate([boxes[:, :, ax].ravel(), keep[ax] if keep[ax] is not None else []]))
+        extra = []
+        for a, b in zip(g[:-1], g[1:]):
+            if keep[ax] is not None and np.isclose(a, keep[ax][0]) and np.isclose(b, keep[ax][1]):
+                continue
+            extra += list(np.linspace(a, b, int(np.ceil((b - a) / step)) + 1))
+        lines.append(np.unique(np.concatenate([g, extra])))
+    return tuple(lines)
+
+
+def _merge_close(boxes: np.ndarray, anchors: tuple, tol: float) -> np.ndarray:
+    """boxes (B,2,3) with, per axis, coordinates closer than ``tol`` merged into one.
+
+    Independently drawn part edges that nearly coincide would leave sliver faces between their
+    grid planes. anchors: per axis (K,) coordinates kept exactly (body faces, lens cell); a run
+    of close coordinates takes its anchor's value, else its lowest.
+    """
+    out = boxes.copy()
+    for ax in range(3):
+        c = np.unique(np.concatenate([boxes[:, :, ax].ravel(), anchors[ax]]))
+        run = np.concatenate([[0], np.cumsum(np.diff(c) >= tol)])  # (C,) run id of each coordinate
+        rep = c[np.searchsorted(run, np.arange(run[-1] + 1))]  # lowest of each run
+        for a in anchors[ax]:
+            rep[run[np.searchsorted(c, a)]] = a
+        out[:, :, ax] = rep[run[np.searchsorted(c, boxes[:, :, ax])]]
+    return out
+
+
 def _camera(rng: np.random.Generator) -> tuple[Mesh, dict]:
-    """Camera, body width 1 along z: body box, optional grip (+z end) and flash hump, lens to +x."""
-    H = rng.uniform(0.5, 0.72)  # body height (y)
-    D = rng.uniform(0.24, 0.42)  # body depth (x)
-    lens_r = H * rng.uniform(0.24, 0.38)
-    lens_len = rng.uniform(0.15, 0.45)
+    """Camera, body width 1 along z, lens to +x; the user's right hand (grip, controls) at +z.
+
+    Body box; lens below the middle, toward -z; at the +z end a front grip (70 %) or a flat
+    control end; on top a viewfinder hump over the lens (60 %) or a finder/flash housing over
+    the -z end, plus a shutter button and a dial at the +z end; a raised screen on the back.
+    As on real cameras these parts break the 180-degree turns about the lens axis (top/bottom,
+    grip side) and the up axis (front/back): tests/test_procedural.py bounds the Chamfer
+    distance of each camera to its turned self from below.
+    """
+    H = rng.uniform(0.34, 0.62)  # body height (y)
+    D = rng.uniform(0.17, 0.37)  # body depth (x)
+    lens_r = H * rng.uniform(0.28, 0.4)
+    lens_len = rng.uniform(0.22, 0.5)
     ring_k = rng.uniform(0.92, 1.12)  # front ring radius / barrel radius
     has_grip = bool(rng.uniform() < 0.7)
     grip_w = rng.uniform(0.14, 0.24)
-    grip_d = lens_len * rng.uniform(0.3, 0.65)
+    grip_d = lens_len * rng.uniform(0.5, 0.8)
     has_hump = bool(rng.uniform() < 0.6)
-    hump_h = H * rng.uniform(0.12, 0.28)
-    hump_d = D * rng.uniform(0.45, 0.9)
+    hump_h = H * rng.uniform(0.3, 0.52)
+    hump_d = D * rng.uniform(0.45, 0.75)
     hump_k = rng.uniform(1.0, 1.3)
-    y_off = rng.uniform(-0.06, 0.02)
-    z_off = rng.uniform(-0.12, 0.04)
+    y_off = rng.uniform(-0.1, -0.02)  # lens centre below the body's middle
+    z_off = rng.uniform(-0.16, -0.04)  # lens centre from the middle of the body left of the +z end
+    end_w = rng.uniform(0.14, 0.22)  # width of the +z control end without a grip
+    btn, btn_h = rng.uniform(0.05, 0.08), rng.uniform(0.03, 0.05)  # shutter button side, height
+    dial, dial_h, dial_u = rng.uniform(0.09, 0.15), rng.uniform(0.03, 0.06), rng.uniform()
+    fw, fh, fd = rng.uniform(0.18, 0.34), H * rng.uniform(0.3, 0.46), D * rng.uniform(0.5, 0.8)  # finder housing
+    scr_t = rng.uniform(0.012, 0.025)  # screen thickness
+    scr_m = rng.uniform(0.04, 0.1, size=4)  # screen margins: bottom, top, -z side, toward the +z end
 
+    cw = grip_w if has_grip else end_w  # the +z end: grip or control deck, lens and hump stay clear
     m = 0.12 * lens_r + 0.01  # clearance between the lens and the edges of its front-face cell
     sq = lens_r + m
     yc = float(np.clip(y_off, -H / 2 + sq, H / 2 - sq))
-    z_hi = 0.5 - (grip_w if has_grip else 0.0) - max(ring_k * lens_r, sq) - 0.02
-    zc = float(np.clip(z_off, -0.5 + sq, z_hi))
+    z_end = 0.5 - cw - 0.02  # lens cell, hump and finder end here, clear of the +z end
+    zc = float(np.clip(-0.5 * cw + z_off, -0.5 + sq, z_end - sq))
+    hw = min(hump_k * sq, 0.5 + zc, z_end - zc)  # >= sq: the hump's sides never cut the lens cell
+    top = H / 2
     boxes = [[[-D / 2, -H / 2, -0.5], [D / 2, H / 2, 0.5]]]
     if has_grip:
         boxes.append([[D / 2, -H / 2, 0.5 - grip_w], [D / 2 + grip_d, H / 2, 0.5]])
-    hw = min(hump_k * sq, 0.5 - abs(zc))
     if has_hump:
-        boxes.append([[D / 2 - hump_d, H / 2, zc - hw], [D / 2, H / 2 + hump_h, zc + hw]])
-    boxes = np.asarray(boxes)
-    # finer grid for rendering, except across the lens cell, which must stay one face
-    lines = []
-    for ax in range(3):
-        g = np.unique(boxes[:, :, ax].ravel())
-        if ax == 1:
-            g = np.unique(np.concatenate([g, [yc - sq, yc + sq]]))
-        if ax == 2:
-            g = np.unique(np.concatenate([g, [zc - sq, zc + sq]]))
-        extra = []
-        for a, b in zip(g[:-1], g[1:]):
-            protected = (ax == 1 and np.isclose(a, yc - sq) and np.isclose(b, yc + sq)) or (
-                ax == 2 and np.isclose(a, zc - sq) and np.isclose(b, zc + sq))
-            if not protected:
-                extra += list(np.linspace(a, b, int(np.ceil((b - a) / 0.07)) + 1))
-        lines.append(np.unique(np.concatenate([g, extra])))
-    bv, bq = box_union(boxes, tuple(lines))
+        boxes.append([[D / 2 - hump_d, top, zc - hw], [D / 2, top + hump_h, zc + hw]])
+    else:  # viewfinder/flash housing on the -z end of the top (rangefinder, compact)
+        fz1 = -0.5 + fw if -0.5 + fw <= zc - sq else max(-0.5 + fw, zc + sq)  # beside or over the lens cell
+        boxes.append([[D / 2 - fd, top, -0.5], [D / 2, top + fh, fz1]])
+    # top controls on the +z end, clear of the lens cell and hump (z >= z_end), off the front edge
+    xb = D / 2 - 0.015
+    zb = 0.5 - 0.5 * cw
+    boxes.append([[xb - btn, top, zb - btn / 2], [xb, top + btn_h, zb + btn / 2]])
+    # dial behind it; gaps >= 0.015 (> the merge tolerance) keep parts from touching edge to edge
+    dz0 = z_end + 0.015 + dial_u * max(0.49 - dial - z_end - 0.015, 0.0)
+    dx1 = min(-D / 2 + 0.015 + dial, xb - btn - 0.02)
+    boxes.append([[-D / 2 + 0.015, top, dz0], [dx1, top + dial_h, min(dz0 + dial, 0.49)]])
+    # raised screen on the back, spanning at least the lens cell's rows and columns (every grid
+    # plane cuts the whole surface, so its edges must not fall inside that cell)
+    sy0, sy1 = min(-H / 2 + scr_m[0] * H, yc - sq), max(H / 2 - scr_m[1] * H, yc + sq)
+    sz0, sz1 = min(-0.5 + scr_m[2], zc - sq), max(z_end - scr_m[3], zc + sq)
+    boxes.append([[-D / 2 - scr_t, sy0, sz0], [-D / 2, sy1, sz1]])
+    anchors = ([-D / 2, D / 2], [-H / 2, H / 2, yc - sq, yc + sq], [-0.5, 0.5, zc - sq, zc + sq])
+    boxes = _merge_close(np.asarray(boxes), anchors, 0.008)
+    bv, bq = box_union(boxes, _grid_lines(boxes, (None, (yc - sq, yc + sq), (zc - sq, zc + sq))))
     qv = bv[bq]  # (Q,4,3)
     front = np.all(np.isclose(qv[:, :, 0], D / 2), axis=1)
     on_square = np.isclose(np.abs(qv[:, :, 1] - yc), sq) & np.isclose(np.abs(qv[:, :, 2] - zc), sq)
@@ -652,7 +707,10 @@ def _camera(rng: np.random.Generator) -> tuple[Mesh, dict]:
     params = dict(body_height=H, body_depth=D, lens_radius=lens_r, lens_length=lens_len, lens_ring=ring_k,
                   lens_y=yc, lens_z=zc, grip=has_grip, grip_width=grip_w if has_grip else 0.0,
                   grip_depth=grip_d if has_grip else 0.0, hump=has_hump, hump_height=hump_h if has_hump else 0.0,
-                  hump_depth=hump_d if has_hump else 0.0, hump_half_width=hw if has_hump else 0.0)
+                  hump_depth=hump_d if has_hump else 0.0, hump_half_width=hw if has_hump else 0.0,
+                  control_end_width=cw, shutter_size=btn, dial_size=dial,
+                  finder_width=0.0 if has_hump else fz1 + 0.5, finder_height=0.0 if has_hump else fh,
+                  screen_height=sy1 - sy0, screen_width=sz1 - sz0, screen_thickness=scr_t)
     return _compact(allv, faces), params
 
 

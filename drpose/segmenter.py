@@ -9,6 +9,11 @@ are dropped; a pixel belongs to at most one mask.
 A frame of another size than the training frames is resized to the training frames' scale
 (``scale`` x training width / frame width) with a warning, since the network saw objects at
 that pixel size; a frame of another aspect ratio is an error naming both sizes.
+
+With the stage's instance classifier (``classifier.pt`` beside ``model.pt``;
+:class:`drpose.models.segmentation.CropClassifier`, docs/networks.md, "Instance classifier")
+the network only proposes class-agnostic instances and the classifier names each one from a
+crop of the frame at its own resolution (see :meth:`Segmenter.classify`).
 """
 from __future__ import annotations
 
@@ -22,16 +27,25 @@ import torch
 from drpose.inference import SegmenterSpec
 from drpose.models import MODEL_REGISTRY
 from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
-from drpose.models.segmentation import Detections, SegmentationNet, detect
+from drpose.models.segmentation import CropClassifier, Detections, SegmentationNet, detect, frame_height, instance_crops
 
-__all__ = ["Segmenter", "SegmenterInputError", "SEGMENTATION_KIND"]
+__all__ = ["Segmenter", "SegmenterInputError", "SEGMENTATION_KIND", "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
 
 SEGMENTATION_KIND = "segmentation"
+CLASSIFIER_KIND = "crop_classifier"
+CLASSIFIER_FILE = "classifier.pt"  # beside the segmentation net's model.pt
 _ASPECT_TOLERANCE = 0.02  # relative difference of W/H tolerated as "the same aspect ratio"
 
 
 class SegmenterInputError(ValueError):
     """A frame the segmenter cannot take (size, dtype, no depth for a depth net); names what is wrong."""
+
+
+def _check_categories(path: str | Path, ckpt: dict[str, Any], categories: Sequence[str]) -> None:
+    trained = list(ckpt["extra"].get("categories", []))
+    if trained != list(categories):
+        raise CheckpointError(f"{path}: trained for categories {trained}, but the run's are {list(categories)} "
+                              "(a stale segment stage: re-run it)")
 
 
 class Segmenter:
@@ -41,14 +55,21 @@ class Segmenter:
         net: the segmentation network (its config's ``num_categories`` = len(categories)).
         categories: names; class id k (1-based) is ``categories[k-1]``.
         spec: training frame size, resize factor and score threshold.
+        classifier: optional per-instance classifier (``num_categories`` = len(categories));
+            with it, every frame needs colour and depth.
     """
 
-    def __init__(self, net: SegmentationNet, categories: Sequence[str], spec: SegmenterSpec):
+    def __init__(self, net: SegmentationNet, categories: Sequence[str], spec: SegmenterSpec,
+                 classifier: CropClassifier | None = None):
         self.net = net.eval()
         self.categories = [str(c) for c in categories]
         if net.config.num_categories != len(self.categories):
             raise SegmenterInputError(f"the segmentation net has {net.config.num_categories} categories, "
                                       f"the run {len(self.categories)} ({self.categories})")
+        if classifier is not None and classifier.config.num_categories != len(self.categories):
+            raise SegmenterInputError(f"the instance classifier has {classifier.config.num_categories} categories, "
+                                      f"the run {len(self.categories)} ({self.categories})")
+        self.classifier = None if classifier is None else classifier.eval()
         self.spec = spec
         self.inputs = net.config.inputs
         self._warned: set[tuple[int, int]] = set()
@@ -56,13 +77,16 @@ class Segmenter:
     @classmethod
     def from_checkpoint(cls, path: str | Path, categories: Sequence[str], spec: SegmenterSpec,
                         device: str | torch.device = "cpu") -> Segmenter:
-        """Load ``segment/model.pt``; its recorded categories must be ``categories``."""
+        """Load ``segment/model.pt`` and, when it exists, ``classifier.pt`` beside it; the
+        recorded categories of each must be ``categories``."""
         net, ckpt = build_from_checkpoint(path, MODEL_REGISTRY, device, kind=SEGMENTATION_KIND)
-        trained = list(ckpt["extra"].get("categories", []))
-        if trained != list(categories):
-            raise CheckpointError(f"{path}: trained for categories {trained}, but the run's are {list(categories)} "
-                                  "(a stale segment stage: re-run it)")
-        return cls(net, categories, spec)
+        _check_categories(path, ckpt, categories)
+        classifier = None
+        clf_path = Path(path).parent / CLASSIFIER_FILE
+        if clf_path.exists():  # runs from before the classifier have none: the net names the instances
+            classifier, cckpt = build_from_checkpoint(clf_path, MODEL_REGISTRY, device, kind=CLASSIFIER_KIND)
+            _check_categories(clf_path, cckpt, categories)
+        return cls(net, categories, spec, classifier)
 
     def frame_scale(self, height: int, width: int) -> float:
         """Resize factor for a (height, width) frame: ``spec.scale`` for the training size, else the
@@ -92,13 +116,59 @@ class Segmenter:
                 # an RGB-D net sees an all-hole frame: its hole channel says so; run on the colour
         if self.inputs != "depth" and color is None:
             raise SegmenterInputError(f"the segmenter reads colour (inputs '{self.inputs}'), none was given")
+        if self.classifier is not None and (color is None or depth is None):
+            raise SegmenterInputError("the segmenter's instance classifier reads colour and depth, "
+                                      f"{'colour' if color is None else 'depth'} was not given")
         shape = np.asarray(depth).shape if depth is not None else np.asarray(color).shape[:2]
         if len(shape) < 2:
             raise SegmenterInputError(f"depth must be (H, W), got shape {tuple(shape)}")
         kw = {"score_threshold": self.spec.score_threshold, **postprocess}
         try:
-            return detect(self.net, color, depth, scale=self.frame_scale(int(shape[0]), int(shape[1])), **kw)
+            scale = self.frame_scale(int(shape[0]), int(shape[1]))
+            if self.classifier is None:
+                return detect(self.net, color, depth, scale=scale, **kw)
+            # class-agnostic proposals: their score bounds the final one, so the same threshold
+            # drops nothing the classifier could keep
+            det = detect(self.net, color, depth, scale=scale, agnostic=True, **kw)
+            return self.classify(det, color, depth, score_threshold=kw["score_threshold"])
         except (TypeError, ValueError) as e:
             if isinstance(e, SegmenterInputError):
                 raise
             raise SegmenterInputError(str(e)) from None
+
+    def classify(self, det: Detections, color: Any, depth: Any, *, score_threshold: float = 0.0) -> Detections:
+        """Name the instances of ``det`` with the classifier (R-CNN's per-region classifier).
+
+        color (H, W, 3) uint8 and depth (H, W) float metres are the frame at the resolution of
+        ``det.masks``. Each mask's crop (:func:`instance_crops`, with the classifier's crop size,
+        margin and channels) is classified; class = argmax, score = the detection's score x the
+        classifier's probability of that class (both must hold: a well-separated instance and a
+        confident name). Detections under ``score_threshold`` are dropped, the rest sorted by
+        score (masks stay disjoint: none is changed). Without a classifier ``det`` is returned.
+        """
+        if self.classifier is None or len(det) == 0:
+            return det
+        c = self.classifier.config
+        col = torch.from_numpy(np.array(color)).permute(2, 0, 1)  # a copy: the frame may be read-only
+        dep = torch.from_numpy(np.array(depth, dtype=np.float32))
+        if col.dtype != torch.uint8 or tuple(col.shape[1:]) != tuple(det.masks.shape[1:]) or \
+                tuple(dep.shape) != tuple(det.masks.shape[1:]):
+            raise SegmenterInputError(f"color {tuple(np.shape(color))} (uint8) and depth {tuple(dep.shape)} must be "
+                                      f"the frame of the masks, {tuple(det.masks.shape[1:])}")
+        height = frame_height(dep) if c.use_height else None
+        crops = instance_crops(col, dep, torch.from_numpy(det.masks), c.crop_size, margin=c.margin, height=height,
+                               depth_scale=c.depth_scale, height_scale=c.height_scale)
+        device = next(self.classifier.parameters()).device
+        was = self.classifier.training
+        self.classifier.eval()
+        try:
+            with torch.inference_mode():
+                prob = self.classifier(crops.to(device)).float().softmax(dim=1).cpu().double().numpy()
+        finally:
+            self.classifier.train(was)
+        label = prob.argmax(axis=1)
+        scores = det.scores * prob[np.arange(len(label)), label]
+        keep = np.flatnonzero(scores >= score_threshold)
+        keep = keep[np.argsort(-scores[keep], kind="stable")]
+        return Detections(masks=det.masks[keep], class_ids=(label[keep] + 1).astype(np.int64),
+                          scores=scores[keep].astype(np.float64))

@@ -22,6 +22,8 @@ __all__ = [
     "TrainConfig",
     "ModelSpec",
     "PriorStage",
+    "SegmentClassifier",
+    "SegmentStage",
     "CompletionStage",
     "DeformationStage",
     "RegistrationStage",
@@ -151,10 +153,38 @@ class PriorStage(_TrainStage):
     points: int = Field(1024, ge=16)  # points per prior shape
 
 
+class SegmentClassifier(StrictModel):
+    """``segment.classifier``: the per-instance category classifier on full-resolution crops
+    (docs/networks.md, Segmentation, "Instance classifier"), trained after the segmentation net
+    on the ground-truth instances of ``segment.split`` (validated on ``segment.val_split``).
+    Adam 1e-3 with the poly decay, as the segmentation net; the recipe is ours. A ``train:``
+    mapping merges key by key over it, as for the stages."""
+
+    @field_validator("train", mode="before")
+    @classmethod
+    def _merge_train(cls, v: Any) -> Any:
+        if isinstance(v, dict):
+            return {**cls.model_fields["train"].default_factory().model_dump(), **v}
+        return v
+
+    enabled: bool = True  # false: no classifier.pt; the segmenter's own semantic head names the instances
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    train: TrainConfig = _train(steps=3000, batch_size=64, lr=1e-3, optimizer="adam",
+                                schedule={"kind": "poly", "power": 0.9})
+    crop_size: int = Field(64, ge=16)  # crops are crop_size x crop_size
+    margin: float = Field(0.15, ge=0.0, le=1.0)  # box side = longer bbox side x (1 + 2 margin)
+    min_pixels: int = Field(32, ge=1)  # instances with fewer mask pixels with depth are skipped
+    val_max: int = Field(1024, ge=1)  # validation crops (evenly spaced over the val split's instances)
+    # memory (MB, per process) for the decoded crop windows: with train.num_workers 0 an epoch
+    # after the first reads no shard (~4x faster on 2 cores); changes no value
+    cache_mb: int = Field(0, ge=0)
+
+
 class SegmentStage(_TrainStage):
     """Instance segmentation from RGB-D (docs/networks.md, Segmentation): Panoptic-DeepLab's
     bottom-up heads trained on the rendered frames. Adam 1e-3 with the poly decay
-    (power 0.9) that Panoptic-DeepLab uses; the step count is ours."""
+    (power 0.9) that Panoptic-DeepLab uses; the step count is ours. Then the per-instance
+    classifier (``classifier``) that names the detected instances."""
 
     train: TrainConfig = _train(
         steps=20000, batch_size=8, lr=1e-3, optimizer="adam", schedule={"kind": "poly", "power": 0.9},
@@ -171,6 +201,7 @@ class SegmentStage(_TrainStage):
     # cross-entropy over the hardest fraction of pixels (Panoptic-DeepLab: 0.2); 1 = every pixel
     hard_pixel_fraction: float = Field(0.2, gt=0.0, le=1.0)
     val_max: int = Field(64, ge=1)  # validation frames
+    classifier: SegmentClassifier = Field(default_factory=SegmentClassifier)
 
     @field_validator("crop")
     @classmethod

@@ -15,6 +15,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 sys.path.insert(0, str(Path(__file__).parent))
@@ -83,8 +84,16 @@ def check_sample_geometry(s: dict, tol: float = 2e-3) -> None:
     c, D = s["norm_center"].double(), s["norm_scale"].double()
     assert torch.allclose(c, P.mean(0), atol=1e-6)
     assert ((P - c) / D).norm(dim=1).max() == pytest.approx(0.5, abs=1e-5)
-    posed = s["s"].double() * s["model_points"].double() @ s["R"].double().T + s["t"].double()
-    assert torch.allclose(s["complete_points"].double(), (posed - c) / D, atol=1e-5)
+    # the complete shape in the sample's (canonical) object frame: the model points themselves,
+    # or for a canonicalised symmetric instance the model turned about its y axis (the shape
+    # target is never turned, the pose is)
+    X = ((s["complete_points"].double() * D + c - s["t"].double()) / s["s"].double()) @ s["R"].double()
+    model = s["model_points"].double()
+    if bool(s["symmetric"]):
+        assert torch.allclose(X[:, 1], model[:, 1], atol=1e-5)
+        assert torch.allclose(X[:, [0, 2]].norm(dim=1), model[:, [0, 2]].norm(dim=1), atol=1e-5)
+    else:
+        assert torch.allclose(X, model, atol=1e-5)
     sRT = s["sRT"].double()
     assert torch.allclose(sRT[:3, :3], s["s"].double() * s["R"].double(), atol=1e-6)
     assert torch.allclose(sRT[:3, 3], s["t"].double()) and sRT[3].tolist() == [0, 0, 0, 1]
@@ -106,7 +115,7 @@ def test_samples_backproject_to_the_posed_nocs(fixture_ds):
         assert bool(s["handle_visible"]) == row["handle_visible"]
         assert s["full_points"].shape[0] == min(row["visible_pixels"], 6000)
         name = ds.categories[int(s["category"])]
-        assert bool(s["symmetric"]) == (name == "can" or (name == "mug" and not row["handle_visible"]))
+        assert bool(s["symmetric"]) == (name == "can")  # mugs keep true NOCS, handle or not (SGPA)
 
 
 def test_category_selection_and_min_points(fixture_ds):
@@ -332,8 +341,41 @@ def test_canonical_yaw_map_removes_the_yaw(tilt, yaw):
 def test_canonical_yaw_map_rejects_bad_shapes_and_degenerate_input():
     with pytest.raises(ValueError, match=r"\(3, 3\)"):
         canonical_yaw_map(np.eye(2))
-    flip = np.diag([1.0, -1.0, -1.0])  # upside down: every yaw gives the same xz trace
-    assert np.allclose(canonical_yaw_map(flip), np.eye(3))
+    side = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera x along the symmetry axis
+    assert np.allclose(canonical_yaw_map(side), np.eye(3))
+
+
+def _rotvec(v: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(v).as_matrix()
+
+
+def _tabletop_pose(rng: np.random.Generator, tilt_deg: float = 8.0) -> np.ndarray:
+    """(3,3) object -> camera rotation of an upright object seen from 15-75 deg elevation (camera
+    y down, z forward), tilted by at most ``tilt_deg`` about a random horizontal axis, any yaw."""
+    elev = rng.uniform(np.radians(15), np.radians(75))
+    az, tilt = rng.uniform(0, 2 * np.pi), rng.uniform(0, np.radians(tilt_deg))
+    lean = _rotvec(tilt * np.array([np.cos(az), 0.0, np.sin(az)]))
+    return np.diag([1.0, -1.0, -1.0]) @ _rx(elev) @ lean @ _ry(rng.uniform(0, 2 * np.pi))
+
+
+def test_canonical_yaw_is_well_conditioned_for_tilted_objects():
+    """The canonical x axis stays near the camera's x axis and moves no more than the pose does.
+    SGPA's rule (maximal R'00 + R'22) fails both on these poses: its yaw term weighs about
+    1 - cos(elevation), so the canonical x axis strays by up to 60 deg and a 2 deg pose change
+    moves the canonical pose by up to 25 deg (docs/status.md)."""
+    rng = np.random.default_rng(0)
+    worst_dev = worst_move = 0.0
+    for _ in range(2000):
+        R = _tabletop_pose(rng)
+        Rc = R @ canonical_yaw_map(R)
+        worst_dev = max(worst_dev, np.degrees(np.arccos(np.clip(Rc[0, 0], -1, 1))))
+        axis = rng.normal(size=3)
+        P = _rotvec(axis / np.linalg.norm(axis) * np.radians(2.0))
+        Rp = P @ R
+        D = (Rp @ canonical_yaw_map(Rp)).T @ (P @ Rc)  # canonical(P R) against P canonical(R)
+        worst_move = max(worst_move, np.degrees(np.arccos(np.clip((np.trace(D) - 1) / 2, -1, 1))))
+    assert worst_dev < 9.0  # the tilt (8 deg) plus the elevation's small share
+    assert worst_move < 2.5  # a 2 deg change of the pose, not several times it
 
 
 def test_symmetric_instances_are_canonicalised(fixture_ds):
@@ -353,4 +395,23 @@ def test_symmetric_instances_are_canonicalised(fixture_ds):
             assert torch.allclose(a["nocs"][:, [0, 2]].norm(dim=1), b["nocs"][:, [0, 2]].norm(dim=1), atol=1e-5)
         else:
             assert torch.equal(a["nocs"], b["nocs"]) and torch.equal(a["R"], b["R"])
+        # the shape targets never turn: they stay in the category prior's frame
+        assert torch.equal(a["model_points"], b["model_points"])
+        assert torch.equal(a["complete_points"], b["complete_points"])
     assert seen > 0
+
+
+def test_mugs_with_a_hidden_handle_keep_their_true_nocs(fixture_ds):
+    """SGPA canonicalises bottle, bowl and can only: a mug's NOCS target is its true NOCS
+    whether its handle is visible or not (the evaluation still scores hidden-handle mugs as
+    symmetric)."""
+    root, _ = fixture_ds
+    on, off = InstanceDataset([root], categories=["mug"]), InstanceDataset([root], categories=["mug"],
+                                                                            canonical_symmetry=False)
+    hidden = 0
+    for i in range(len(on)):
+        a, b = on[i], off[i]
+        hidden += not bool(a["handle_visible"])
+        assert not bool(a["symmetric"])
+        assert torch.equal(a["nocs"], b["nocs"]) and torch.equal(a["R"], b["R"])
+    assert hidden > 0, "the fixture needs a mug with a hidden handle"

@@ -50,6 +50,8 @@ def test_presets_and_strictness():
                                      instance_encoder={"norm": "batch"})
     assert small.num_categories == 3 and small.prior_encoder.norm == "batch"
     assert small.prior_encoder.sa_npoints == (128, 64, 32, 16)  # nested override merged, not replaced
+    # 4x fewer centres than the paper's, twice its radii (docs/networks.md)
+    assert small.prior_encoder.sa_radii == tuple(tuple(2 * r for r in lv) for lv in paper.prior_encoder.sa_radii)
     with pytest.raises(ConfigError, match="unknown key"):
         DeformationConfig.preset("small", hidden=3)
     with pytest.raises(ConfigError, match="unknown preset"):

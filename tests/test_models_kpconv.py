@@ -65,18 +65,29 @@ def test_kernel_points_bad_input():
 def test_instance_norm_per_cloud_and_stacked():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(50, 4, generator=g) * 3 + 2
-    clouds = torch.repeat_interleave(torch.arange(2), torch.tensor([20, 30]))
-    y = instance_norm(x, clouds, 2, "cloud")
+    lengths = torch.tensor([20, 30])
+    clouds = torch.repeat_interleave(torch.arange(2), lengths)
+    y = instance_norm(x, lengths, "cloud")
     for c in range(2):
         yc = y[clouds == c]
         assert torch.allclose(yc.mean(0), torch.zeros(4), atol=1e-5)
         assert torch.allclose(yc.var(0, unbiased=False), torch.ones(4), atol=1e-3)
-    # A cloud's result does not depend on the other cloud.
-    assert torch.allclose(y[:20], instance_norm(x[:20], clouds[:20], 1, "cloud"), atol=1e-6)
+    # A cloud's result does not depend on the other cloud, nor on how its lengths are given.
+    assert torch.allclose(y[:20], instance_norm(x[:20], [20], "cloud"), atol=1e-6)
+    assert torch.equal(instance_norm(x, [20, 0, 30], "cloud"), y)  # an empty cloud is allowed
     ref = torch.nn.functional.instance_norm(x.T[None]).squeeze(0).T
-    assert torch.allclose(instance_norm(x, clouds, 2, "stacked"), ref, atol=1e-5)
+    assert torch.allclose(instance_norm(x, lengths, "stacked"), ref, atol=1e-5)
+    # the reference layer per cloud (torch's InstanceNorm1d), gradients included
+    xr = x.clone().requires_grad_(True)
+    xs = x.clone().requires_grad_(True)
+    (instance_norm(xr, lengths, "cloud") * torch.arange(4.0)).sum().backward()
+    per = [torch.nn.functional.instance_norm(s.T[None]).squeeze(0).T for s in xs.split([20, 30])]
+    (torch.cat(per) * torch.arange(4.0)).sum().backward()
+    assert torch.allclose(xr.grad, xs.grad, atol=1e-5)
     with pytest.raises(ValueError, match="norm mode"):
-        instance_norm(x, clouds, 2, "batch")  # type: ignore[arg-type]
+        instance_norm(x, lengths, "batch")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="sum"):
+        instance_norm(x, [20, 20], "cloud")
 
 
 # ---------------------------------------------------------------- KPConv layer

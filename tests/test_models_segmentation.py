@@ -66,10 +66,10 @@ def tiny_net(**kw) -> SegmentationNet:
 
 def test_presets_and_strictness():
     paper = SegmentationConfig.preset("paper")
-    assert paper == SegmentationConfig()
+    assert paper == SegmentationConfig(height_channel=True)  # the defaults keep older checkpoints loading
     assert paper.dual_decoder and paper.encoder_widths == (64, 128, 256, 512) and paper.input_multiple == 32
     small = SegmentationConfig.preset("small", num_categories=3, inputs="depth")
-    assert small.num_categories == 3 and small.in_channels == 2 and small.dual_decoder
+    assert small.num_categories == 3 and small.in_channels == 3 and small.dual_decoder  # depth, hole, height
     assert small.input_multiple == 16 and small.output_stride == 4
     assert small.postprocess_defaults()["nms_kernel"] == 7
     for name in ("paper", "small"):
@@ -103,7 +103,7 @@ def test_config_rejects_bad_values(bad, match):
 # ----------------------------------------------------------------------------- forward
 
 
-@pytest.mark.parametrize("inputs, channels", [("rgbd", 5), ("rgb", 3), ("depth", 2)])
+@pytest.mark.parametrize("inputs, channels", [("rgbd", 6), ("rgb", 3), ("depth", 3)])  # + height but rgb
 @pytest.mark.parametrize("size", [(24, 32), (23, 37), (1, 5)])
 def test_forward_shapes_all_inputs_and_odd_sizes(inputs, channels, size):
     net = tiny_net(inputs=inputs)

@@ -46,31 +46,62 @@ def test_cap_subset_and_resampling():
     obs = observed_points(depth, mask, K, np.random.default_rng(1), cap=100, n_points=40)
     assert obs.num_valid == n > 100 and obs.full.shape == (100, 3) and obs.pixels.shape == (100, 2)
     assert obs.full.dtype == torch.float64 and obs.pixels.dtype == obs.pick.dtype == torch.long
-    # the kept pixels: a row-major subset of the valid ones, with their back-projected points
+    # the kept pixels: distinct valid ones in random (not row-major) order, with their points
     flat = obs.pixels[:, 0] * depth.shape[1] + obs.pixels[:, 1]
-    assert bool((flat[1:] > flat[:-1]).all())
+    assert len(set(flat.tolist())) == 100 and not bool((flat[1:] > flat[:-1]).all())
     rows = torch.tensor([int(torch.nonzero((all_pix == p).all(1))) for p in obs.pixels])
     assert torch.equal(obs.full, all_pts[rows])
-    # draws: the cap subset, then the resampling, from the caller's generator in that order
+    # draws: the permutation, then the resampling, from the caller's generator in that order
     rng = np.random.default_rng(1)
-    keep = np.sort(rng.choice(n, size=100, replace=False))
+    keep = rng.permutation(n)[:100]
     assert torch.equal(obs.pixels, all_pix[keep])
     assert torch.equal(obs.pick, torch.from_numpy(resample_indices(100, 40, rng)))
     pick = obs.pick.tolist()
     assert len(pick) == len(set(pick)) == 40 and pick == sorted(pick)
 
 
-def test_wrap_padding_no_cap_and_no_draws():
+def test_wrap_padding_no_cap_and_one_draw():
     depth, mask = frame()
+    all_pts, _ = backproject(depth, K, mask)
     rng = np.random.default_rng(2)
-    before = state(rng)
     obs = observed_points(depth, mask, K, rng, cap=10_000, n_points=2000)
     n = obs.num_valid
-    assert state(rng) == before  # nothing to draw: every pixel kept, and wrap padding is fixed
-    assert torch.equal(obs.full, backproject(depth, K, mask)[0])
+    # every pixel kept, permuted; the wrap padding is fixed, so the permutation is the only draw
+    perm = np.random.default_rng(2).permutation(n)
+    assert torch.equal(obs.full, all_pts[perm])
     assert obs.pick.tolist() == [j % n for j in range(2000)]
-    skip = observed_points(depth, mask, K, rng, cap=n, n_points=None)
-    assert state(rng) == before and skip.pick.numel() == 0 and torch.equal(skip.full, obs.full)
+    after = state(rng)
+    skip = observed_points(depth, mask, K, np.random.default_rng(2), cap=n, n_points=None)
+    assert skip.pick.numel() == 0 and torch.equal(skip.full, obs.full)
+    again = np.random.default_rng(2)
+    again.permutation(n)
+    assert state(again) == after
+
+
+def test_truncated_balls_are_not_one_sided():
+    """A ball query keeps the first ``nsample`` hits in index order (docs/networks.md). On a
+    dense planar patch in row-major order those are the ball's top rows (mean offset about
+    half the radius, upwards in the image); in the rule's random order they are spread
+    around the centre."""
+    from drpose.geometry import ball_query
+
+    h = w = 64
+    depth = torch.full((h, w), 0.5, dtype=torch.float64)
+    mask = torch.ones(h, w, dtype=torch.bool)
+    k = torch.tensor([[200.0, 0.0, 31.5], [0.0, 200.0, 31.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    obs = observed_points(depth, mask, k, np.random.default_rng(0), cap=10_000, n_points=None)
+    pts = obs.full.float()
+    radius, nsample = 0.02, 16  # about 8 pixels: ~200 points per ball, so every ball truncates
+    centres = pts[(obs.pixels[:, 0] - 32).abs().add((obs.pixels[:, 1] - 32).abs()) < 12][:50]
+    for order, worst in (("random", 0.25), ("row-major", None)):
+        p = pts if order == "random" else backproject(depth, k, mask)[0].float()
+        idx = ball_query(centres[None], p[None], radius, nsample)[0]
+        offset = (p[idx] - centres[:, None]).mean(1)  # (50, 3) mean kept point - centre
+        shift = float(offset[:, 1].abs().mean()) / radius
+        if worst is not None:
+            assert shift < worst, f"kept points sit {shift:.2f} radii off the centre"
+        else:
+            assert shift > 0.4  # the old order: a one-sided strip (the check has teeth)
 
 
 def test_empty_instance_and_bad_depth():

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from datagen.procedural import (
@@ -18,6 +19,7 @@ from datagen.procedural import (
     triangulate_polygon,
     zip_annulus,
 )
+from drpose.geometry import chamfer_distance
 
 SPD_MEAN = Path(__file__).resolve().parents[2] / "shared/reference/spd_mean_shapes.npy"
 SPD_ORDER = ("bottle", "bowl", "camera", "can", "laptop", "mug")
@@ -113,6 +115,33 @@ def test_camera_lens_toward_plus_x(seed):
     assert np.ptp(front[:, 1]) < 0.9 * np.ptp(back[:, 1])
     ext = np.ptp(v, axis=0)
     assert ext[2] == ext.max(), "camera body width runs along z"
+
+
+CAMERA_TURN_SEEDS = range(96)
+HALF_TURNS = {"lens axis (x)": np.diag([1.0, -1.0, -1.0]), "up axis (y)": np.diag([-1.0, 1.0, -1.0])}
+
+
+def test_cameras_unlike_themselves_turned_half_round():
+    """No camera fits itself turned 180 degrees about the lens axis (x) or the up axis (y).
+
+    Distance: ``chamfer_distance(variant="l2")``, SPD's squared Chamfer distance: the mean squared
+    nearest-neighbour distance from each set to the other, the two means SUMMED. Points: 2000
+    surface samples (trimesh, seed 0) of the NOCS-frame mesh; the turned set is those samples
+    rotated about the bbox centre (the origin). Scale: a symmetric shape reads ~6e-4 (sampling
+    noise), the SPD prior's distance to camera instances is ~2.7e-3, laptops read >= 3.4e-2. The
+    old box-with-lens cameras read 6e-4 to 1.1e-2 about x (most below 5e-3); these read >= 6e-3.
+    """
+    meshes = [_mesh("camera", s) for s in CAMERA_TURN_SEEDS]
+    pts = np.stack([trimesh.sample.sample_surface(m, 2000, seed=0)[0] for m in meshes])  # (S,2000,3)
+    for name, rot in HALF_TURNS.items():
+        d = chamfer_distance(torch.from_numpy(pts), torch.from_numpy(pts @ rot.T), reduction="none").numpy()
+        low = {s: f"{x:.2e}" for s, x in zip(CAMERA_TURN_SEEDS, d) if x < 5e-3}
+        assert not low, f"cameras nearly symmetric about the {name}: {low}"
+    # ... without giving up intra-class variation: proportions and parts still differ
+    ext = np.array([np.ptp(m.vertices, axis=0) for m in meshes])  # (S,3), unit diagonal
+    assert np.all(ext.std(axis=0) > 0.03) and np.all(np.ptp(ext, axis=0) > 0.12), ext.std(axis=0)
+    params = [m.metadata["params"] for m in meshes]
+    assert {(p["grip"], p["hump"]) for p in params} == {(g, h) for g in (True, False) for h in (True, False)}
 
 
 def test_bad_input():

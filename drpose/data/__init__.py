@@ -8,6 +8,7 @@ __all__ = [
     "DatasetIndex",
     "DepthNoise",
     "FrameDataset",
+    "InstanceCropDataset",
     "InstanceDataset",
     "ObservedPoints",
     "SegmentationDataset",
@@ -34,6 +35,10 @@ def __getattr__(name):
         from drpose.data import noise
 
         return getattr(noise, name)
+    if name == "InstanceCropDataset":
+        from drpose.data import crops
+
+        return crops.InstanceCropDataset
     if name == "SegmentationDataset":
         from drpose.data import segmentation
 

@@ -20,7 +20,7 @@ __all__ = ["ObservedPoints", "observed_points", "resample_indices"]
 class ObservedPoints(NamedTuple):
     """Result of :func:`observed_points` (L = min(num_valid, cap))."""
 
-    full: Tensor  # (L, 3) float64 metres, camera frame, kept pixels in row-major order
+    full: Tensor  # (L, 3) float64 metres, camera frame, kept pixels in random order
     pixels: Tensor  # (L, 2) long [row, column] of each full point
     pick: Tensor  # (n_points,) long indices into full; empty when L = 0 or n_points is None
     num_valid: int  # pixels with mask and depth > 0 (finite), before the cap
@@ -49,12 +49,14 @@ def observed_points(
 ) -> ObservedPoints:
     """Observed points of one instance: valid pixels -> at most ``cap`` points -> ``n_points``.
 
-    Valid pixels are those of ``mask`` with finite depth > 0. When there are more than ``cap``
-    of them, ``cap`` are drawn without replacement (kept in row-major order); they are
-    back-projected (:func:`drpose.geometry.backproject`) to the registration set ``full``.
-    ``pick`` resamples ``full`` to exactly ``n_points`` (:func:`resample_indices`).
+    Valid pixels are those of ``mask`` with finite depth > 0. They are put in a random order
+    and the first ``cap`` of them kept; they are back-projected
+    (:func:`drpose.geometry.backproject`) to the registration set ``full``. ``pick`` resamples
+    ``full`` to exactly ``n_points`` (:func:`resample_indices`), so both sets are in random
+    order: ball queries that keep the first hits (docs/networks.md) see a random part of
+    each ball, not its top rows.
 
-    ``rng`` is drawn in this order: the cap subset (only when num_valid > cap), then the
+    ``rng`` is drawn in this order: the permutation (only when num_valid > 0), then the
     resampling (only when L > n_points); callers that go on drawing (augmentation, RANSAC)
     depend on that order.
 
@@ -75,8 +77,10 @@ def observed_points(
                          "(the rule is defined in float64 so training and inference agree bit for bit)")
     full, pixels = backproject(depth, K, mask)
     num_valid = int(full.shape[0])
-    if num_valid > cap:
-        keep = torch.from_numpy(np.sort(rng.choice(num_valid, size=cap, replace=False)))
+    if num_valid > 0:
+        # Random order, not row-major: a ball query keeps the first hits in index order, so on
+        # row-major points every truncated ball would be the strip of its top rows.
+        keep = torch.from_numpy(rng.permutation(num_valid)[:cap])
         full, pixels = full[keep], pixels[keep]
     if full.shape[0] == 0 or n_points is None:
         pick = torch.zeros(0, dtype=torch.long)

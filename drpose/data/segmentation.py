@@ -29,10 +29,12 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from .noise import DepthNoise, add_depth_noise
-from .shards import ShardInfo, _LazyShards, _read, checked_categories, read_dataset
+from .shards import (ShardInfo, _LazyShards, _read, category_labels, check_run_categories, checked_categories,
+                     read_dataset)
 
 __all__ = [
     "ColorJitter",
+    "checked_augmentation",
     "SegmentationDataset",
     "source_indices",
     "paste_window",
@@ -147,6 +149,21 @@ def _pair(v: Any, name: str, kind=float) -> tuple:
         raise ValueError(f"{name} must be a pair, got {v!r}") from None
 
 
+def checked_augmentation(noise: Any, color_jitter: Any) -> tuple[DepthNoise, ColorJitter | None]:
+    """The depth-noise model (a :class:`DepthNoise`, a mapping of its fields, or None for the
+    defaults) and the colour jitter (a :class:`ColorJitter` or None) of a frame dataset;
+    ValueError naming the argument otherwise."""
+    if noise is None:
+        noise = DepthNoise()
+    elif isinstance(noise, Mapping):
+        noise = DepthNoise(**noise)
+    elif not isinstance(noise, DepthNoise):
+        raise ValueError(f"noise must be a DepthNoise, a mapping of its fields or None, got {noise!r}")
+    if color_jitter is not None and not isinstance(color_jitter, ColorJitter):
+        raise ValueError(f"color_jitter must be a ColorJitter or None, got {color_jitter!r}")
+    return noise, color_jitter
+
+
 # ------------------------------------------------------------------------ dataset
 class SegmentationDataset(Dataset):
     """One sample per frame of the dataset directories, for instance segmentation.
@@ -216,14 +233,7 @@ class SegmentationDataset(Dataset):
             raise ValueError(f"min_pixels must be >= 1, got {min_pixels}")
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        if noise is None:
-            noise = DepthNoise()
-        elif isinstance(noise, Mapping):
-            noise = DepthNoise(**noise)
-        elif not isinstance(noise, DepthNoise):
-            raise ValueError(f"noise must be a DepthNoise, a mapping of its fields or None, got {noise!r}")
-        if color_jitter is not None and not isinstance(color_jitter, ColorJitter):
-            raise ValueError(f"color_jitter must be a ColorJitter or None, got {color_jitter!r}")
+        noise, color_jitter = checked_augmentation(noise, color_jitter)
         self.size = (h, w)
         self.scale, self.scale_jitter = float(scale), (j0, j1)
         self.augment, self.seed, self.epoch = bool(augment), int(seed), 0
@@ -232,21 +242,14 @@ class SegmentationDataset(Dataset):
 
         self.roots = [Path(r) for r in roots]
         indices = [read_dataset(r) for r in self.roots]
-        self.categories: list[str] = [str(c) for c in categories]
-        if len(set(self.categories)) != len(self.categories):
-            raise ValueError(f"duplicate names in categories: {self.categories}")
-        known = {str(c["name"]) for idx, _ in indices for c in idx.categories}
-        missing = [c for c in self.categories if c not in known]
-        if missing:
-            raise ValueError(f"categories {missing} are in none of the datasets {[str(r) for r in self.roots]} "
-                             f"(they have {sorted(known)})")
+        self.categories: list[str] = check_run_categories(categories, indices, self.roots)
 
         self.shards: list[ShardInfo] = []
         self._shard_root: list[int] = []
         first = None  # (root, H, W) of the first shard
         cols: dict[str, list[np.ndarray]] = {k: [] for k in ("shard", "frame", "count", "k", "label")}
         for ri, (idx, tables) in enumerate(indices):
-            lut = self._label_lut(idx)
+            lut = category_labels(idx, self.categories) + 1  # semantic label: 0 = background, distractors
             for info, tab in zip(idx.shards, tables):
                 if first is None:
                     first = (idx.root, info.height, info.width)
@@ -271,14 +274,6 @@ class SegmentationDataset(Dataset):
         self._k, self._label = cat_["k"], cat_["label"]  # (R,) per instance row
         self.image_size: tuple[int, int] = (int(first[1]), int(first[2]))
         self._files = _LazyShards([s.path for s in self.shards])
-
-    def _label_lut(self, idx) -> np.ndarray:
-        """Dataset category id -> semantic label (0 = background: distractors, categories not selected)."""
-        max_id = max([int(c["id"]) for c in idx.categories] + [0])
-        lut = np.zeros(max_id + 1, np.int64)
-        for c in idx.categories:
-            lut[int(c["id"])] = self.categories.index(c["name"]) + 1 if c["name"] in self.categories else 0
-        return lut
 
     # -- bookkeeping
     def __len__(self) -> int:

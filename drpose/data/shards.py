@@ -101,6 +101,32 @@ def checked_categories(idx: DatasetIndex, info: ShardInfo, table: dict[str, np.n
     return cat
 
 
+def check_run_categories(categories: Sequence[str], indices: Sequence[tuple[DatasetIndex, Any]],
+                         roots: Sequence[str | Path]) -> list[str]:
+    """``categories`` as a list of names, each distinct and in some dataset of ``indices`` (from
+    :func:`read_dataset` of ``roots``); ValueError naming the roots otherwise."""
+    names = [str(c) for c in categories]
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate names in categories: {names}")
+    known = {str(c["name"]) for idx, _ in indices for c in idx.categories}
+    missing = [c for c in names if c not in known]
+    if missing:
+        raise ValueError(f"categories {missing} are in none of the datasets {[str(r) for r in roots]} "
+                         f"(they have {sorted(known)})")
+    return names
+
+
+def category_labels(idx: DatasetIndex, categories: Sequence[str]) -> np.ndarray:
+    """Dataset category id -> 0-based index into ``categories``, -1 for ids of other categories and
+    for 0 (distractors): (max id + 1,) int64, indexed by a shard's ``instances/category``."""
+    max_id = max([int(c["id"]) for c in idx.categories] + [0])
+    lut = np.full(max_id + 1, -1, np.int64)
+    for c in idx.categories:
+        if c["name"] in categories and int(c["id"]) > 0:
+            lut[int(c["id"])] = list(categories).index(c["name"])
+    return lut
+
+
 def _read(f: h5py.File, path: Path, key: str, sel: Any = Ellipsis, frame: int | None = None) -> np.ndarray:
     """``f[key][sel]``; a damaged chunk becomes a ShardFormatError naming shard, key and frame.
 
@@ -353,19 +379,21 @@ class InstanceDataset(Dataset):
         augment: SGPA-style augmentation (a global shift U(-0.01, 0.01) m per axis added to the
             observations and the translation; per-point jitter N(0, 0.001) clipped to ±0.005 m).
         seed: base of the per-sample RNG ``default_rng([seed, epoch, index])``.
-        canonical_symmetry: for instances that are symmetric about y (category symmetry ``y``,
-            or a mug whose handle is not visible) replace the pose by its yaw-free equivalent
-            and rotate the NOCS and model points with it (:mod:`.symmetry`; the reference's
-            training-time rule), so their NOCS targets are a function of the observation.
+        canonical_symmetry: for instances of a category with symmetry ``y`` replace the pose by
+            its equivalent with the canonical yaw and rotate the NOCS with it (:mod:`.symmetry`;
+            SGPA's training-time rule), so their NOCS targets are a function of the observation.
+            Mugs keep their true NOCS whether the handle is visible or not (SGPA), and
+            ``model_points`` are never rotated.
 
     Sample (torch tensors, float32 unless stated; the points by
     :func:`drpose.data.observed.observed_points`, as the estimator extracts them):
         points (n_points,3) metric camera frame; nocs (n_points,3) their GT NOCS;
         full_points, full_nocs (L,3) with L = min(valid pixels, max_source_points) (variable: batch
-        with :func:`collate_instances`); category () int64 0-based; symmetric () bool;
-        model_points (n_model_points,3) complete surface points in NOCS;
-        complete_points (n_model_points,3) = ((s R model_points + t) - c) / D, the complete shape
-        in the normalisation of ``points`` (c = norm_center (3,), D = norm_scale ());
+        with :func:`collate_instances`); category () int64 0-based; symmetric () bool (its
+        category has symmetry ``y``); model_points (n_model_points,3) complete surface points in NOCS;
+        complete_points (n_model_points,3) = ((s R0 model_points + t) - c) / D with R0 the shard's
+        rotation, the complete shape in the normalisation of ``points`` (c = norm_center (3,),
+        D = norm_scale ());
         sRT (4,4); R (3,3); t (3,); s (); size (3,) NOCS extents; handle_visible () bool;
         sample, root, shard (global shard number), frame (in shard), instance (k in mask): () int64.
     """
@@ -405,14 +433,7 @@ class InstanceDataset(Dataset):
                 for c in idx.categories:
                     if c["name"] not in categories:
                         categories.append(str(c["name"]))
-        self.categories: list[str] = list(categories)
-        if len(set(self.categories)) != len(self.categories):
-            raise ValueError(f"duplicate names in categories: {self.categories}")
-        known = {c["name"] for idx, _ in indices for c in idx.categories}
-        missing = [c for c in self.categories if c not in known]
-        if missing:
-            raise ValueError(f"categories {missing} are in none of the datasets {[str(r) for r in roots]} "
-                             f"(they have {sorted(known)})")
+        self.categories: list[str] = check_run_categories(categories, indices, roots)
         self.symmetry: dict[str, str] = {}
         for idx, _ in indices:
             for c in idx.categories:
@@ -424,12 +445,7 @@ class InstanceDataset(Dataset):
         key_ids: dict[str, int] = {}
         cols: dict[str, list[np.ndarray]] = {k: [] for k in ("root", "shard", "row", "frame", "k", "cat", "model")}
         for ri, (idx, tables) in enumerate(indices):
-            # dataset category id -> 0-based label (-1 = not selected, distractors included)
-            max_id = max([int(c["id"]) for c in idx.categories] + [0])
-            lut = np.full(max_id + 1, -1, np.int64)
-            for c in idx.categories:
-                if c["name"] in self.categories and int(c["id"]) > 0:
-                    lut[int(c["id"])] = self.categories.index(c["name"])
+            lut = category_labels(idx, self.categories)  # -1 = not selected, distractors included
             for info, tab in zip(idx.shards, tables):
                 si = len(self.shards)
                 self.shards.append(info)
@@ -511,10 +527,14 @@ class InstanceDataset(Dataset):
             raise _shard_error(info.path, f"'models/{key}/points' is empty")
 
         name = self.categories[int(self._index["cat"][i])]
-        symmetric = self.symmetry.get(name, "none") == "y" or (name == "mug" and not handle)
+        # Only the category's symmetry canonicalises (SGPA): a mug whose handle is hidden keeps its
+        # true NOCS, so near-identical views on either side of the visibility threshold get one
+        # target. The shape target is never turned: it stays in the frame of the category prior.
+        symmetric = self.symmetry.get(name, "none") == "y"
+        R_shape = R
         if symmetric and self.canonical_symmetry:
             M = canonical_yaw_map(R)
-            R, full_nocs, model = R @ M, full_nocs @ M, model @ M
+            R, full_nocs = R @ M, full_nocs @ M
         model_pts = model[resample_indices(len(model), self.n_model_points, rng)]
 
         if self.augment:
@@ -526,7 +546,7 @@ class InstanceDataset(Dataset):
         nocs = full_nocs[pick]
 
         c, D = normalize_observed(points)
-        complete = ((s * model_pts @ R.T + t) - c) / D
+        complete = ((s * model_pts @ R_shape.T + t) - c) / D
         sRT = np.eye(4)
         sRT[:3, :3], sRT[:3, 3] = s * R, t
         return {

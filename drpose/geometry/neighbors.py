@@ -185,8 +185,8 @@ def radius_neighbors(
 
     Returns:
         (Nq, max_neighbors) long indices into the stacked ``supports``, sorted by
-        distance; queries of cloud b only see supports of cloud b; empty slots hold the
-        shadow index Ns.
+        distance, equal distances by index (a stable brute force's order); queries of
+        cloud b only see supports of cloud b; empty slots hold the shadow index Ns.
     """
     _require_float("queries", queries)
     _require_float("supports", supports)
@@ -216,12 +216,19 @@ def radius_neighbors(
 _OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"), -1).reshape(27, 3)
 
 
+# Elements of one (queries x candidates) block of the radius search.
+_RADIUS_BLOCK_ELEMS = 1 << 23
+
+
 def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tensor, radius: float, k: int) -> Tensor:
     """Radius search through a hash grid of cell size ``radius`` (no N x M distance matrix).
 
-    Candidates are the supports in the 27 cells around each query's cell, in the same cloud;
-    they are filtered by d^2 < r^2, ordered by (query, d^2, support index) and the first ``k``
-    per query kept. Returns (Nq, k) indices into the stacked supports, shadow index Ns.
+    Candidates are the supports in the 27 cells around each query's cell, in the same cloud
+    (looked up once per occupied query cell). They are laid out query by query in a padded
+    (queries, most candidates of a query) block of d^2 (inf outside the ball), from which
+    ``topk`` keeps the ``k`` nearest; equal distances are ordered by support index, as a
+    stable brute force orders them. Returns (Nq, k) indices into the stacked supports,
+    shadow index Ns.
     """
     dev = queries.device
     nq, ns = queries.shape[0], supports.shape[0]
@@ -236,36 +243,51 @@ def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tenso
     dims = torch.maximum(qc.max(0).values, sc.max(0).values) + 2
 
     def key(cell: Tensor, cloud: Tensor) -> Tensor:
-        return ((cloud * dims[0] + cell[:, 0]) * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        return ((cloud * dims[0] + cell[..., 0]) * dims[1] + cell[..., 1]) * dims[2] + cell[..., 2]
 
-    skey = key(sc, sb)
-    sorted_key, order = torch.sort(skey, stable=True)
-    qi_parts, si_parts = [], []
-    arange_q = torch.arange(nq, device=dev)
-    for off in _OFFSETS.to(dev):
-        qk = key(qc + off, qb)
-        lo = torch.searchsorted(sorted_key, qk, right=False)
-        cnt = torch.searchsorted(sorted_key, qk, right=True) - lo
-        total = int(cnt.sum())
-        if total == 0:
-            continue
-        qi = torch.repeat_interleave(arange_q, cnt)
-        first = torch.repeat_interleave(lo - (torch.cumsum(cnt, 0) - cnt), cnt)
-        si_parts.append(order[first + torch.arange(total, device=dev)])
-        qi_parts.append(qi)
-    if not qi_parts:
+    sorted_key, order = torch.sort(key(sc, sb), stable=True)
+    # the 27 support ranges around every occupied query cell, then per query
+    cells, inv = torch.unique(key(qc, qb), return_inverse=True)
+    rep = torch.empty(cells.numel(), dtype=torch.long, device=dev).scatter_(0, inv, torch.arange(nq, device=dev))
+    around = key(qc[rep, None, :] + _OFFSETS.to(dev), qb[rep, None])  # (U, 27)
+    lo = torch.searchsorted(sorted_key, around)
+    cnt = torch.searchsorted(sorted_key, around, right=True) - lo
+    q_lo, q_cnt = lo[inv], cnt[inv]  # (Nq, 27)
+    # skip the cells the query's ball cannot reach: per axis, the gap from the query to the
+    # neighbouring cell is its offset inside its own cell (cell units); about a quarter of the pairs
+    frac = (queries - origin) / radius - (qc - 1).to(queries.dtype)  # (Nq, 3) in [0, 1)
+    gap = torch.where(_OFFSETS.to(dev) < 0, frac[:, None, :],
+                      torch.where(_OFFSETS.to(dev) > 0, 1.0 - frac[:, None, :], torch.zeros_like(frac[:, None, :])))
+    q_cnt = torch.where(gap.square().sum(-1) < 1.0 + 1e-4, q_cnt, 0)  # slack: never prune on rounding
+    n_cand = q_cnt.sum(1)  # (Nq,)
+    width = int(n_cand.max())
+    if width == 0:
         return out
-    qi, si = torch.cat(qi_parts), torch.cat(si_parts)
-    d2 = (queries[qi] - supports[si]).square().sum(-1)
-    inside = d2 < radius * radius
-    qi, si, d2 = qi[inside], si[inside], d2[inside]
-    # Order by (query, distance): d^2 / r^2 lies in [0, 1), so one float64 key sorts both;
-    # the stable sort keeps equal distances in a fixed (deterministic) candidate order.
-    frac = (d2.double() / (radius * radius)).clamp_max(1.0 - 1e-12)  # float32 d2 < r2 can round up
-    o = torch.argsort(qi.double() + frac, stable=True)
-    qi, si = qi[o], si[o]
-    counts = torch.bincount(qi, minlength=nq)
-    rank = torch.arange(qi.numel(), device=dev) - (torch.cumsum(counts, 0) - counts)[qi]
-    keep = rank < k
-    out[qi[keep], rank[keep]] = si[keep]
+    r2 = radius * radius
+    step = max(1, _RADIUS_BLOCK_ELEMS // width)
+    sorted_supports = supports[order]  # candidates of a cell are contiguous rows here
+    for a in range(0, nq, step):
+        b = min(a + step, nq)
+        c = q_cnt[a:b].flatten()  # pairs per (query, cell), query-major
+        n = n_cand[a:b]  # pairs per query
+        # position of every pair in the sorted supports: its cell's range start + its rank in it
+        pos = torch.repeat_interleave(q_lo[a:b].flatten() - (torch.cumsum(c, 0) - c), c)
+        pos += torch.arange(pos.numel(), device=dev)
+        d2 = (sorted_supports[pos] - torch.repeat_interleave(queries[a:b], n, dim=0)).square().sum(-1)
+        w = int(n.max())
+        if w == 0:
+            continue
+        filled = torch.arange(w, device=dev) < n[:, None]  # row-major fill = query-major pairs
+        dist = torch.full((b - a, w), torch.inf, dtype=d2.dtype, device=dev)
+        dist[filled] = torch.where(d2 < r2, d2, torch.inf)
+        kk = min(k, w)
+        best, slot = torch.topk(dist, kk, dim=1, largest=False, sorted=True)
+        row_start = torch.cumsum(n, 0) - n
+        best_idx = order[pos[(row_start[:, None] + slot).clamp_max(max(pos.numel() - 1, 0))]]
+        # topk leaves the order of equal distances open: order them by support index
+        by_idx = torch.argsort(best_idx, dim=1, stable=True)
+        best, best_idx = torch.gather(best, 1, by_idx), torch.gather(best_idx, 1, by_idx)
+        by_dist = torch.argsort(best, dim=1, stable=True)
+        best, best_idx = torch.gather(best, 1, by_dist), torch.gather(best_idx, 1, by_dist)
+        out[a:b, :kk] = torch.where(torch.isinf(best), ns, best_idx)
     return out

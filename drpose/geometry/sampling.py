@@ -158,16 +158,21 @@ def grid_subsample(
     cmin = cmin.scatter_reduce(0, cloud[:, None].expand(-1, 3), pts, "amin", include_self=True)
     origin = torch.floor(cmin / voxel) * voxel
     ijk = torch.floor((pts - origin[cloud]) / voxel).long()  # (N, 3), >= 0
-    # Sorting rows (cloud, k, j, i) lexicographically equals sorting by the linear index.
-    keys = torch.stack([cloud, ijk[:, 2], ijk[:, 1], ijk[:, 0]], dim=1)
-    uniq, inverse = torch.unique(keys, dim=0, return_inverse=True)
-    m = uniq.shape[0]
+    # Sorting rows (cloud, k, j, i) lexicographically equals sorting by the linear index, and
+    # so does sorting one int64 key with those digits (torch.unique over rows, dim=0, compares
+    # row by row and cost a quarter of a registration training step).
+    extent = ijk.max(0).values + 1  # (3,) voxels per axis, >= 1
+    if float(b) * float(extent.prod()) >= 2.0**62:
+        raise ValueError(f"voxel {voxel} is too small for the extent of the points (grid {extent.tolist()})")
+    key = ((cloud * extent[2] + ijk[:, 2]) * extent[1] + ijk[:, 1]) * extent[0] + ijk[:, 0]
+    uniq_key, inverse = torch.unique(key, sorted=True, return_inverse=True)
+    m = uniq_key.shape[0]
     counts = torch.zeros(m, dtype=points.dtype, device=dev).index_add_(
         0, inverse, torch.ones_like(points[:, 0])
     )
     sums = torch.zeros(m, 3, dtype=points.dtype, device=dev).index_add_(0, inverse, points)
     sub_points = sums / counts[:, None]
-    sub_lengths = torch.bincount(uniq[:, 0], minlength=b)
+    sub_lengths = torch.bincount(uniq_key // (extent[2] * extent[1] * extent[0]), minlength=b)
     if return_index:
         return sub_points, sub_lengths, inverse
     return sub_points, sub_lengths

@@ -40,7 +40,8 @@ from .registration import (
     prepare_registration_batch,
     registration_loss,
 )
-from .segmentation import Detections, SegmentationConfig, SegmentationNet, SegmentationOutput, segmentation_loss
+from .segmentation import (CropClassifier, CropClassifierConfig, Detections, SegmentationConfig, SegmentationNet,
+                           SegmentationOutput, segmentation_loss)
 
 # kind -> network class (built as cls(config), config type in cls.config_class) or
 # (config class, factory).
@@ -50,6 +51,7 @@ MODEL_REGISTRY: dict[str, object] = {
     "deformation": DeformationNet,
     "registration": (RegistrationConfig, RegistrationNet),
     "segmentation": SegmentationNet,
+    "crop_classifier": CropClassifier,
 }
 
 __all__ = [
@@ -69,6 +71,8 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationNet",
     "RegistrationOutput",
+    "CropClassifier",
+    "CropClassifierConfig",
     "Detections",
     "SegmentationConfig",
     "SegmentationNet",

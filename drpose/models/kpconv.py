@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import Literal
+from typing import Literal, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -76,13 +76,12 @@ def _kernel_points(num_points: int, shell_radius: float, center: bool, steps: in
     return pts
 
 
-def instance_norm(x: Tensor, clouds: Tensor, num_clouds: int, mode: NormMode = "cloud", eps: float = 1e-5) -> Tensor:
+def instance_norm(x: Tensor, lengths: Tensor | Sequence[int], mode: NormMode = "cloud", eps: float = 1e-5) -> Tensor:
     """Standardise each channel over the points of a cloud (or of the whole stack).
 
     Args:
-        x: (N, C) stacked features.
-        clouds: (N,) long cloud id of each row.
-        num_clouds: number of clouds.
+        x: (N, C) stacked features, the rows of each cloud contiguous (a :class:`Pyramid` layer).
+        lengths: (B,) rows per cloud, summing to N.
         mode: ``"cloud"`` per cloud; ``"stacked"`` over all rows (the reference's
             InstanceNorm1d on the stacked batch).
 
@@ -90,18 +89,23 @@ def instance_norm(x: Tensor, clouds: Tensor, num_clouds: int, mode: NormMode = "
         (N, C), zero mean and unit (biased) variance per group and channel.
     """
     if mode == "stacked":
-        mean = x.mean(0, keepdim=True)
-        var = (x - mean).square().mean(0, keepdim=True)
+        var, mean = torch.var_mean(x, dim=0, unbiased=False, keepdim=True)
         return (x - mean) * torch.rsqrt(var + eps)
     if mode != "cloud":
         raise ValueError(f"norm mode must be 'cloud' or 'stacked', got {mode!r}")
-    count = torch.bincount(clouds, minlength=num_clouds).clamp(min=1).to(x.dtype)[:, None]
-    mean = x.new_zeros(num_clouds, x.shape[1]).index_add_(0, clouds, x) / count
-    # index_select, not mean[clouds]: advanced indexing's backward accumulates in a
-    # thread-dependent order on CPU (training would not be reproducible with > 1 thread)
-    xc = x - mean.index_select(0, clouds)
-    var = x.new_zeros(num_clouds, x.shape[1]).index_add_(0, clouds, xc * xc) / count
-    return xc * torch.rsqrt(var + eps).index_select(0, clouds)
+    sizes = lengths.tolist() if isinstance(lengths, Tensor) else list(lengths)
+    if sum(sizes) != x.shape[0]:
+        raise ValueError(f"lengths {sizes} do not sum to the {x.shape[0]} rows of x")
+    # Per-cloud slices: dense reductions, where a scatter over cloud ids (index_add_) ran
+    # single-threaded and was the largest part of a registration step after the neighbour search.
+    parts = []
+    for seg in x.split(sizes):
+        if seg.shape[0] == 0:
+            parts.append(seg)
+            continue
+        var, mean = torch.var_mean(seg, dim=0, unbiased=False, keepdim=True)
+        parts.append((seg - mean) * torch.rsqrt(var + eps))
+    return torch.cat(parts, 0)
 
 
 class KPConv(nn.Module):
@@ -171,8 +175,8 @@ class UnaryBlock(nn.Module):
         self.mlp = nn.Linear(in_dim, out_dim, bias=False)
         self.relu, self.slope, self.norm = relu, slope, norm
 
-    def forward(self, x: Tensor, clouds: Tensor, num_clouds: int) -> Tensor:
-        x = instance_norm(self.mlp(x), clouds, num_clouds, self.norm)
+    def forward(self, x: Tensor, lengths: Tensor) -> Tensor:
+        x = instance_norm(self.mlp(x), lengths, self.norm)
         return F.leaky_relu(x, self.slope) if self.relu else x
 
 
@@ -196,7 +200,7 @@ class SimpleBlock(nn.Module):
         L = self.layer
         p = pyr.points[L]
         x = self.KPConv(p, p, pyr.neighbors[L], x)
-        return F.leaky_relu(instance_norm(x, pyr.clouds[L], pyr.num_clouds, self.norm), self.slope)
+        return F.leaky_relu(instance_norm(x, pyr.lengths[L], self.norm), self.slope)
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -219,17 +223,17 @@ class ResnetBottleneckBlock(nn.Module):
         self.unary_shortcut = UnaryBlock(in_dim, out_dim, relu=False, slope=slope, norm=norm) if in_dim != out_dim else None
 
     def forward(self, x: Tensor, pyr: Pyramid) -> Tensor:
-        L, nc = self.layer, pyr.num_clouds
+        L = self.layer
         out_layer = L + 1 if self.strided else L
         nb = pyr.pools[L] if self.strided else pyr.neighbors[L]
-        oc = pyr.clouds[out_layer]
-        h = self.unary1(x, pyr.clouds[L], nc) if self.unary1 is not None else x
+        oc = pyr.lengths[out_layer]
+        h = self.unary1(x, pyr.lengths[L]) if self.unary1 is not None else x
         h = self.KPConv(pyr.points[out_layer], pyr.points[L], nb, h)
-        h = F.leaky_relu(instance_norm(h, oc, nc, self.norm), self.slope)
-        h = self.unary2(h, oc, nc)
+        h = F.leaky_relu(instance_norm(h, oc, self.norm), self.slope)
+        h = self.unary2(h, oc)
         sc = _max_pool(x, nb) if self.strided else x
         if self.unary_shortcut is not None:
-            sc = self.unary_shortcut(sc, oc, nc)
+            sc = self.unary_shortcut(sc, oc)
         return F.leaky_relu(h + sc, self.slope)
 
 
@@ -310,5 +314,5 @@ class KPFCN(nn.Module):
             padded = torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
             # index_select: advanced indexing's backward is not reproducible across threads on CPU
             x = torch.cat([padded.index_select(0, up[:, 0]), skips[L]], 1)
-            x = block(x, pyr.clouds[L], pyr.num_clouds)
+            x = block(x, pyr.lengths[L])
         return self.coarse_out(x)

@@ -172,7 +172,11 @@ class PointNet2Config(PresetConfig):
     PRESETS = {
         "paper": {},
         "small": {
+            # 4x fewer centres than SGPA, so radii x2 (= sqrt 4) keep the balls' union covering
+            # the same share of the surface; with SGPA's radii 77-89 % of the first level's
+            # 0.01 balls held only their centre on 1024-point priors (docs/status.md)
             "sa_npoints": (128, 64, 32, 16),
+            "sa_radii": ((0.02, 0.04), (0.04, 0.08), (0.08, 0.16), (0.16, 0.32)),
             "sa_nsamples": ((8, 16), (8, 16), (8, 16), (8, 16)),
             "sa_mlps": (
                 ((8, 16), (16, 32)),

@@ -9,7 +9,9 @@ Run-directory contract (what :class:`drpose.estimator.PoseEstimator` and the eva
 * ``data/<split>/``: shard datasets (``val`` renders the held-out mesh instances).
 * ``prior/priors.pt``: ``{'categories': [names], 'priors': (C, P, 3) float32}`` and
   ``prior/model.pt`` (kind ``prior``).
-* ``segment/model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``).
+* ``segment/model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``) and,
+  with ``segment.classifier.enabled``, ``segment/classifier.pt`` (kind ``crop_classifier``, extra
+  ``categories``).
 * ``completion/model.pt`` (kind ``completion``, extra ``categories``), or
   ``completion/disabled.json`` when no category is completed.
 * ``deformation/model.pt`` (kind ``deformation``, extra ``completion_categories``,

@@ -15,8 +15,14 @@ loss is :func:`~drpose.models.deformation_loss` (5 CD-L2 + 0.01 mean |D|) agains
 GT model points (``prior.points`` of them, NOCS).
 
 Writes ``model.pt`` (kind ``deformation``, extra ``completion_categories``, ``categories``,
-``points``) and ``metrics.json`` with the validation Chamfer table (x 1e-3 per category, the
-paper's Table II) of the final weights.
+``points``), and for the final weights ``metrics.json`` and ``chamfer.md`` with the Chamfer
+tables (x 1e-3 per category, the paper's Table II) of the deformed prior beside the undeformed
+category prior, and the relative reduction, on two instance sets:
+
+* ``chamfer_val``: ``val_split`` (held-out meshes: generalisation); its deformed table is
+  also ``chamfer``, the key :func:`read_chamfer` and the ablation table read;
+* ``chamfer_train``: at most ``val_max`` evenly spaced, un-augmented instances of ``split``
+  (the meshes trained on: whether the net fits at all).
 """
 from __future__ import annotations
 
@@ -34,15 +40,17 @@ from drpose.geometry import chamfer_distance
 from drpose.models import (MODEL_REGISTRY, CompletionNet, DeformationConfig, DeformationNet, apply_normalization,
                            build_from_checkpoint, deformation_loss, denormalize_points)
 from drpose.utils.config import ConfigError
+from drpose.utils.io import write_text_atomic
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
-from pipelines.stages import (StageError, category_names, freeze, instance_dataset, load_priors, model_config,
-                              select_categories)
+from pipelines.stages import (StageError, category_names, evenly_spaced, freeze, instance_dataset, load_priors,
+                              model_config, select_categories)
 from pipelines.stages.skeleton import (Checkpoint, TermsFn, Trained, TrainingStage, Validation, run_training,
                                        split_validation, validate)
 
 __all__ = ["run", "network_config", "completion_categories", "load_completion", "InstancePoints",
-           "instance_points", "inputs", "deformation_terms", "chamfer_report", "read_chamfer"]
+           "instance_points", "inputs", "deformation_terms", "chamfer_report", "relative_reduction", "fit_subset",
+           "split_chamfer", "render_chamfer_splits", "read_chamfer"]
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> DeformationConfig:
@@ -141,21 +149,92 @@ def deformation_terms(feed: InstancePoints, priors: Tensor) -> TermsFn:
     return terms
 
 
+# Keys of :func:`chamfer_report` that are tables; the others are the mean loss terms.
+TABLE_KEYS = ("table", "prior", "reduction_pct")
+
+
 def chamfer_report(deform: DeformationNet, feed: InstancePoints, priors: Tensor, val: Validation,
                    names: Sequence[str]) -> dict[str, Any]:
-    """Chamfer table (x 1e-3 per category, SPD's CD-L2) of the deformed priors vs the complete
-    GT model points over ``val``'s instances, plus the mean loss terms."""
-    vals, ids = [], []
+    """Chamfer tables (x 1e-3 per category, SPD's CD-L2) vs the complete GT model points over
+    ``val``'s instances: ``table`` of the deformed priors, ``prior`` of the undeformed category
+    priors, ``reduction_pct`` (:func:`relative_reduction`), plus the mean loss terms
+    (``loss``, ``chamfer``, ``delta``)."""
+    deformed, undeformed, ids = [], [], []
 
     def terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        cat = batch["category"]
+        cat, gt = batch["category"], batch["model_points"]
         out = net(feed(batch), priors[cat], cat)
-        vals.extend(chamfer_distance(out.deformed, batch["model_points"], variant="l2", reduction="none").tolist())
+        deformed.extend(chamfer_distance(out.deformed, gt, variant="l2", reduction="none").tolist())
+        undeformed.extend(chamfer_distance(priors[cat], gt, variant="l2", reduction="none").tolist())
         ids.extend((cat + 1).tolist())
-        return deformation_loss(out, batch["model_points"])
+        return deformation_loss(out, gt)
 
     means = validate(deform, replace(val, terms=terms, total=dict))
-    return {"table": chamfer_table(np.asarray(vals), np.asarray(ids, np.int64), list(names)), **means}
+    ids_np = np.asarray(ids, np.int64)
+    table = chamfer_table(np.asarray(deformed), ids_np, list(names))
+    prior = chamfer_table(np.asarray(undeformed), ids_np, list(names))
+    return {"table": table, "prior": prior, "reduction_pct": relative_reduction(table, prior), **means}
+
+
+def relative_reduction(deformed: dict[str, Any], prior: dict[str, Any]) -> dict[str, Any]:
+    """100 (1 - deformed / prior) per category and of the means, for two :func:`chamfer_table`
+    outputs over the same instances: positive = the deformation helps. None where either is
+    missing or the prior's CD is 0."""
+    def pct(d: Optional[float], p: Optional[float]) -> Optional[float]:
+        return None if d is None or p is None or p <= 0 else 100.0 * (1.0 - d / p)
+
+    per = {n: pct(v, prior["per_class"].get(n)) for n, v in deformed["per_class"].items()}
+    return {"per_class": per, "mean": pct(deformed["mean"], prior["mean"])}
+
+
+def fit_subset(ctx: StageContext, sec: Any, terms: TermsFn, **opts: Any) -> Validation:
+    """The training split as a validation set: a fresh, un-augmented dataset of ``sec.split``
+    (``opts`` as for :func:`~pipelines.stages.instance_dataset`), at most ``sec.val_max``
+    evenly spaced instances, in batches of ``sec.train.batch_size``.
+
+    Fresh so that its samples are epoch 0's (per-sample RNG ``[seed, 0, index]``), whatever
+    epoch the training set reached: the same instances and points on every call.
+    """
+    ds = instance_dataset(ctx, sec.split, augment=False, **opts)
+    return Validation(ds, evenly_spaced(len(ds), sec.val_max), sec.train.batch_size, terms)
+
+
+def split_chamfer(report: Optional[dict[str, Any]], split: str, val: Optional[Validation]) -> Optional[dict]:
+    """The metrics.json entry of one split from its :func:`chamfer_report` (None without one):
+    ``split``, ``instances`` (evaluated) of ``available``, ``deformed`` / ``prior`` tables,
+    ``reduction_pct`` and the mean loss ``terms``."""
+    if report is None or val is None:
+        return None
+    return {"split": split, "instances": len(val.indices), "available": len(val.dataset),
+            "deformed": report["table"], "prior": report["prior"], "reduction_pct": report["reduction_pct"],
+            "terms": {k: v for k, v in report.items() if k not in TABLE_KEYS}}
+
+
+def _cells(entry: dict[str, Any], name: Optional[str]) -> list[str]:
+    """n, deformed, prior, reduction % of one split entry for category ``name`` (None: the mean)."""
+    def get(t: dict[str, Any]) -> Optional[float]:
+        return t["mean"] if name is None else t["per_class"].get(name)
+
+    n = entry["instances"] if name is None else entry["deformed"]["count"].get(name, 0)
+    d, p, r = get(entry["deformed"]), get(entry["prior"]), get(entry["reduction_pct"])
+    return [str(n), *("n/a" if v is None else f"{v:.2f}" for v in (d, p)), "n/a" if r is None else f"{r:+.1f}"]
+
+
+def render_chamfer_splits(entries: Sequence[Optional[dict[str, Any]]], names: Sequence[str]) -> str:
+    """chamfer.md: a row per category then ``mean``; for each :func:`split_chamfer` entry (None
+    ones skipped) the columns n (instances), deformed, prior (CD x 1e-3) and reduction (%)."""
+    entries = [e for e in entries if e]
+    cols = ("n", "deformed", "prior", "reduction %")
+    lines = ["# Deformation: Chamfer distance of the deformed vs the undeformed prior", "",
+             "CD-L2 (×10⁻³) to the complete model points, final weights; reduction = 100 (1 − deformed / prior); "
+             "mean = over categories. " + "; ".join(
+                 f"`{e['split']}`: {e['instances']} of {e['available']} instances" for e in entries)
+             + " (un-augmented, evenly spaced).", "",
+             "| category | " + " | ".join(f"{e['split']} {c}" for e in entries for c in cols) + " |",
+             "|---|" + "---:|" * (len(cols) * len(entries))]
+    for n in [*names, None]:
+        lines.append(f"| {n or 'mean'} | " + " | ".join(c for e in entries for c in _cells(e, n)) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
@@ -167,13 +246,19 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
     terms = deformation_terms(feed, priors)
     val = split_validation(ctx, sec, terms, **opts)
+    fit = fit_subset(ctx, sec, terms, **opts)  # the same table on training instances: fit vs generalisation
 
     def report(t: Trained) -> tuple[dict, dict]:
         r = chamfer_report(t.model, feed, priors, val, names) if val else None
+        on_val = split_chamfer(r, sec.val_split, val)
+        on_train = split_chamfer(chamfer_report(t.model, feed, priors, fit, names), sec.split, fit)
+        write_text_atomic(ctx.stage_dir / "chamfer.md", render_chamfer_splits([on_val, on_train], names))
         metrics = {"completion_categories": comp_cats, "samples": train_ds.category_counts(),
-                   "val": r and {k: v for k, v in r.items() if k != "table"}, "chamfer": r["table"] if r else None}
+                   "val": on_val and on_val["terms"], "chamfer": r["table"] if r else None,
+                   "chamfer_val": on_val, "chamfer_train": on_train}
         return metrics, {"completion_categories": comp_cats, "steps": t.result.step, "weights": t.weights,
-                         "samples": len(train_ds), "chamfer_mean": r["table"]["mean"] if r else None}
+                         "samples": len(train_ds), "chamfer_mean": r["table"]["mean"] if r else None,
+                         "chamfer_train_mean": on_train["deformed"]["mean"]}
 
     extra = {"completion_categories": comp_cats, "categories": names, "points": sec.points}
     return run_training(ctx, TrainingStage(

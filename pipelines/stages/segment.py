@@ -16,40 +16,77 @@ the same :class:`~drpose.segmenter.Segmenter` that ``evaluate`` and ``predict`` 
 scored files are ``val_gt_instances.json`` and ``val_detections.json``; ``val_preview.png``
 shows ground truth beside the detections for a few frames.
 
-Writes ``model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``).
+Then, with ``segment.classifier.enabled`` (default), the per-instance classifier
+(docs/networks.md, "Instance classifier"): trained on the ground-truth instances of
+``segment.split`` (:class:`~drpose.data.crops.InstanceCropDataset`: full-resolution crops,
+box/colour/mask jitter and the depth noise when ``segment.augment``), cross-entropy, validated
+on those of ``segment.val_split`` (its ``best.pt`` at the lowest val cross-entropy). Its
+training state lives in ``classifier/`` (``last.pt``, ``best.pt``: the training loop's fixed
+names, so the two trainings cannot overwrite each other and each resumes after a kill). The
+mask-AP report runs after it, so the segmenter it scores names instances with the classifier;
+``metrics.json`` gains ``classifier`` (val accuracy, overall and per category, and the
+confusion matrix).
+
+Writes ``model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``) and
+``classifier.pt`` (kind ``crop_classifier``, extra ``categories``).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
-from torch import Tensor
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
 from torch.utils.data import default_collate
 
 from drpose.data import FrameDataset
+from drpose.data.crops import InstanceCropDataset
 from drpose.data.noise import DepthNoise
 from drpose.data.segmentation import SegmentationDataset
 from drpose.eval.coco import DetFrame, GtFrame
 from drpose.inference import SegmenterSpec
+from drpose.models import save_checkpoint
 from drpose.models.checkpoint import unwrap_model
-from drpose.models.segmentation import SegmentationConfig, SegmentationNet, panoptic_targets, segmentation_loss
-from drpose.segmenter import SEGMENTATION_KIND, Segmenter
+from drpose.models.segmentation import (CropClassifier, CropClassifierConfig, SegmentationConfig, SegmentationNet,
+                                        panoptic_targets, segmentation_loss)
+from drpose.segmenter import CLASSIFIER_FILE, CLASSIFIER_KIND, SEGMENTATION_KIND, Segmenter
 from pipelines.config import PipelineConfig
 from pipelines.runner import StageContext
 from pipelines.scoring import category_lut, frame_ground_truth, score_masks
-from pipelines.stages import category_names, data_dir, evenly_spaced, model_config, write_stage_json
-from pipelines.stages.skeleton import Checkpoint, Trained, TrainingStage, Validation, run_training
+from pipelines.stages import StageError, category_names, data_dir, evenly_spaced, iterate_batches, model_config, \
+    write_stage_json
+from pipelines.stages.skeleton import (Checkpoint, Trained, TrainingStage, Validation, finalize_weights, run_training,
+                                       validate)
+from pipelines.training import TrainResult, train_loop
 
-__all__ = ["run", "network_config", "segmenter_spec", "segmentation_terms", "mask_report", "render_preview",
-           "PREVIEW_FRAMES"]
+__all__ = ["run", "network_config", "classifier_config", "segmenter_spec", "segmentation_terms", "classifier_terms",
+           "classifier_report", "train_classifier", "mask_report", "render_preview", "PREVIEW_FRAMES",
+           "CLASSIFIER_DIR"]
 
 PREVIEW_FRAMES = 4
+CLASSIFIER_DIR = "classifier"  # the classifier's last.pt / best.pt / tb, apart from the net's
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> SegmentationConfig:
+    """The segmentation net's config; also checks the classifier's (so that
+    :func:`~pipelines.stages.validate_pipeline` finds a bad ``segment.classifier.model`` before
+    anything runs)."""
+    if cfg.segment.classifier.enabled:
+        classifier_config(cfg, source)
     return model_config(SegmentationConfig, cfg.segment.model, "segment.model",
                         {"num_categories": len(category_names(cfg))}, source)
+
+
+def classifier_config(cfg: PipelineConfig, source: str = "<config>") -> CropClassifierConfig:
+    """The instance classifier's config: its preset and overrides, with the run's categories
+    and ``segment.classifier``'s crop size and margin."""
+    sec = cfg.segment.classifier
+    return model_config(CropClassifierConfig, sec.model, "segment.classifier.model",
+                        {"num_categories": len(category_names(cfg)), "crop_size": sec.crop_size,
+                         "margin": sec.margin}, source)
 
 
 def segmenter_spec(cfg: PipelineConfig) -> SegmenterSpec:
@@ -81,6 +118,112 @@ def _dataset(ctx: StageContext, split: str, train: bool) -> SegmentationDataset:
     return SegmentationDataset([data_dir(ctx, split)], categories=category_names(cfg), size=size, scale=sec.scale,
                                augment=train and sec.augment, seed=cfg.seed, noise=_noise(cfg), noise_prob=sec.noise_prob,
                                scale_jitter=tuple(sec.scale_jitter))
+
+
+def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClassifierConfig) -> InstanceCropDataset:
+    """Ground-truth instance crops of a split; augmented (box, flip, colour, mask jitter, the data
+    config's depth noise with ``segment.noise_prob``) in training when ``segment.augment``."""
+    cfg, sec = ctx.cfg, ctx.cfg.segment
+    return InstanceCropDataset([data_dir(ctx, split)], category_names(cfg), crop_size=net_cfg.crop_size,
+                               margin=net_cfg.margin, augment=train and sec.augment, seed=cfg.seed,
+                               min_pixels=sec.classifier.min_pixels, use_height=net_cfg.use_height,
+                               depth_scale=net_cfg.depth_scale, height_scale=net_cfg.height_scale,
+                               noise=_noise(cfg), noise_prob=sec.noise_prob,
+                               cache_mb=sec.classifier.cache_mb if train else 0)
+
+
+def classifier_terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Cross-entropy (``loss``) and accuracy of a batch of :class:`InstanceCropDataset` samples."""
+    logits = net(batch["crop"])
+    return {"loss": F.cross_entropy(logits, batch["label"]),
+            "accuracy": (logits.argmax(dim=1) == batch["label"]).float().mean()}
+
+
+def _classifier_loss(net: nn.Module, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+    terms = classifier_terms(net, batch)
+    return terms.pop("loss"), terms
+
+
+def classifier_report(model: nn.Module, val: Validation, names: list[str]) -> dict[str, Any]:
+    """Accuracy of ``model`` on ``val``'s crops, overall and per category (instances of that
+    category named right), and the confusion matrix (rows: true, columns: predicted)."""
+    dev = next(model.parameters()).device
+    confusion = np.zeros((len(names), len(names)), np.int64)
+    was = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for batch in iterate_batches(val.dataset, val.indices, val.batch_size, dev, val.collate):
+                pred = model(batch["crop"]).argmax(dim=1).cpu().numpy()
+                np.add.at(confusion, (batch["label"].cpu().numpy(), pred), 1)
+    finally:
+        model.train(was)
+    n = confusion.sum(axis=1)
+    return {
+        "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
+        "instances": int(confusion.sum()),
+        "per_category": {c: {"accuracy": float(confusion[i, i] / n[i]) if n[i] else None, "instances": int(n[i])}
+                         for i, c in enumerate(names)},
+        "confusion": confusion.tolist(),
+    }
+
+
+@dataclass(frozen=True)
+class ClassifierData:
+    """What the classifier trains and validates on (built before anything trains, so that an
+    empty split fails at once)."""
+
+    config: CropClassifierConfig
+    train_set: InstanceCropDataset
+    val: Optional[Validation]
+
+
+@dataclass(frozen=True)
+class TrainedClassifier:
+    model: CropClassifier
+    result: TrainResult
+    weights: str  # 'best' | 'last'
+
+
+def classifier_data(ctx: StageContext) -> ClassifierData:
+    """The classifier's config, training crops (``segment.split``) and validation (at most
+    ``segment.classifier.val_max`` crops of ``segment.val_split``, evenly spaced)."""
+    cfg, sec = ctx.cfg, ctx.cfg.segment
+    csec = sec.classifier
+    net_cfg = classifier_config(cfg)
+    train_ds = _crop_dataset(ctx, sec.split, True, net_cfg)
+    if len(train_ds) == 0:
+        raise StageError(f"{ctx.stage}: no classifier training samples (split '{sec.split}' has no instance of "
+                         f"{category_names(cfg)} with >= {csec.min_pixels} visible pixels; "
+                         "segment.classifier.min_pixels)")
+    val = None
+    if sec.val_split is not None:
+        val_ds = _crop_dataset(ctx, sec.val_split, False, net_cfg)
+        idx = evenly_spaced(len(val_ds), csec.val_max)
+        val = Validation(val_ds, idx, csec.train.batch_size, classifier_terms, collate=default_collate) if idx else None
+    return ClassifierData(net_cfg, train_ds, val)
+
+
+def train_classifier(ctx: StageContext, data: ClassifierData, *, progress: bool = True) -> Optional[TrainedClassifier]:
+    """Train the instance classifier as :func:`~pipelines.stages.skeleton.run_training` trains a
+    stage's network (steps 1-4, with ``segment.classifier.train``; every rank takes part), its
+    training state in ``classifier/``, and write ``classifier.pt`` on rank 0. Returns it on
+    rank 0 with its final weights loaded, None on the other ranks."""
+    cfg = ctx.cfg
+    stage_dir = ctx.stage_dir / CLASSIFIER_DIR
+    torch.manual_seed(cfg.seed)  # initial weights, whatever the segmentation net's training drew
+    model = CropClassifier(data.config)
+    val = data.val
+    result = train_loop(model, _classifier_loss, data.train_set, cfg.segment.classifier.train, stage_dir,
+                        collate_fn=default_collate, val_fn=None if val is None else (lambda m: validate(m, val)),
+                        device=ctx.device, log=lambda event, **kw: ctx.log(f"classifier_{event}", **kw),
+                        seed=cfg.seed, resume=ctx.resume, progress=progress and ctx.is_main)
+    if not ctx.is_main:
+        return None
+    which = finalize_weights(model, stage_dir, val is not None)
+    save_checkpoint(ctx.stage_dir / CLASSIFIER_FILE, model, data.config, CLASSIFIER_KIND,
+                    extra={"categories": category_names(cfg), "weights": which, "step": result.step})
+    return TrainedClassifier(model.eval(), result, which)
 
 
 def render_preview(frames: list[tuple[np.ndarray, GtFrame, DetFrame]], names: list[str]) -> np.ndarray:
@@ -144,20 +287,41 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
         idx = evenly_spaced(len(val_ds), sec.val_max)
         val = Validation(val_ds, idx, sec.train.batch_size, terms, collate=default_collate) if idx else None
 
+    clf_data = classifier_data(ctx) if sec.classifier.enabled else None
+    seg: dict[str, Any] = {}
+
     def report(t: Trained) -> tuple[dict, dict]:
-        ap = None
-        if sec.val_split is not None:
-            seg = Segmenter(t.model, names, spec)
-            ap = mask_report(seg, data_dir(ctx, sec.val_split), names, ctx.stage_dir, sec.val_max,
-                             progress=progress and ctx.is_main)
+        # the mask AP needs the classifier, which trains next (on every rank): reported below
+        seg["trained"] = t
         return ({"categories": names, "samples": train_ds.category_counts(), "frames": len(train_ds),
-                 "val": t.result.last_val, "mask_ap": ap},
-                {"steps": t.result.step, "weights": t.weights, "frames": len(train_ds),
-                 **({k: ap[k] for k in ("AP", "AP50", "AP75")} if ap else {})})
+                 "val": t.result.last_val},
+                {"steps": t.result.step, "weights": t.weights, "frames": len(train_ds)})
 
     extra = {"categories": names, "scale": sec.scale, "image_size": list(spec.image_size)}
-    return run_training(ctx, TrainingStage(
+    summary = run_training(ctx, TrainingStage(
         build=lambda: SegmentationNet(net_cfg), train_set=train_ds, losses=terms, val=val,
         report=report, collate=None,
         checkpoints=[Checkpoint("model.pt", SEGMENTATION_KIND, net_cfg, extra)]), progress=progress)
-
+    clf = train_classifier(ctx, clf_data, progress=progress) if clf_data is not None else None
+    if not ctx.is_main:
+        return {}
+    t: Trained = seg["trained"]
+    clf_metrics = None
+    if clf is not None:
+        clf_metrics = {"train": clf.result.summary(), "weights": clf.weights,
+                       "samples": clf_data.train_set.category_counts(), "skipped": clf_data.train_set.skipped,
+                       "val": None if clf_data.val is None else classifier_report(clf.model, clf_data.val, names)}
+        summary["classifier_steps"] = clf.result.step
+        if clf_metrics["val"] is not None:
+            summary["classifier_accuracy"] = clf_metrics["val"]["accuracy"]
+    ap = None
+    if sec.val_split is not None:
+        segmenter = Segmenter(t.model, names, spec, classifier=None if clf is None else clf.model)
+        ap = mask_report(segmenter, data_dir(ctx, sec.val_split), names, ctx.stage_dir, sec.val_max,
+                         progress=progress and ctx.is_main)
+        summary.update({k: ap[k] for k in ("AP", "AP50", "AP75")})
+    # run_training wrote metrics.json without these; the stage is DONE only after this rewrite
+    write_stage_json(ctx, "metrics.json", {
+        "train": t.result.summary(), "weights": t.weights, "categories": names, "samples": train_ds.category_counts(),
+        "frames": len(train_ds), "val": t.result.last_val, "mask_ap": ap, "classifier": clf_metrics})
+    return summary

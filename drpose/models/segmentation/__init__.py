@@ -8,9 +8,20 @@ centre in post-processing.
 Modules: :mod:`.config` (presets, post-processing defaults), :mod:`.net` (input encoding,
 the network, its output and upsampling), :mod:`.targets` (heatmap/offset targets from label
 maps), :mod:`.losses` (hard-pixel CE + centre MSE + offset L1), :mod:`.postprocess`
-(grouping into :class:`Detections`, one-frame :func:`detect`).
+(grouping into :class:`Detections`, one-frame :func:`detect`), :mod:`.classifier` (the
+per-instance category classifier on full-resolution crops and its input encoding).
 """
 
+from .classifier import (
+    CLASSIFIER_PRESETS,
+    CropClassifier,
+    CropClassifierConfig,
+    crop_boxes,
+    frame_height,
+    frame_plane,
+    instance_crops,
+    plane_height,
+)
 from .config import OUTPUT_STRIDE, SEGMENTATION_PRESETS, SegmentationConfig
 from .losses import DEFAULT_LOSS_WEIGHTS, hard_pixel_cross_entropy, segmentation_loss
 from .net import (
@@ -34,6 +45,14 @@ from .postprocess import (
 from .targets import grid_coordinates, panoptic_targets, sample_labels
 
 __all__ = [
+    "CLASSIFIER_PRESETS",
+    "CropClassifier",
+    "CropClassifierConfig",
+    "crop_boxes",
+    "frame_height",
+    "frame_plane",
+    "instance_crops",
+    "plane_height",
     "DEFAULT_LOSS_WEIGHTS",
     "OUTPUT_STRIDE",
     "RGB_MEAN",

@@ -17,7 +17,7 @@ OUTPUT_STRIDE = 4
 SEGMENTATION_PRESETS: dict[str, dict[str, Any]] = {
     # GPU: ResNet-34-like basic-block encoder to stride 32, dual decoder and head widths of
     # Panoptic-DeepLab (ASPP/semantic decoder 256, instance decoder 128, skips 64/32 and 32/16).
-    "paper": {},
+    "paper": {"height_channel": True},
     # 2 CPU cores: 320x240 in well under 100 ms. Stride-16 encoder; a narrow second decoder for
     # centre and offset (with one shared decoder their losses held the semantic head at the
     # background prior for hundreds of steps from scratch; docs/status.md).
@@ -35,6 +35,7 @@ SEGMENTATION_PRESETS: dict[str, dict[str, Any]] = {
         head_width=32,
         instance_head_width=32,
         center_sigma=4.0,
+        height_channel=True,
     ),
 }
 
@@ -49,6 +50,9 @@ class SegmentationConfig(PresetConfig):
     num_categories: int = Field(6, ge=1, description="C object categories; semantic logits have C + 1")
     inputs: Literal["rgbd", "rgb", "depth"] = "rgbd"
     depth_scale: float = Field(0.25, gt=0.0, description="metres per unit of (depth - median depth)")
+    # off by default so that checkpoints saved before the channel existed load unchanged
+    height_channel: bool = Field(False, description="add the height above the frame's dominant plane (depth inputs)")
+    height_scale: float = Field(0.05, gt=0.0, description="metres per unit of the height channel")
     norm: NormKind = "group"
     # encoder: a stride-2 stem, then one stage per entry at strides 4, 8, 16, ...
     stem_width: int = Field(64, ge=1)
@@ -108,8 +112,9 @@ class SegmentationConfig(PresetConfig):
 
     @property
     def in_channels(self) -> int:
-        """rgbd: RGB + relative depth + hole = 5; rgb: 3; depth: relative depth + hole = 2."""
-        return {"rgbd": 5, "rgb": 3, "depth": 2}[self.inputs]
+        """rgbd: RGB + relative depth + hole (+ height) = 5 (6); rgb: 3; depth: 2 (3)."""
+        extra = int(self.height_channel and self.inputs != "rgb")
+        return {"rgbd": 5, "rgb": 3, "depth": 2}[self.inputs] + extra
 
     def postprocess_defaults(self) -> dict[str, Any]:
         """Keyword arguments of :func:`instances_from_output` from this config."""

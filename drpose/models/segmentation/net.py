@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from ..common import NormKind, make_norm
 from .config import OUTPUT_STRIDE, SegmentationConfig
+from .plane import height_above_plane
 
 __all__ = [
     "RGB_MEAN",
@@ -130,15 +131,20 @@ def check_frame_inputs(color: Tensor | None, depth: Tensor | None, inputs: str) 
     return b, h, w
 
 
-def normalize_inputs(color: Tensor | None, depth: Tensor | None, inputs: str, depth_scale: float) -> Tensor:
+def normalize_inputs(color: Tensor | None, depth: Tensor | None, inputs: str, depth_scale: float,
+                     height_scale: float | None = None) -> Tensor:
     """The network's input encoding, (B, Cin, H, W) float.
 
     - RGB: (color - RGB_MEAN) / RGB_STD (3 channels);
     - depth: (depth - median valid depth of the frame) / depth_scale, 0 at holes (1 channel),
       then a hole channel, 1 where depth == 0 (1 channel). The median makes the encoding
       independent of the camera distance; holes stay distinguishable from the median depth.
+    - with ``height_scale`` (metres per unit), the height above the frame's dominant plane
+      (:func:`.plane.height_above_plane`; the table of a tabletop frame) / height_scale
+      (1 channel after the hole channel).
 
-    'rgbd' -> 5 channels [RGB, depth, hole]; 'rgb' -> 3 (depth unused); 'depth' -> 2 (colour unused).
+    'rgbd' -> 5 channels [RGB, depth, hole] (+ height); 'rgb' -> 3 (depth unused); 'depth' -> 2
+    (+ height; colour unused).
     """
     parts = []
     if inputs in ("rgbd", "rgb"):
@@ -151,6 +157,8 @@ def normalize_inputs(color: Tensor | None, depth: Tensor | None, inputs: str, de
         median = torch.nan_to_num(flat.nanmedian(dim=1).values, nan=0.0).view(-1, 1, 1)  # all-hole frame -> 0
         rel = torch.where(valid, (depth - median) / depth_scale, torch.zeros_like(depth))
         parts += [rel.unsqueeze(1), (~valid).to(depth.dtype).unsqueeze(1)]
+        if height_scale is not None:
+            parts.append((height_above_plane(depth) / height_scale).unsqueeze(1))
     return torch.cat(parts, dim=1)
 
 
@@ -302,7 +310,7 @@ class SegmentationNet(nn.Module):
     def forward(self, color: Tensor | None, depth: Tensor | None = None) -> SegmentationOutput:
         c = self.config
         _, h, w = check_frame_inputs(color, depth, c.inputs)
-        x = normalize_inputs(color, depth, c.inputs, c.depth_scale)
+        x = normalize_inputs(color, depth, c.inputs, c.depth_scale, c.height_scale if c.height_channel else None)
         m = c.input_multiple
         x = F.pad(x, (0, -w % m, 0, -h % m))  # zeros = what the convs see past the border anyway
         feats = self.encoder(x)

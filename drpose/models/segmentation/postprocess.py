@@ -121,11 +121,15 @@ def semantic_argmax(logits: Tensor) -> Tensor:
 
 
 def _instances_one(semantic: Tensor, center: Tensor, offset: Tensor, *, center_threshold: float,
-                   nms_kernel: int, top_k: int, min_area: int, score_threshold: float) -> Detections:
+                   nms_kernel: int, top_k: int, min_area: int, score_threshold: float,
+                   agnostic: bool = False) -> Detections:
     """semantic (C+1, H, W) logits, center (H, W), offset (2, H, W) at image resolution -> Detections."""
     k1, H, W = semantic.shape
     prob = semantic.float().softmax(dim=0)
-    label = semantic_argmax(prob).flatten()
+    if agnostic:  # foreground = background less likely than not; label = the likeliest category
+        label = torch.where(prob[0] < 0.5, semantic_argmax(prob[1:]) + 1, 0).flatten()
+    else:
+        label = semantic_argmax(prob).flatten()
     peaks, peak_values = find_centers(center.float(), center_threshold, nms_kernel, top_k)
     things = (label > 0).nonzero().squeeze(1)  # every category is a "thing"
     k = peaks.numel()
@@ -139,8 +143,12 @@ def _instances_one(semantic: Tensor, center: Tensor, offset: Tensor, *, center_t
     counts = torch.bincount(owner * k1 + label[things], minlength=k * k1).view(k, k1)
     area = counts.sum(dim=1)
     class_ids = counts[:, 1:].argmax(dim=1) + 1
-    # score = centre value x mean probability of that class over the mask (Panoptic-DeepLab)
-    pixel_prob = prob.flatten(1)[class_ids[owner], things].double()
+    # score = centre value x mean probability of that class over the mask (Panoptic-DeepLab);
+    # agnostic: of any category (1 - background), the class being someone else's business
+    if agnostic:
+        pixel_prob = 1.0 - prob[0].flatten()[things].double()
+    else:
+        pixel_prob = prob.flatten(1)[class_ids[owner], things].double()
     mean_prob = torch.bincount(owner, weights=pixel_prob, minlength=k) / area.clamp(min=1).double()
     scores = (peak_values.double().clamp(0, 1) * mean_prob).clamp(0, 1)
     keep = (area > 0) & (area >= min_area) & (scores >= score_threshold)
@@ -166,6 +174,7 @@ def instances_from_output(
     top_k: int = _DEFAULTS["top_k"],
     min_area: int = _DEFAULTS["min_area"],
     score_threshold: float = _DEFAULTS["score_threshold"],
+    agnostic: bool = False,
 ) -> list[Detections]:
     """Panoptic-DeepLab's grouping, one :class:`Detections` per batch item at ``image_size`` (H, W).
 
@@ -179,6 +188,12 @@ def instances_from_output(
        softmax probability of that class over the mask;
     5. masks under ``min_area`` pixels (of ``image_size``) or scores under ``score_threshold``
        are dropped (their pixels stay unassigned).
+
+    ``agnostic`` (for a per-instance classifier that names the instances afterwards): step 3
+    takes the pixels whose background probability is under 0.5, and step 4's score uses the
+    mean foreground probability (1 - background) instead of that of one class, so an instance
+    whose pixels split their votes between categories keeps its score; class_ids are still
+    the majority of the per-pixel likeliest categories.
 
     No centre (or no foreground pixel) gives N = 0 with arrays of the right shapes and dtypes.
     """
@@ -194,7 +209,7 @@ def instances_from_output(
         )
     up = upsample_output(out, image_size)
     kw = dict(center_threshold=center_threshold, nms_kernel=nms_kernel, top_k=top_k,
-              min_area=min_area, score_threshold=score_threshold)
+              min_area=min_area, score_threshold=score_threshold, agnostic=bool(agnostic))
     return [_instances_one(up.semantic[i], up.center[i, 0], up.offset[i], **kw) for i in range(b)]
 
 
@@ -230,7 +245,8 @@ def _frame_tensors(color: Any, depth: Any, inputs: str) -> tuple[Tensor | None, 
     return c, d, size
 
 
-def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, **postprocess: Any) -> Detections:
+def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, agnostic: bool = False,
+           **postprocess: Any) -> Detections:
     """Instances of one frame at its ORIGINAL resolution.
 
     color: (H, W, 3) uint8 RGB (numpy or tensor; may be None for inputs='depth');
@@ -239,7 +255,8 @@ def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, **post
     nearest, so depths are never blended across edges), run through ``net`` in eval mode
     under inference_mode on the net's device (its train/eval mode is restored after), and
     grouped by :func:`instances_from_output` at (H, W). ``postprocess`` overrides the
-    defaults in ``net.config`` (center_threshold, nms_kernel, top_k, min_area, score_threshold).
+    defaults in ``net.config`` (center_threshold, nms_kernel, top_k, min_area, score_threshold);
+    ``agnostic`` is :func:`instances_from_output`'s.
     """
     model = unwrap_model(net)
     cfg = getattr(model, "config", None)
@@ -268,6 +285,6 @@ def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, **post
     try:
         with torch.inference_mode():
             out = model(c, d)
-            return instances_from_output(out, (H, W), **kw)[0]
+            return instances_from_output(out, (H, W), agnostic=agnostic, **kw)[0]
     finally:
         model.train(was_training)

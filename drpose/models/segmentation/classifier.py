@@ -1,0 +1,319 @@
+"""Per-instance category classifier on full-resolution crops (docs/networks.md, Segmentation,
+"Instance classifier"; R-CNN, Girshick et al., "Rich feature hierarchies for accurate object
+detection and semantic segmentation", CVPR 2014: region proposals + a per-region classifier).
+
+The bottom-up segmenter proposes the instance masks; its stride-4 semantic head at 160x120
+sees a mug as 3x3 cells, too few to tell the categories apart. Each mask is therefore cut out
+of the ORIGINAL frame as a square crop around its bounding box, resampled to S x S, and a
+small residual CNN classifies it.
+
+Pieces: :func:`crop_boxes` (integer square boxes), :func:`instance_crops` (the crops' input
+encoding), :func:`frame_plane` / :func:`plane_height` / :func:`frame_height` (the height above
+the table plane at full resolution for the cost of a stride-4 fit), :class:`CropClassifierConfig`
+and :class:`CropClassifier`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import torch
+import torch.nn.functional as F
+from pydantic import Field, model_validator
+from torch import Tensor, nn
+
+from ..common import NormKind, PresetConfig
+from .net import RGB_MEAN, RGB_STD, BasicBlock, _conv_norm_act
+from .plane import fit_inverse_depth_plane
+
+__all__ = [
+    "CLASSIFIER_PRESETS",
+    "CropClassifierConfig",
+    "CropClassifier",
+    "crop_boxes",
+    "boxes_from_extents",
+    "instance_crops",
+    "frame_plane",
+    "plane_height",
+    "frame_height",
+]
+
+CLASSIFIER_PRESETS: dict[str, dict[str, Any]] = {
+    # GPU: 96x96 crops, a ResNet-18-like layout (2 blocks per stage) to stride 16.
+    "paper": {},
+    # 2 CPU cores: a stride-2 stem (a stride-1 stem at 64x64 costs 2.5x) and one block per
+    # stage; a training step of 64 crops of 64x64 in 0.13 s on one thread (docs/networks.md).
+    "small": dict(stem_width=24, stem_stride=2, widths=(32, 64, 128, 192), depths=(1, 1, 1, 1), dropout=0.1),
+}
+
+
+class CropClassifierConfig(PresetConfig):
+    """Instance classifier; the field defaults are the ``paper`` preset, ``preset('small')``
+    trains on a 2-core CPU. The pipeline's ``segment.classifier`` section sets ``crop_size``
+    and ``margin`` (they travel in the checkpoint, so inference crops as training did)."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = CLASSIFIER_PRESETS
+
+    num_categories: int = Field(6, ge=1, description="C categories; logits (B, C), class k = category k+1")
+    crop_size: int = Field(64, ge=8, description="S: crops are S x S")
+    margin: float = Field(0.15, ge=0.0, le=2.0, description="box side = longer bbox side x (1 + 2 margin)")
+    use_height: bool = Field(True, description="add the height above the frame's dominant plane")
+    depth_scale: float = Field(0.1, gt=0.0, description="metres per unit of (depth - median depth in the mask)")
+    height_scale: float = Field(0.05, gt=0.0, description="metres per unit of the height channel")
+    norm: NormKind = "group"
+    # a 3x3 stem (stride 1 or 2), then one residual stage per entry, each halving the resolution
+    stem_width: int = Field(32, ge=1)
+    stem_stride: int = Field(1, ge=1, le=2)
+    widths: tuple[int, ...] = (32, 64, 128, 256)
+    depths: tuple[int, ...] = (2, 2, 2, 2)
+    dropout: float = Field(0.2, ge=0.0, lt=1.0, description="before the final linear layer (training only)")
+
+    @model_validator(mode="after")
+    def _check(self) -> CropClassifierConfig:
+        if not self.widths or len(self.depths) != len(self.widths):
+            raise ValueError(f"widths ({len(self.widths)}) and depths ({len(self.depths)}) need the same, "
+                             "non-zero number of entries")
+        if min(self.widths) < 1 or min(self.depths) < 1:
+            raise ValueError(f"widths and depths must all be >= 1, got {self.widths} / {self.depths}")
+        return self
+
+    @property
+    def in_channels(self) -> int:
+        """RGB, relative depth, mask (5) + height (6) with ``use_height``."""
+        return 5 + int(self.use_height)
+
+
+class CropClassifier(nn.Module):
+    """forward(crops (B, Cin, S, S) from :func:`instance_crops`) -> logits (B, C).
+
+    Stem 3x3 conv (stride 1) -> residual basic-block stages (the first block of each strides 2)
+    -> global average pooling -> dropout -> linear. Any S >= 1 works (the pooling is global);
+    the config's ``crop_size`` is what the pipeline trains and infers with.
+    """
+
+    config_class = CropClassifierConfig
+
+    def __init__(self, config: CropClassifierConfig) -> None:
+        super().__init__()
+        self.config = c = config
+        self.stem = _conv_norm_act(c.in_channels, c.stem_width, 3, c.norm, stride=c.stem_stride)
+        stages, cin = [], c.stem_width
+        for width, depth in zip(c.widths, c.depths):
+            stages.append(BasicBlock(cin, width, 2, c.norm))
+            stages += [BasicBlock(width, width, 1, c.norm) for _ in range(depth - 1)]
+            cin = width
+        self.stages = nn.Sequential(*stages)
+        self.dropout = nn.Dropout(c.dropout)
+        self.fc = nn.Linear(cin, c.num_categories)
+
+    def forward(self, crops: Tensor) -> Tensor:
+        c = self.config
+        if not isinstance(crops, Tensor) or crops.dim() != 4 or crops.shape[1] != c.in_channels:
+            shape = tuple(crops.shape) if isinstance(crops, Tensor) else type(crops).__name__
+            raise ValueError(f"crops must have shape (B, {c.in_channels}, S, S), got {shape}")
+        x = self.stages(self.stem(crops))
+        return self.fc(self.dropout(x.mean(dim=(2, 3))))
+
+
+# ----------------------------------------------------------------------------- crops
+def crop_boxes(masks: Tensor, margin: float = 0.15, boxes_jitter: Tensor | None = None) -> Tensor:
+    """Integer square crop boxes around the masks' bounding boxes.
+
+    Args:
+        masks: (K, H, W) bool, each with at least one pixel (``ValueError`` naming the first
+            empty one otherwise).
+        margin: the box side is L (1 + 2 margin), L the longer bbox side in pixels.
+        boxes_jitter: (K, 3) float [dy, dx, scale] or None: the centre moves by (dy, dx) x the
+            nominal side and the side is multiplied by ``scale`` (training augmentation).
+
+    Returns:
+        (K, 3) int64 [y0, x0, side]: rows y0 .. y0+side-1 and columns x0 .. x0+side-1 of the
+        frame (may reach outside it). Without jitter the side has the parity of L, so a mask
+        is centred exactly along its longer axis (to half a pixel along the other).
+    """
+    if masks.dim() != 3:
+        raise ValueError(f"masks must have shape (K, H, W), got {tuple(masks.shape)}")
+    k = masks.shape[0]
+    rows, cols = masks.any(dim=2), masks.any(dim=1)  # (K, H), (K, W)
+    empty = ~rows.any(dim=1)
+    if bool(empty.any()):
+        raise ValueError(f"mask {int(empty.nonzero()[0])} of {k} is empty: an instance crop needs at least one pixel")
+    if boxes_jitter is not None and tuple(boxes_jitter.shape) != (k, 3):
+        raise ValueError(f"boxes_jitter must have shape ({k}, 3) [dy, dx, scale], got {tuple(boxes_jitter.shape)}")
+    if not margin >= 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+
+    def extent(any_: Tensor) -> tuple[Tensor, Tensor]:  # first and last index with a pixel
+        idx = torch.arange(any_.shape[1], device=any_.device).expand_as(any_)
+        lo = torch.where(any_, idx, any_.shape[1]).min(dim=1).values
+        hi = torch.where(any_, idx, -1).max(dim=1).values
+        return lo, hi
+
+    (r0, r1), (c0, c1) = extent(rows), extent(cols)
+    return boxes_from_extents(torch.stack([r0, r1, c0, c1], dim=1), margin, boxes_jitter)
+
+
+def boxes_from_extents(extents: Tensor, margin: float = 0.15, boxes_jitter: Tensor | None = None) -> Tensor:
+    """:func:`crop_boxes` from the masks' extents (K, 4) int64 [first row, last row, first
+    column, last column] (inclusive). Returns (K, 3) int64 [y0, x0, side]."""
+    r0, r1, c0, c1 = extents.long().unbind(dim=1)
+    long = torch.maximum(r1 - r0 + 1, c1 - c0 + 1).double()
+    nominal = long * (1.0 + 2.0 * margin)
+    scale = torch.ones_like(nominal) if boxes_jitter is None else boxes_jitter[:, 2].double().to(long.device)
+    if not bool((scale > 0).all()):
+        raise ValueError("boxes_jitter scale must be > 0")
+    # side = L + 2 p keeps the parity of L (exact centring along the longer axis)
+    pad = torch.floor((nominal * scale - long) / 2.0 + 0.5)
+    side = (long + 2.0 * pad).clamp_min(1.0).long()
+    y0 = torch.div(r0 + r1 + 1 - side, 2, rounding_mode="floor")
+    x0 = torch.div(c0 + c1 + 1 - side, 2, rounding_mode="floor")
+    if boxes_jitter is not None:
+        shift = torch.floor(boxes_jitter[:, :2].double().to(long.device) * nominal[:, None] + 0.5).long()
+        y0, x0 = y0 + shift[:, 0], x0 + shift[:, 1]
+    return torch.stack([y0, x0, side], dim=1)
+
+
+def _masked_median(x: Tensor, keep: Tensor) -> Tensor | None:
+    """Median (lower middle for an even count) of ``x[keep]``; None when nothing is kept."""
+    vals = x[keep]
+    return vals.median() if vals.numel() else None
+
+
+def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, margin: float = 0.15,
+                   height: Tensor | None = None, boxes_jitter: Tensor | None = None,
+                   depth_scale: float = 0.1, height_scale: float = 0.05) -> Tensor:
+    """The classifier's input: one S x S crop per mask, from the frame at its own resolution.
+
+    Args:
+        color: (3, H, W) float RGB in [0, 1] (uint8 0..255 is accepted too and divided by 255).
+        depth: (H, W) float metres, 0 = hole.
+        masks: (K, H, W) bool, one instance each; an empty mask is a ``ValueError``.
+        size: S.
+        margin, boxes_jitter: the square box (:func:`crop_boxes`); parts outside the frame are
+            padded (colour 0 after normalisation = the mean colour, depth a hole, mask 0).
+        height: (H, W) float metres above the table plane (:func:`frame_height`) or None (no
+            height channel).
+        depth_scale, height_scale: metres per unit of the depth and height channels.
+
+    Returns:
+        (K, Cin, S, S) float32, channels [R, G, B, depth, mask] (+ height): RGB normalised with
+        the segmentation net's RGB_MEAN / RGB_STD; depth = (d - median valid depth under the
+        crop's mask) / depth_scale, 0 at holes (no valid depth under the mask: the median of
+        the crop's valid depths; none at all: 0); mask 0/1; height / height_scale, 0 at holes.
+
+    Resampling: the box is cut out of the frame at integer pixels and resized to S x S,
+    bilinear for colour, depth and height (antialiased when shrinking; depth and height are
+    averaged over valid pixels only, a crop pixel with under half its weight on valid depth is
+    a hole), nearest (centre-aligned) for the mask.
+    """
+    if color.dim() != 3 or color.shape[0] != 3:
+        raise ValueError(f"color must have shape (3, H, W), got {tuple(color.shape)}")
+    H, W = color.shape[1:]
+    if tuple(depth.shape) != (H, W):
+        raise ValueError(f"depth {tuple(depth.shape)} and color {tuple(color.shape)} disagree on (H, W)")
+    if masks.dim() != 3 or tuple(masks.shape[1:]) != (H, W):
+        raise ValueError(f"masks must have shape (K, {H}, {W}), got {tuple(masks.shape)}")
+    if height is not None and tuple(height.shape) != (H, W):
+        raise ValueError(f"height must have shape ({H}, {W}), got {tuple(height.shape)}")
+    if int(size) < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    S = int(size)
+    masks = masks.bool()
+    boxes = crop_boxes(masks, margin, boxes_jitter)
+    scale_rgb = 255.0 if color.dtype == torch.uint8 else 1.0
+    mean = torch.tensor(RGB_MEAN, dtype=torch.float32, device=depth.device).view(3, 1, 1)
+    std = torch.tensor(RGB_STD, dtype=torch.float32, device=depth.device).view(3, 1, 1)
+    out = []
+    for i, (y0, x0, side) in enumerate(boxes.tolist()):
+        ya, yb, xa, xb = max(y0, 0), min(y0 + side, H), max(x0, 0), min(x0 + side, W)
+        # channels: R, G, B, inside the frame, depth, depth valid, height, mask
+        canvas = torch.zeros((8, side, side), dtype=torch.float32, device=depth.device)
+        if yb > ya and xb > xa:
+            win = (slice(ya, yb), slice(xa, xb))
+            dst = (slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
+            d = depth[win].float()
+            valid = (d > 0).float()
+            canvas[(slice(0, 3), *dst)] = color[(slice(None), *win)].float() / scale_rgb
+            canvas[(3, *dst)] = 1.0
+            canvas[(4, *dst)] = d * valid
+            canvas[(5, *dst)] = valid
+            if height is not None:
+                canvas[(6, *dst)] = height[win].float() * valid
+            canvas[(7, *dst)] = masks[(i, *win)].float()
+        smooth = F.interpolate(canvas[None, :7], size=(S, S), mode="bilinear", align_corners=False,
+                               antialias=side > S)[0]
+        m = F.interpolate(canvas[None, 7:], size=(S, S), mode="nearest-exact")[0, 0]
+        inside, valid_w = smooth[3], smooth[5]
+        rgb = torch.where(inside >= 0.5, (smooth[:3] / inside.clamp_min(1e-6) - mean) / std, 0.0)
+        hole = valid_w < 0.5
+        d = torch.where(hole, 0.0, smooth[4] / valid_w.clamp_min(1e-6))
+        med = _masked_median(d, (m > 0) & ~hole)
+        med = _masked_median(d, ~hole) if med is None else med
+        rel = torch.zeros_like(d) if med is None else torch.where(hole, 0.0, (d - med) / depth_scale)
+        parts = [rgb, rel[None], m[None]]
+        if height is not None:
+            parts.append(torch.where(hole, 0.0, smooth[6] / valid_w.clamp_min(1e-6) / height_scale)[None])
+        out.append(torch.cat(parts, dim=0))
+    if not out:
+        return torch.zeros((0, 5 + int(height is not None), S, S), dtype=torch.float32, device=depth.device)
+    return torch.stack(out)
+
+
+# ----------------------------------------------------------------------------- height
+@torch.no_grad()
+def frame_plane(depth: Tensor, stride: int = 4) -> tuple[Tensor, bool]:
+    """The dominant plane of a full-resolution frame, fitted on every ``stride``-th pixel.
+
+    The fit is :func:`.plane.fit_inverse_depth_plane` (the segmentation net's own) on
+    depth[s//2::s, s//2::s]: a 640x480 frame costs a 160x120 fit (3 ms instead of 36 ms on one
+    thread; on the `small` val frames the heights differ from the full fit's by < 0.4 mm).
+
+    Args:
+        depth: (H, W) float metres, 0 = hole.
+
+    Returns:
+        coeffs (3,) float64 [A, B, C] of the inverse depth 1/z = A x + B y + C in pixel
+        coordinates of the full frame (x column, y row, pixel centres at integers); found
+        (False: no plane; coeffs are 0).
+    """
+    if depth.dim() != 2:
+        raise ValueError(f"depth must have shape (H, W), got {tuple(depth.shape)}")
+    s, o = int(stride), int(stride) // 2
+    sub = depth[o::s, o::s].float()
+    h, w = sub.shape
+    if h == 0 or w == 0:
+        return torch.zeros(3, dtype=torch.float64), False
+    coeffs, found = fit_inverse_depth_plane(sub[None])
+    a, b, c = coeffs[0].double().cpu().tolist()
+    # the fit's coordinates: u' = (j + 0.5) / w - 0.5 for subsampled column j = (x - o) / s
+    A, B = a / (s * w), b / (s * h)
+    C = c + a * ((0.5 - o / s) / w - 0.5) + b * ((0.5 - o / s) / h - 0.5)
+    return torch.tensor([A, B, C], dtype=torch.float64), bool(found[0])
+
+
+def plane_height(depth: Tensor, coeffs: Tensor, found: bool, origin: tuple[int, int] = (0, 0),
+                 limit: float = 0.5) -> Tensor:
+    """z_plane - z per pixel of ``depth`` (h, w), a window of a frame whose top-left pixel is
+    frame pixel ``origin`` (row, column), for the plane ``coeffs`` of :func:`frame_plane`.
+    Clipped to [-limit, limit] metres, 0 at holes and without a plane (as
+    :func:`.plane.height_above_plane`). Returns (h, w) in depth's dtype."""
+    h, w = depth.shape
+    if not found:
+        return torch.zeros_like(depth)
+    A, B, C = (float(v) for v in coeffs)
+    # the row and column terms in float64 (C is large next to a pixel's step), their sum in
+    # depth's dtype: one (h, w) pass instead of three
+    y = (torch.arange(h, dtype=torch.float64, device=depth.device) + origin[0]) * B + C
+    x = (torch.arange(w, dtype=torch.float64, device=depth.device) + origin[1]) * A
+    inv = y.to(depth.dtype).view(-1, 1) + x.to(depth.dtype).view(1, -1)
+    # where the plane's inverse depth is <= 0 the ray never meets it: infinitely far
+    z_plane = torch.where(inv > 1e-6, 1.0 / inv.clamp_min(1e-6), math.inf)
+    height = (z_plane - depth).clamp_(-limit, limit)
+    return torch.where(depth > 0, height, 0.0)
+
+
+def frame_height(depth: Tensor, stride: int = 4) -> Tensor:
+    """(H, W) height above the dominant plane of a full-resolution frame (H, W) (metres,
+    :func:`plane_height` of :func:`frame_plane`)."""
+    coeffs, found = frame_plane(depth, stride)
+    return plane_height(depth, coeffs, found)
