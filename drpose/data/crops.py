@@ -29,7 +29,8 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from drpose.models.segmentation.classifier import boxes_from_extents, frame_plane, instance_crops, plane_height
+from drpose.models.segmentation.classifier import boxes_from_extents, instance_crops
+from drpose.models.segmentation.plane import frame_plane, plane_height
 
 from .noise import DepthNoise, add_depth_noise
 from .segmentation import ColorJitter, checked_augmentation, jitter_color

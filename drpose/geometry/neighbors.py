@@ -247,17 +247,18 @@ def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tenso
 
     sorted_key, order = torch.sort(key(sc, sb), stable=True)
     # the 27 support ranges around every occupied query cell, then per query
+    offsets = _OFFSETS.to(dev)
     cells, inv = torch.unique(key(qc, qb), return_inverse=True)
     rep = torch.empty(cells.numel(), dtype=torch.long, device=dev).scatter_(0, inv, torch.arange(nq, device=dev))
-    around = key(qc[rep, None, :] + _OFFSETS.to(dev), qb[rep, None])  # (U, 27)
+    around = key(qc[rep, None, :] + offsets, qb[rep, None])  # (U, 27)
     lo = torch.searchsorted(sorted_key, around)
     cnt = torch.searchsorted(sorted_key, around, right=True) - lo
     q_lo, q_cnt = lo[inv], cnt[inv]  # (Nq, 27)
     # skip the cells the query's ball cannot reach: per axis, the gap from the query to the
     # neighbouring cell is its offset inside its own cell (cell units); about a quarter of the pairs
     frac = (queries - origin) / radius - (qc - 1).to(queries.dtype)  # (Nq, 3) in [0, 1)
-    gap = torch.where(_OFFSETS.to(dev) < 0, frac[:, None, :],
-                      torch.where(_OFFSETS.to(dev) > 0, 1.0 - frac[:, None, :], torch.zeros_like(frac[:, None, :])))
+    gap = torch.where(offsets < 0, frac[:, None, :],
+                      torch.where(offsets > 0, 1.0 - frac[:, None, :], torch.zeros_like(frac[:, None, :])))
     q_cnt = torch.where(gap.square().sum(-1) < 1.0 + 1e-4, q_cnt, 0)  # slack: never prune on rounding
     n_cand = q_cnt.sum(1)  # (Nq,)
     width = int(n_cand.max())

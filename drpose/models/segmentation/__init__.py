@@ -17,11 +17,9 @@ from .classifier import (
     CropClassifier,
     CropClassifierConfig,
     crop_boxes,
-    frame_height,
-    frame_plane,
     instance_crops,
-    plane_height,
 )
+from .plane import frame_height, frame_plane, plane_height
 from .config import OUTPUT_STRIDE, SEGMENTATION_PRESETS, SegmentationConfig
 from .losses import DEFAULT_LOSS_WEIGHTS, hard_pixel_cross_entropy, segmentation_loss
 from .net import (

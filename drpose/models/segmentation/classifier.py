@@ -8,13 +8,11 @@ of the ORIGINAL frame as a square crop around its bounding box, resampled to S x
 small residual CNN classifies it.
 
 Pieces: :func:`crop_boxes` (integer square boxes), :func:`instance_crops` (the crops' input
-encoding), :func:`frame_plane` / :func:`plane_height` / :func:`frame_height` (the height above
-the table plane at full resolution for the cost of a stride-4 fit), :class:`CropClassifierConfig`
+encoding; its height channel from :func:`.plane.frame_height`), :class:`CropClassifierConfig`
 and :class:`CropClassifier`.
 """
 from __future__ import annotations
 
-import math
 from typing import Any, ClassVar
 
 import torch
@@ -24,7 +22,6 @@ from torch import Tensor, nn
 
 from ..common import NormKind, PresetConfig
 from .net import RGB_MEAN, RGB_STD, BasicBlock, _conv_norm_act
-from .plane import fit_inverse_depth_plane
 
 __all__ = [
     "CLASSIFIER_PRESETS",
@@ -33,9 +30,6 @@ __all__ = [
     "crop_boxes",
     "boxes_from_extents",
     "instance_crops",
-    "frame_plane",
-    "plane_height",
-    "frame_height",
 ]
 
 CLASSIFIER_PRESETS: dict[str, dict[str, Any]] = {
@@ -191,7 +185,7 @@ def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, ma
         size: S.
         margin, boxes_jitter: the square box (:func:`crop_boxes`); parts outside the frame are
             padded (colour 0 after normalisation = the mean colour, depth a hole, mask 0).
-        height: (H, W) float metres above the table plane (:func:`frame_height`) or None (no
+        height: (H, W) float metres above the table plane (:func:`.plane.frame_height`) or None (no
             height channel).
         depth_scale, height_scale: metres per unit of the depth and height channels.
 
@@ -257,63 +251,3 @@ def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, ma
     if not out:
         return torch.zeros((0, 5 + int(height is not None), S, S), dtype=torch.float32, device=depth.device)
     return torch.stack(out)
-
-
-# ----------------------------------------------------------------------------- height
-@torch.no_grad()
-def frame_plane(depth: Tensor, stride: int = 4) -> tuple[Tensor, bool]:
-    """The dominant plane of a full-resolution frame, fitted on every ``stride``-th pixel.
-
-    The fit is :func:`.plane.fit_inverse_depth_plane` (the segmentation net's own) on
-    depth[s//2::s, s//2::s]: a 640x480 frame costs a 160x120 fit (3 ms instead of 36 ms on one
-    thread; on the `small` val frames the heights differ from the full fit's by < 0.4 mm).
-
-    Args:
-        depth: (H, W) float metres, 0 = hole.
-
-    Returns:
-        coeffs (3,) float64 [A, B, C] of the inverse depth 1/z = A x + B y + C in pixel
-        coordinates of the full frame (x column, y row, pixel centres at integers); found
-        (False: no plane; coeffs are 0).
-    """
-    if depth.dim() != 2:
-        raise ValueError(f"depth must have shape (H, W), got {tuple(depth.shape)}")
-    s, o = int(stride), int(stride) // 2
-    sub = depth[o::s, o::s].float()
-    h, w = sub.shape
-    if h == 0 or w == 0:
-        return torch.zeros(3, dtype=torch.float64), False
-    coeffs, found = fit_inverse_depth_plane(sub[None])
-    a, b, c = coeffs[0].double().cpu().tolist()
-    # the fit's coordinates: u' = (j + 0.5) / w - 0.5 for subsampled column j = (x - o) / s
-    A, B = a / (s * w), b / (s * h)
-    C = c + a * ((0.5 - o / s) / w - 0.5) + b * ((0.5 - o / s) / h - 0.5)
-    return torch.tensor([A, B, C], dtype=torch.float64), bool(found[0])
-
-
-def plane_height(depth: Tensor, coeffs: Tensor, found: bool, origin: tuple[int, int] = (0, 0),
-                 limit: float = 0.5) -> Tensor:
-    """z_plane - z per pixel of ``depth`` (h, w), a window of a frame whose top-left pixel is
-    frame pixel ``origin`` (row, column), for the plane ``coeffs`` of :func:`frame_plane`.
-    Clipped to [-limit, limit] metres, 0 at holes and without a plane (as
-    :func:`.plane.height_above_plane`). Returns (h, w) in depth's dtype."""
-    h, w = depth.shape
-    if not found:
-        return torch.zeros_like(depth)
-    A, B, C = (float(v) for v in coeffs)
-    # the row and column terms in float64 (C is large next to a pixel's step), their sum in
-    # depth's dtype: one (h, w) pass instead of three
-    y = (torch.arange(h, dtype=torch.float64, device=depth.device) + origin[0]) * B + C
-    x = (torch.arange(w, dtype=torch.float64, device=depth.device) + origin[1]) * A
-    inv = y.to(depth.dtype).view(-1, 1) + x.to(depth.dtype).view(1, -1)
-    # where the plane's inverse depth is <= 0 the ray never meets it: infinitely far
-    z_plane = torch.where(inv > 1e-6, 1.0 / inv.clamp_min(1e-6), math.inf)
-    height = (z_plane - depth).clamp_(-limit, limit)
-    return torch.where(depth > 0, height, 0.0)
-
-
-def frame_height(depth: Tensor, stride: int = 4) -> Tensor:
-    """(H, W) height above the dominant plane of a full-resolution frame (H, W) (metres,
-    :func:`plane_height` of :func:`frame_plane`)."""
-    coeffs, found = frame_plane(depth, stride)
-    return plane_height(depth, coeffs, found)

@@ -7,13 +7,19 @@ intrinsics, and the fit survives resizing, cropping and flipping the frame (they
 maps of (u, v)). RANSAC over random pixel triples finds the plane with the most inliers,
 then least squares on its inliers refines it. The feature is z_plane - z along each pixel's
 ray: about 0 on the table, positive on what stands on it, negative beyond its edge.
+
+:func:`height_above_plane` fits and evaluates a batch of (network-sized) frames;
+:func:`frame_plane` / :func:`plane_height` / :func:`frame_height` fit a full-resolution frame on
+every 4th pixel and evaluate it on any window of it (the instance classifier's crops).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 
-__all__ = ["fit_inverse_depth_plane", "height_above_plane"]
+__all__ = ["fit_inverse_depth_plane", "height_above_plane", "frame_plane", "plane_height", "frame_height"]
 
 
 def _pixel_grid(h: int, w: int, like: Tensor) -> Tensor:
@@ -95,8 +101,69 @@ def height_above_plane(depth: Tensor, limit: float = 0.5, **fit_kwargs) -> Tenso
     b, h, w = depth.shape
     coeffs, found = fit_inverse_depth_plane(depth, **fit_kwargs)
     inv_plane = torch.einsum("bi,pi->bp", coeffs, _pixel_grid(h, w, depth)).view(b, h, w)
-    # where the plane's inverse depth is <= 0 the ray never meets it: treat it as infinitely far
-    z_plane = torch.where(inv_plane > 1e-6, 1.0 / inv_plane.clamp_min(1e-6), torch.full_like(depth, torch.inf))
+    height = _height_below(inv_plane, depth, limit)
+    return torch.where(found.view(b, 1, 1), height, torch.zeros_like(depth))
+
+
+def _height_below(inv_plane: Tensor, depth: Tensor, limit: float) -> Tensor:
+    """z_plane - z clipped to [-limit, limit], 0 at holes; inv_plane and depth of one shape.
+    Where the plane's inverse depth is <= 0 the ray never meets it: infinitely far."""
+    z_plane = torch.where(inv_plane > 1e-6, 1.0 / inv_plane.clamp_min(1e-6), math.inf)
     height = (z_plane - depth).clamp(-limit, limit)
-    keep = (depth > 0) & found.view(b, 1, 1)
-    return torch.where(keep, height, torch.zeros_like(depth))
+    return torch.where(depth > 0, height, torch.zeros_like(depth))
+
+
+@torch.no_grad()
+def frame_plane(depth: Tensor, stride: int = 4) -> tuple[Tensor, bool]:
+    """The dominant plane of a full-resolution frame, fitted on every ``stride``-th pixel.
+
+    The fit is :func:`fit_inverse_depth_plane` (the segmentation net's own) on
+    depth[s//2::s, s//2::s]: a 640x480 frame costs a 160x120 fit (3 ms instead of 36 ms on one
+    thread; on the `small` val frames the heights differ from the full fit's by < 0.4 mm).
+
+    Args:
+        depth: (H, W) float metres, 0 = hole.
+
+    Returns:
+        coeffs (3,) float64 [A, B, C] of the inverse depth 1/z = A x + B y + C in pixel
+        coordinates of the full frame (x column, y row, pixel centres at integers); found
+        (False: no plane; coeffs are 0).
+    """
+    if depth.dim() != 2:
+        raise ValueError(f"depth must have shape (H, W), got {tuple(depth.shape)}")
+    s, o = int(stride), int(stride) // 2
+    sub = depth[o::s, o::s].float()
+    h, w = sub.shape
+    if h == 0 or w == 0:
+        return torch.zeros(3, dtype=torch.float64), False
+    coeffs, found = fit_inverse_depth_plane(sub[None])
+    a, b, c = coeffs[0].double().cpu().tolist()
+    # the fit's coordinates: u' = (j + 0.5) / w - 0.5 for subsampled column j = (x - o) / s
+    A, B = a / (s * w), b / (s * h)
+    C = c + a * ((0.5 - o / s) / w - 0.5) + b * ((0.5 - o / s) / h - 0.5)
+    return torch.tensor([A, B, C], dtype=torch.float64), bool(found[0])
+
+
+def plane_height(depth: Tensor, coeffs: Tensor, found: bool, origin: tuple[int, int] = (0, 0),
+                 limit: float = 0.5) -> Tensor:
+    """z_plane - z per pixel of ``depth`` (h, w), a window of a frame whose top-left pixel is
+    frame pixel ``origin`` (row, column), for the plane ``coeffs`` of :func:`frame_plane`.
+    Clipped to [-limit, limit] metres, 0 at holes and without a plane (as
+    :func:`height_above_plane`). Returns (h, w) in depth's dtype."""
+    h, w = depth.shape
+    if not found:
+        return torch.zeros_like(depth)
+    A, B, C = (float(v) for v in coeffs)
+    # the row and column terms in float64 (C is large next to a pixel's step), their sum in
+    # depth's dtype: one (h, w) pass instead of three
+    y = (torch.arange(h, dtype=torch.float64, device=depth.device) + origin[0]) * B + C
+    x = (torch.arange(w, dtype=torch.float64, device=depth.device) + origin[1]) * A
+    inv = y.to(depth.dtype).view(-1, 1) + x.to(depth.dtype).view(1, -1)
+    return _height_below(inv, depth, limit)
+
+
+def frame_height(depth: Tensor, stride: int = 4) -> Tensor:
+    """(H, W) height above the dominant plane of a full-resolution frame (H, W) (metres,
+    :func:`plane_height` of :func:`frame_plane`)."""
+    coeffs, found = frame_plane(depth, stride)
+    return plane_height(depth, coeffs, found)
