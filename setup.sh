@@ -3,6 +3,7 @@
 #   bash setup.sh            CPU torch wheel unless an NVIDIA GPU is present
 #   DRPOSE_TORCH_INDEX=URL   extra index for torch (e.g. https://download.pytorch.org/whl/cpu)
 #   DRPOSE_SKIP_APT=1        do not install the OSMesa system library
+#   DRPOSE_EXTRAS=dev,tb     extras to install (default dev; tb: TensorBoard)
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
@@ -35,7 +36,19 @@ if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
   fi
 fi
 
-pip_ install -e ".[dev]"
-# pyrender pins PyOpenGL 3.1.0, which breaks OSMesa; 3.1.7+ works with both EGL and OSMesa.
+pip_ install -e ".[${DRPOSE_EXTRAS:-dev}]"
+# pyrender 0.1.45 pins PyOpenGL==3.1.0: it renders with EGL, but its OSMesa module lacks
+# OSMesaCreateContextAttribs, so the OSMesa fallback fails. pip cannot override a dependency's
+# pin (declared in pyproject.toml, PyOpenGL>=3.1.7 makes the resolve impossible), so it is
+# upgraded here, after the package. `pip check` then reports that one pin and must report
+# nothing else (README, "Installation").
 pip_ install "PyOpenGL>=3.1.7" 2>&1 | grep -v "pyrender 0.1.45 requires" | grep -v "dependency resolver" || true
+"$VENV/bin/python" -c "import OpenGL, sys; v = tuple(int(x) for x in OpenGL.__version__.split('.')[:3]); sys.exit(v < (3, 1, 7))" \
+  || { echo "[setup] error: PyOpenGL>=3.1.7 did not install (the OSMesa fallback needs it)" >&2; exit 1; }
+broken=$("$VENV/bin/python" -m pip check 2>&1 | grep -v "^pyrender 0.1.45 has requirement PyOpenGL==3.1.0, but you have" \
+         | grep -v "^No broken requirements found" || true)
+if [ -n "$broken" ]; then
+  echo "[setup] error: pip check: $broken" >&2
+  exit 1
+fi
 "$VENV/bin/python" -c "import torch, pyrender, h5py, pymeshlab; print('[setup] ok: torch', torch.__version__)"

@@ -55,8 +55,10 @@ def render(
     config: Path = typer.Option(..., "--config", "-c", help="YAML config (a pipeline config's 'data' section is used)"),
     out: Path = typer.Option(..., "--out", "-o", help="dataset directory (resumes if it exists)"),
     split: str = typer.Option("train", help="split to render: train | val | test"),
-    shard_index: int = typer.Option(0, "--shard-index", help="this job's partition of the shards"),
-    num_shards: int = typer.Option(1, "--num-shards", help="number of partitions (job-array size)"),
+    shard_index: Optional[int] = typer.Option(
+        None, "--shard-index", help="this job's partition of the shards [default: SLURM_ARRAY_TASK_ID, else 0]"),
+    num_shards: Optional[int] = typer.Option(
+        None, "--num-shards", help="number of partitions [default: SLURM_ARRAY_TASK_COUNT, else 1]"),
     workers: int = typer.Option(1, "--workers", "-j", help="local worker processes (one GL context each)"),
     strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="a bad mesh is an error"),
     platform: Optional[str] = typer.Option(None, help="override render.platform: egl | osmesa"),
@@ -65,10 +67,12 @@ def render(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
 ):
     """Render a split into HDF5 shards (deterministic, resumable, partitionable)."""
+    from datagen.cluster import resolve_partition
     from datagen.config import load_data_config
     from datagen.generate import render_split
 
     try:
+        part = resolve_partition(shard_index, num_shards, os.environ)
         cfg = load_data_config(config)
         if platform is not None:
             _override(cfg.render, "platform", platform, "--platform", platform)
@@ -76,7 +80,9 @@ def render(
             _override(cfg, "seed", seed, "--seed", seed)
         if frames is not None:
             _override(cfg, "frames", {**cfg.frames, split: frames}, "--frames", frames)
-        summary = render_split(cfg, out, split, shard_index=shard_index, num_shards=num_shards,
+        if part.source:  # say which partition the job array gave, so a task's log shows what it rendered
+            typer.echo(f"partition {part.index} of {part.count} (from {part.source})", err=True)
+        summary = render_split(cfg, out, split, shard_index=part.index, num_shards=part.count,
                                workers=workers, strict=strict, progress=not quiet,
                                log=lambda m: typer.echo(m, err=True))
     except _errors() as e:  # finished shards stay; a rerun resumes after them
@@ -162,6 +168,25 @@ def export_nocs_cmd(
 
     try:
         summary = export_nocs(root, out, overwrite=overwrite, progress=not quiet,
+                              log=lambda m: typer.echo(m, err=True))
+    except _errors() as e:
+        _report(e)
+    typer.echo(summary.summary())
+
+
+@app.command("export-coco")
+def export_coco_cmd(
+    root: Path = typer.Argument(..., help="our dataset directory"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder: images/, instances.json"),
+    depth: bool = typer.Option(False, "--depth", help="also write depth/ (uint16 millimetre PNGs)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier export in --out"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+):
+    """Write a dataset as COCO instance segmentation (images + RLE masks), for any COCO detector."""
+    from datagen.coco_export import export_coco
+
+    try:
+        summary = export_coco(root, out, depth=depth, overwrite=overwrite, progress=not quiet,
                               log=lambda m: typer.echo(m, err=True))
     except _errors() as e:
         _report(e)

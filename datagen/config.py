@@ -5,7 +5,7 @@ Units: metres and degrees. Every random choice derives from ``seed``.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 from pydantic import Field, field_validator, model_validator
 
@@ -147,6 +147,10 @@ class RenderConfig(StrictModel):
     completion_points: int = Field(2048, ge=256)
     handle_min_pixels: int = Field(20, ge=1)
     min_visible_pixels: int = Field(1, ge=0)  # instances below are dropped from the tables
+    # EGL device index per render worker, round-robin (datagen.cluster.egl_device_plan); None:
+    # spread over the visible GPUs. Which GPU renders changes no pixel, so it is left out of
+    # model_dump: not in the data stage's hash, dataset.json or a run's config.yaml.
+    egl_devices: Optional[list[Annotated[int, Field(ge=0)]]] = Field(None, exclude=True)
 
 
 class DataConfig(StrictModel):

@@ -1,7 +1,8 @@
 """Render a split of a dataset into shards: resumable, deterministic, parallel.
 
 Frame f of a split depends only on (seed, split, f): shard partitions (``--shard-index /
---num-shards``) and worker counts produce the same frames as one process.
+--num-shards``, torchrun ranks) and worker counts produce the same frames as one process.
+Each render worker renders on its own EGL device (:mod:`datagen.cluster`).
 """
 from __future__ import annotations
 
@@ -57,6 +58,7 @@ class RenderSummary:
     shards_skipped: int  # already complete (resume)
     complete: bool = False  # every shard of the split exists (all partitions done)
     skipped_meshes: list[dict] = field(default_factory=list)
+    models: dict[str, dict] = field(default_factory=dict)  # dataset.json's "models" record of the split
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)  # summed per-step seconds
 
@@ -131,7 +133,7 @@ def prepare_models(cfg: DataConfig, split: str, strict: bool | None = None,
 class FrameRenderer:
     """Renders frames of one split; one per process (it owns a GL context)."""
 
-    def __init__(self, cfg: DataConfig, split: str, models: list[Model]):
+    def __init__(self, cfg: DataConfig, split: str, models: list[Model], egl_device: int | None = None):
         import torch
 
         from datagen.render import SceneRenderer
@@ -152,7 +154,8 @@ class FrameRenderer:
         self.scales = {i: tuple(c.scale) for i, c in enumerate(cfg.categories, start=1)}
         self.backgrounds = _background_files(cfg.scene.background)
         c = cfg.camera
-        self.renderer = SceneRenderer(c.width, c.height, self.K, cfg.render.platform, c.znear, c.zfar)
+        self.renderer = SceneRenderer(c.width, c.height, self.K, cfg.render.platform, c.znear, c.zfar,
+                                      egl_device=egl_device)
         for m in models:
             self.renderer.add_model(m.key, m.vertices, m.faces, m.normals)
         self.timings: dict[str, float] = {}
@@ -269,12 +272,16 @@ def _load_background(path: Path, width: int, height: int, rng: np.random.Generat
 _WORKER: dict = {}
 
 
-def _worker_init(cfg_json: str, split: str, models: list[Model], queue, raster_threads: int) -> None:
+def _worker_init(cfg_json: str, split: str, models: list[Model], queue, raster_threads: int,
+                 devices: tuple, started) -> None:
     cfg = DataConfig.model_validate_json(cfg_json)
     if raster_threads > 0:
         # Workers already fill the cores: llvmpipe's own raster threads would only contend.
         os.environ.setdefault("LP_NUM_THREADS", str(raster_threads))
-    _WORKER["renderer"] = FrameRenderer(cfg, split, models)
+    with started.get_lock():  # the k-th worker to start takes device plan entry k
+        slot = started.value
+        started.value += 1
+    _WORKER["renderer"] = FrameRenderer(cfg, split, models, egl_device=devices[slot % len(devices)])
     _WORKER["queue"] = queue
 
 
@@ -308,9 +315,40 @@ def _check_existing(out: Path, shards: list[int], cfg: DataConfig, n: int, log) 
     return done
 
 
+def device_plan(cfg: DataConfig, workers: int, first_slot: int = 0):
+    """The EGL device of each of ``workers`` render workers (:func:`datagen.cluster.egl_device_plan`
+    over this machine's environment and GPUs); None entries for OSMesa."""
+    from datagen.cluster import DevicePlan, egl_device_plan, nvidia_device_minors
+
+    if cfg.render.platform != "egl":
+        return DevicePlan((None,) * workers)
+    return egl_device_plan(workers, first_slot=first_slot, configured=cfg.render.egl_devices, env=os.environ,
+                           nvidia_minors=nvidia_device_minors())
+
+
+def _index_record(cfg: DataConfig, models: list[Model]) -> dict[str, dict]:
+    return {m.key: {"category": m.category, "source": m.source, "split": m.split} for m in models}
+
+
+def write_split_index(cfg: DataConfig, out: Path, split: str, *, models: dict[str, dict], skipped: list[dict],
+                      verified: dict[int, str] | None = None, log=print) -> dict:
+    """(Re)write ``out/dataset.json`` of ``split`` from the shards present (every one not in
+    ``verified`` is checked first); returns the index. ``models``/``skipped``: a
+    :class:`RenderSummary`'s ``models`` and ``skipped_meshes``. The merge step of a partitioned
+    render: torchrun's rank 0 calls it once every rank has rendered its shards."""
+    n = cfg.frames[split]
+    cats = [{"id": i, "name": c.name, "symmetry": c.symmetry} for i, c in enumerate(cfg.categories, start=1)]
+    return write_dataset_index(
+        Path(out), split=split, seed=cfg.seed, config=cfg.model_dump(mode="json"), categories=cats, K=intrinsics(cfg),
+        image_size=(cfg.camera.width, cfg.camera.height), num_frames=n, frames_per_shard=cfg.frames_per_shard,
+        expected_shards=math.ceil(n / cfg.frames_per_shard), skipped=skipped, models=models, verified=verified,
+        log=log,
+    )
+
+
 def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_index: int = 0, num_shards: int = 1,
-                 workers: int = 1, strict: bool | None = None, progress: bool = True,
-                 log=print) -> RenderSummary:
+                 workers: int = 1, strict: bool | None = None, progress: bool = True, log=print,
+                 device_slot: int = 0, write_index: bool = True) -> RenderSummary:
     """Render (or resume rendering) ``split`` of ``cfg`` into ``out``.
 
     On resume each existing shard of this partition must match its sidecar digest and open as a
@@ -318,6 +356,11 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
     ``<name>.bad-<k>`` (one ``log`` line) and rendered again, so the result equals an
     uninterrupted render. Raises OSError (``filename`` = the shard) when a shard cannot be
     written, e.g. on a full disk; the shards finished before stay and a rerun resumes.
+
+    Other partitions may render into ``out`` at the same time: only this partition's unfinished
+    temporaries are removed. device_slot: this process's first render worker among the node's
+    (torchrun: ``LOCAL_RANK x workers``), for the EGL device round-robin. write_index=False
+    leaves ``dataset.json`` to the caller (:func:`write_split_index`; ``complete`` is then False).
     """
     if split not in cfg.frames:
         raise ValueError(f"split '{split}' has no frame count in the config (frames: {cfg.frames})")
@@ -326,16 +369,20 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    for p in remove_leftovers(out):
-        log(f"removed unfinished {p.name} from an interrupted run")
-    cfg_record = cfg.model_dump(mode="json")
-    if cfg.meshes.cache_dir is None:
-        cfg = cfg.model_copy(deep=True)
-        cfg.meshes.cache_dir = out.parent / ".mesh-cache"
-    models, skipped = prepare_models(cfg, split, strict, log=log)
     n = cfg.frames[split]
     n_shards = math.ceil(n / cfg.frames_per_shard)
     mine = [i for i in range(n_shards) if i % num_shards == shard_index]
+    # Alone in ``out``, every temporary is a leftover; beside other partitions, a temporary of
+    # another partition's shard (or of the index) may be one being written right now.
+    alone = num_shards == 1 and write_index
+    for p in remove_leftovers(out, None if alone else [shard_name(i) for i in mine]):
+        log(f"removed unfinished {p.name} from an interrupted run")
+    if cfg.meshes.cache_dir is None:
+        cfg_render = cfg.model_copy(deep=True)
+        cfg_render.meshes.cache_dir = out.parent / ".mesh-cache"
+    else:
+        cfg_render = cfg
+    models, skipped = prepare_models(cfg_render, split, strict, log=log)
     verified = _check_existing(out, mine, cfg, n, log)  # shard -> sha256, of every shard this run vouches for
     todo = [i for i in mine if i not in verified]
     frames_todo = sum(min(cfg.frames_per_shard, n - i * cfg.frames_per_shard) for i in todo)
@@ -353,7 +400,10 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
         # replaced after every shard.
         osmesa = cfg.render.platform == "osmesa"
         if todo and workers <= 1 and not osmesa:
-            r = FrameRenderer(cfg, split, models)
+            plan = device_plan(cfg, 1, device_slot)
+            if plan.source:
+                log(plan.describe())
+            r = FrameRenderer(cfg_render, split, models, egl_device=plan.devices[0])
             try:
                 for i in todo:
                     verified[i] = r.shard(i, out, progress=(lambda k: bar.update(k)) if bar else None)
@@ -361,11 +411,16 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
                 r.close()
             timings = r.timings
         elif todo:
+            procs = max(1, min(workers, len(todo)))
+            plan = device_plan(cfg, procs, device_slot)
+            if plan.source:
+                log(plan.describe())
             ctx = mp.get_context("spawn")  # a fresh GL context per process; no forked GL state
             q = ctx.Queue()
-            with ctx.Pool(max(1, min(workers, len(todo))), initializer=_worker_init,
-                          initargs=(cfg.model_dump_json(), split, models, q,
-                                    max(1, (os.cpu_count() or 1) // max(1, workers)) if workers > 1 else 0),
+            with ctx.Pool(procs, initializer=_worker_init,
+                          initargs=(cfg_render.model_dump_json(), split, models, q,
+                                    max(1, (os.cpu_count() or 1) // max(1, workers)) if workers > 1 else 0,
+                                    plan.devices, ctx.Value("i", 0)),
                           maxtasksperchild=1 if osmesa else None) as pool:
                 pending = pool.imap_unordered(_worker_shard, [(i, str(out)) for i in todo])
                 done = 0
@@ -390,14 +445,11 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
     finally:
         if bar:
             bar.close()
-    cats = [{"id": i, "name": c.name, "symmetry": c.symmetry} for i, c in enumerate(cfg.categories, start=1)]
-    index = write_dataset_index(
-        out, split=split, seed=cfg.seed, config=cfg_record, categories=cats, K=intrinsics(cfg),
-        image_size=(cfg.camera.width, cfg.camera.height), num_frames=n, frames_per_shard=cfg.frames_per_shard,
-        expected_shards=n_shards, skipped=skipped,
-        models={m.key: {"category": m.category, "source": m.source, "split": m.split} for m in models},
-        verified=verified, log=log,
-    )
+    record = _index_record(cfg, models)
+    complete = False
+    if write_index:
+        complete = write_split_index(cfg, out, split, models=record, skipped=skipped, verified=verified,
+                                     log=log)["complete"]
     return RenderSummary(out=out, split=split, frames=n, shards_total=n_shards, shards_written=len(todo),
-                         shards_skipped=len(mine) - len(todo), complete=index["complete"],
-                         skipped_meshes=skipped, seconds=time.perf_counter() - t_start, timings=timings)
+                         shards_skipped=len(mine) - len(todo), complete=complete, skipped_meshes=skipped,
+                         models=record, seconds=time.perf_counter() - t_start, timings=timings)

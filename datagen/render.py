@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,24 @@ def select_platform(platform: str) -> None:
             "in the same process"
         )
     os.environ["PYOPENGL_PLATFORM"] = platform
+
+
+@contextmanager
+def _egl_device(device: int | None):
+    """``EGL_DEVICE_ID`` = device while the block runs: pyrender reads it when an
+    OffscreenRenderer creates its context, and the caller's environment is left as it was."""
+    if device is None:
+        yield
+        return
+    before = os.environ.get("EGL_DEVICE_ID")
+    os.environ["EGL_DEVICE_ID"] = str(int(device))
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("EGL_DEVICE_ID", None)
+        else:
+            os.environ["EGL_DEVICE_ID"] = before
 
 
 @dataclass
@@ -90,7 +109,8 @@ class SceneRenderer:
     """Owns one OffscreenRenderer and a cache of pyrender meshes, one per model key."""
 
     def __init__(self, width: int, height: int, K: np.ndarray, platform: str = "egl",
-                 znear: float = 0.05, zfar: float = 20.0):
+                 znear: float = 0.05, zfar: float = 20.0, egl_device: int | None = None):
+        """egl_device: the EGL device to render on (``EGL_DEVICE_ID``, datagen.cluster); None: as set."""
         select_platform(platform)
         import pyrender  # noqa: deferred until the platform is chosen
 
@@ -101,7 +121,14 @@ class SceneRenderer:
         self.camera = pyrender.IntrinsicsCamera(
             fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar
         )
-        self.renderer = pyrender.OffscreenRenderer(width, height)
+        try:
+            with _egl_device(egl_device if platform == "egl" else None):
+                self.renderer = pyrender.OffscreenRenderer(width, height)
+        except ValueError as e:  # pyrender's words for an index past EGL's device list
+            if egl_device is None or "Invalid device ID" not in str(e):
+                raise
+            raise ValueError(f"render.egl_devices / EGL_DEVICE_ID: EGL device {egl_device} does not exist here "
+                             f"(pyrender: {e})") from None
 
         resident: set = set()
         self._resident = resident

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import os
+from glob import escape as glob_escape
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
@@ -284,10 +285,18 @@ def set_aside(path: Path) -> Path:
     return dest
 
 
-def remove_leftovers(root: Path) -> list[Path]:
-    """Delete temporary files of an interrupted run (``.tmp-*``); returns what was removed."""
+def remove_leftovers(root: Path, names: Optional[list[str]] = None) -> list[Path]:
+    """Delete temporary files of an interrupted run (``.tmp-*``); returns what was removed.
+
+    names: only the temporaries of these files (``shard-00003.h5`` covers the shard and its
+    sidecar): a partition must not delete what another partition is writing right now.
+    """
+    if names is None:
+        found = list(root.glob(".tmp-*"))
+    else:  # atomic_path names a temporary ".tmp-<file name>.<random>"
+        found = [p for n in names for p in root.glob(f".tmp-{glob_escape(n)}.*")]
     removed = []
-    for p in root.glob(".tmp-*"):
+    for p in found:
         p.unlink(missing_ok=True)
         removed.append(p)
     return removed

@@ -7,7 +7,9 @@ Per frame and detected instance:
    (the registration net's, 6000 in the paper preset) of them, drawn at random without replacement, back-projected to metres in the
    camera frame ("full points", the registration source); resampled to exactly
    ``n_points`` (1024; random subset, or cyclic ``wrap`` padding) for completion and
-   deformation. Fewer than ``min_points`` (32) pixels: status ``too_few_points``.
+   deformation. Fewer than ``min_points`` (32) pixels: status ``too_few_points``. With a
+   :class:`drpose.camera.Camera` whose lens has distortion, the kept pixels are undistorted
+   (OpenCV, docs/inference.md) before back-projection: same pixels and depths, corrected rays.
 2. **Completion** (docs/networks.md, Completion), only for ``completion_categories``: centre at the centroid,
    divide by D = 2 max radius, run the completion net, map back to metres. The
    deformation net gets ``fine`` = [1152 predicted, 1024 input] points
@@ -47,7 +49,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from drpose.data.observed import observed_points
+from drpose.camera import Camera, backproject_pixels
+from drpose.data.observed import ObservedPoints, observed_points
 from drpose.geometry import ransac_umeyama, similarity_matrix
 from drpose.inference import INFERENCE_SPEC, InferenceSpec, read_inference_spec
 from drpose.models import (
@@ -268,6 +271,7 @@ class PoseEstimator:
         self._uses_completion = torch.tensor([c in self.completion_categories for c in self.categories])
         self.last_timings: dict[str, float] = {}
         self.spec: InferenceSpec | None = None  # set by from_run
+        self.run_dir: Path | None = None  # set by from_run
         self.segmenter: Segmenter | None = None  # set by from_run when the run has a segmenter
 
     # ------------------------------------------------------------------ loading
@@ -322,7 +326,7 @@ class PoseEstimator:
             **kwargs,
         }
         est = cls(priors, categories, completion, deformation, registration, device=dev, **opts)
-        est.spec = spec
+        est.spec, est.run_dir = spec, run
         seg_path = run / "segment" / "model.pt"
         if spec.segmenter is not None and seg_path.exists():
             from drpose.segmenter import Segmenter
@@ -330,13 +334,29 @@ class PoseEstimator:
             est.segmenter = Segmenter.from_checkpoint(seg_path, spec.categories, spec.segmenter, dev)
         return est
 
+    @property
+    def camera(self) -> Camera | None:
+        """The run's camera (``inference.json`` -> ``camera``: the synthetic data's, no distortion), or
+        None for an estimator not loaded by :meth:`from_run`."""
+        if self.spec is None:
+            return None
+        c = self.spec.camera
+        src = f"the run's camera, {Path(self.run_dir or '.') / INFERENCE_SPEC}"
+        return Camera(c.width, c.height, c.fx, c.fy, c.cx, c.cy, source=src)
+
     # ------------------------------------------------------------------ inputs
     def _check_frame(
         self, depth: Any, masks: Any, category_ids: Any, scores: Any, K: Any
-    ) -> tuple[Tensor, Tensor, np.ndarray, np.ndarray, Tensor]:
+    ) -> tuple[Tensor, Tensor, np.ndarray, np.ndarray, Tensor, Camera | None]:
         d = torch.as_tensor(np.asarray(depth) if not isinstance(depth, Tensor) else depth).detach().cpu()
         if d.dim() != 2:
             raise EstimatorInputError(f"depth must be (H, W), got shape {tuple(d.shape)}")
+        cam = K if isinstance(K, Camera) else None
+        if cam is not None:
+            if (cam.height, cam.width) != tuple(d.shape):
+                raise EstimatorInputError(f"depth is {d.shape[1]}x{d.shape[0]} but the camera ({cam.source}) is "
+                                          f"{cam.size}")
+            K = cam.K
         if not d.is_floating_point():
             raise EstimatorInputError(f"depth must be float metres, got {d.dtype} (multiply raw depth by its unit)")
         d = d.to(torch.float64)
@@ -379,7 +399,16 @@ class PoseEstimator:
         k = torch.as_tensor(np.asarray(K) if not isinstance(K, Tensor) else K).detach().cpu().to(torch.float64)
         if k.shape != (3, 3) or not bool(torch.isfinite(k).all()) or not (k[0, 0] > 0 and k[1, 1] > 0):
             raise EstimatorInputError(f"K must be a finite (3, 3) intrinsics matrix, got {k.tolist()}")
-        return d, m, ids, sc, k
+        return d, m, ids, sc, k, cam
+
+    @staticmethod
+    def _undistorted(obs: ObservedPoints, cam: Camera | None) -> Tensor:
+        """``obs.full`` (L, 3), re-back-projected through the camera's distortion when it has one
+        (same pixels, same depth, same order: only the rays change)."""
+        if cam is None or cam.distortion is None or obs.full.shape[0] == 0:
+            return obs.full
+        pts = backproject_pixels(obs.pixels.numpy(), obs.full[:, 2].numpy(), cam)
+        return torch.from_numpy(pts).to(obs.full.dtype)
 
     # ------------------------------------------------------------------ public API
     def estimate(
@@ -388,7 +417,7 @@ class PoseEstimator:
         masks: Tensor | np.ndarray,
         category_ids: Sequence[int] | np.ndarray,
         scores: Sequence[float] | np.ndarray | None,
-        K: Tensor | np.ndarray,
+        K: Tensor | np.ndarray | Camera,
         *,
         seed: int | None = None,
     ) -> list[InstanceResult]:
@@ -400,13 +429,14 @@ class PoseEstimator:
                 (N, H, W) bool (or 0/1 integers), or (H, W) bool when N = 1.
             category_ids: (N,) 1-based into :attr:`categories`.
             scores: (N,) detector scores (None: all 1).
-            K: (3, 3) intrinsics.
+            K: (3, 3) intrinsics, or a :class:`drpose.camera.Camera`: its size must be the depth's,
+                and its lens distortion is undone on the masked pixels before back-projection.
             seed: per-call seed mixed with the estimator's (e.g. the frame index).
 
         Returns:
             N :class:`InstanceResult`, in detection order.
         """
-        d, m, ids, sc, k = self._check_frame(depth, masks, category_ids, scores, K)
+        d, m, ids, sc, k, cam = self._check_frame(depth, masks, category_ids, scores, K)
         rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         t0 = time.perf_counter()
         n = len(ids)
@@ -416,7 +446,7 @@ class PoseEstimator:
         valid: list[int] = []
         for i in range(n):
             obs = observed_points(d, m[i], k, rng, cap=self.max_source_points, n_points=self.n_points)
-            f = obs.full
+            f = self._undistorted(obs, cam)
             counts.append(obs.num_valid)
             full.append(f)
             sub.append(f[obs.pick])
@@ -452,12 +482,13 @@ class PoseEstimator:
         self,
         color: np.ndarray | None,
         depth: Tensor | np.ndarray,
-        K: Tensor | np.ndarray,
+        K: Tensor | np.ndarray | Camera,
         *,
         seed: int | None = None,
     ) -> tuple[Detections, list[InstanceResult]]:
         """A frame in, poses out: :meth:`detect`, then :meth:`estimate` on its masks, categories and
-        scores. Returns the detections and one :class:`InstanceResult` per detection (same order)."""
+        scores (``K`` as there: a matrix or a :class:`drpose.camera.Camera`). Returns the detections
+        and one :class:`InstanceResult` per detection (same order)."""
         dets = self.detect(color, depth)
         if not len(dets):
             return dets, []
@@ -470,7 +501,7 @@ class PoseEstimator:
         nocs: Tensor | np.ndarray,
         category_ids: Sequence[int] | np.ndarray,
         scores: Sequence[float] | np.ndarray | None,
-        K: Tensor | np.ndarray,
+        K: Tensor | np.ndarray | Camera,
         *,
         sizes: Sequence[Sequence[float]] | np.ndarray | None = None,
         seed: int | None = None,
@@ -487,7 +518,7 @@ class PoseEstimator:
                 prior's extents.
             Other arguments as :meth:`estimate`.
         """
-        d, m, ids, sc, k = self._check_frame(depth, masks, category_ids, scores, K)
+        d, m, ids, sc, k, cam = self._check_frame(depth, masks, category_ids, scores, K)
         nc = torch.as_tensor(np.asarray(nocs) if not isinstance(nocs, Tensor) else nocs).detach().cpu()
         if nc.shape != (*d.shape, 3) or not nc.is_floating_point():
             raise EstimatorInputError(f"nocs must be a float (H, W, 3) = {(*d.shape, 3)} map, got {tuple(nc.shape)}")
@@ -501,7 +532,7 @@ class PoseEstimator:
         results = []
         for i in range(n):
             obs = observed_points(d, m[i], k, rng, cap=self.max_source_points, n_points=None)
-            f, pix, count = obs.full, obs.pixels, obs.num_valid
+            f, pix, count = self._undistorted(obs, cam), obs.pixels, obs.num_valid
             rs = int(rng.integers(0, 2**62))
             src = nc[pix[:, 0], pix[:, 1]]
             size = sizes[i] if sizes is not None else None

@@ -26,6 +26,12 @@ __all__ = [
     "project_points",
     "draw_pose",
     "draw_text",
+    "draw_text_lines",
+    "mask_outline",
+    "draw_masks",
+    "crop_square",
+    "crop_intrinsics",
+    "caption",
     "montage",
 ]
 
@@ -293,6 +299,90 @@ def draw_text(image: np.ndarray, text: str, *, xy: tuple[int, int] = (2, 1), col
     draw.rectangle((x0 - 1, y0 - 1, x1 + 1, y1 + 1), fill=(0, 0, 0))
     draw.text(xy, text, fill=tuple(color), font=font)
     return np.asarray(pil)
+
+
+def draw_text_lines(image: np.ndarray, lines: Sequence[str], *, xy: tuple[int, int] = (2, 1),
+                    color=(255, 255, 255)) -> np.ndarray:
+    """:func:`draw_text` of each line, stacked downwards from ``xy`` (one font line apart)."""
+    img = np.asarray(image, np.uint8)
+    x, y = xy
+    step = _line_height()
+    for k, text in enumerate(lines):
+        if text:
+            img = draw_text(img, text, xy=(x, y + k * step), color=color)
+    return img
+
+
+def _line_height() -> int:
+    font = ImageFont.load_default()
+    x0, y0, x1, y1 = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), "Ag", font=font)
+    return int(y1) + 3
+
+
+def crop_square(image: np.ndarray, centre: tuple[float, float], side: float, out: int, *,
+                nearest: bool = False) -> np.ndarray:
+    """The square window of ``side`` pixels centred at ``centre`` (u, v), resized to ``out`` x ``out``.
+
+    Parts of the window outside the image are black (the window may leave the image, so an
+    object at the border stays centred). image: (H, W, 3) uint8 or (H, W) bool/uint8;
+    ``nearest`` resamples without blending (masks). Returns (out, out[, 3]) of the input dtype.
+    """
+    a = np.asarray(image)
+    was_bool = a.dtype == bool
+    pil = Image.fromarray(a.astype(np.uint8) * 255 if was_bool else a.astype(np.uint8))
+    # PIL coordinates: pixel u covers [u, u + 1), so the window's left edge is c - side/2 + 0.5
+    u0, v0 = centre[0] - side / 2.0 + 0.5, centre[1] - side / 2.0 + 0.5
+    x0, y0 = int(np.floor(u0)), int(np.floor(v0))
+    x1, y1 = int(np.ceil(u0 + side)), int(np.ceil(v0 + side))
+    window = pil.crop((x0, y0, max(x1, x0 + 1), max(y1, y0 + 1)))  # black where it leaves the image
+    res = Image.NEAREST if nearest or was_bool else Image.BILINEAR
+    t = np.array(window.resize((int(out), int(out)), res, box=(u0 - x0, v0 - y0, u0 - x0 + side, v0 - y0 + side)))
+    return t > 127 if was_bool else t
+
+
+def crop_intrinsics(K: np.ndarray, centre: tuple[float, float], side: float, out: int) -> np.ndarray:
+    """Intrinsics of the window of :func:`crop_square`: K (3, 3) -> (3, 3).
+
+    Pixel centres stay at integers: u' = (u + 0.5 - u0) f - 0.5, with f = out / side and
+    u0 = centre_u - side / 2 + 0.5 the window's left edge (pixel u covers [u, u + 1)).
+    """
+    K = np.asarray(K, np.float64)
+    f = float(out) / float(side)
+    u0, v0 = centre[0] - side / 2.0 + 0.5, centre[1] - side / 2.0 + 0.5
+    Kc = K.copy()
+    Kc[0, 0], Kc[1, 1] = K[0, 0] * f, K[1, 1] * f
+    Kc[0, 1] = K[0, 1] * f
+    Kc[0, 2] = (K[0, 2] - u0 + 0.5) * f - 0.5
+    Kc[1, 2] = (K[1, 2] - v0 + 0.5) * f - 0.5
+    return Kc
+
+
+def caption(image: np.ndarray, lines: Sequence[str], *, background=(32, 32, 32), color=(255, 255, 255)
+            ) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 under a bar holding ``lines`` of text, each wrapped at word
+    boundaries to the image's width -> (H + bar, W, 3)."""
+    img = np.asarray(image, np.uint8)
+    font = ImageFont.load_default()
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    wrapped: list[str] = []
+    for text in lines:
+        cur = ""
+        for word in text.split(" "):
+            trial = f"{cur} {word}" if cur else word
+            if cur and measure.textlength(trial, font=font) > img.shape[1] - 8:
+                wrapped.append(cur)
+                cur = word
+            else:
+                cur = trial
+        wrapped.append(cur)
+    step = _line_height()
+    bar = np.empty((step * len(wrapped) + 4, img.shape[1], 3), np.uint8)
+    bar[:] = np.asarray(background, np.uint8)
+    pil = Image.fromarray(bar)
+    draw = ImageDraw.Draw(pil)
+    for k, text in enumerate(wrapped):
+        draw.text((4, 2 + k * step), text, fill=tuple(color), font=font)
+    return np.concatenate([np.asarray(pil), img], 0)
 
 
 def montage(

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Any, Literal, Optional, Sequence, Union
 
 from pydantic import Field, field_validator, model_validator
 
@@ -16,6 +16,7 @@ from datagen.config import DataConfig
 from pipelines.ablations import ABLATION_VARIANTS, ABLATIONS, AblationVariant  # noqa: F401 (re-exported)
 from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
+from pipelines.overrides import apply_overrides, override_source, parse_override
 
 __all__ = [
     "ScheduleConfig",
@@ -34,6 +35,8 @@ __all__ = [
     "ABLATION_VARIANTS",
     "PipelineConfig",
     "load_pipeline_config",
+    "config_source",
+    "check_pipeline_config",
     "resolve_config_paths",
     "resolve_threads",
     "lr_factor",
@@ -275,14 +278,13 @@ class RegistrationStage(_InstanceStage):
 
 class EvaluateStage(StrictModel):
     split: str = "val"  # data split evaluated
-    # 'predicted': the run's segmenter (GT-mask results beside them); 'gt'; or a folder of detections
+    # 'predicted': the run's segmenter (GT-mask results beside them); 'gt'; a folder of .npz detections or a COCO results .json file
     masks: Union[Literal["gt", "predicted"], Path] = "predicted"
     symmetric: Optional[list[str]] = None  # None: categories with symmetry 'y' in the data config
     # size = 2 * this quantile of |deformed prior| per axis; 1 = the reference's 2 max |S|.
     # Also used by `predict` on the run.
     size_quantile: float = Field(1.0, ge=0.5, le=1.0)
-
-
+    vis_worst: int = Field(8, ge=0)  # worst instances drawn per category in evaluate's vis/; 0 disables
 
 
 class AblateConfig(StrictModel):
@@ -315,6 +317,10 @@ class PipelineConfig(StrictModel):
     # Check each shard's SHA-256 against dataset.json the first time a process of the run opens
     # its split (docs/pipeline.md); false skips the check for datasets too large to hash.
     verify_shards: bool = True
+    # Mirror the training stages' train/val records to TensorBoard under <stage>/tb/ (the
+    # optional extra: pip install -e .[tb]); curves.png and metrics.csv are written either way.
+    # Not part of any stage hash.
+    tensorboard: bool = False
     data: DataConfig = Field(default_factory=DataConfig)
     prior: PriorStage = Field(default_factory=PriorStage)
     segment: SegmentStage = Field(default_factory=SegmentStage)
@@ -332,18 +338,28 @@ class PipelineConfig(StrictModel):
         return v
 
 
-def load_pipeline_config(path: str | Path) -> PipelineConfig:
+def load_pipeline_config(path: str | Path, overrides: Sequence[str] = ()) -> PipelineConfig:
     """Load a pipeline YAML; ``name`` defaults to the file's stem. Errors name file and dotted key.
 
-    Relative paths (mesh folders, ``data.meshes.shapenet_root``, ``data.scene.background``,
-    an ``evaluate.masks`` folder) are relative to the config file,
-    as in :func:`datagen.config.load_data_config`; the returned config holds them absolute.
+    ``overrides`` (``KEY=VALUE`` with a dotted key, :mod:`pipelines.overrides`) are merged into
+    the file's mapping before validation; an error in a key they set names ``command line``
+    instead of the file. Relative paths (mesh folders, ``data.meshes.shapenet_root``,
+    ``data.scene.background``, an ``evaluate.masks`` folder or file) are relative to the config file,
+    as in :func:`datagen.config.load_data_config` (those of overrides to the current
+    directory); the returned config holds them absolute.
     """
-    data = read_yaml(path)
+    parsed = [parse_override(o) for o in overrides]
+    data = apply_overrides(read_yaml(path), parsed)
     data.setdefault("name", Path(path).stem)
-    cfg = validate_config(PipelineConfig, data, str(path))
-    resolve_config_paths(cfg, Path(path).resolve().parent, str(path))
+    cfg = validate_config(PipelineConfig, data, str(path),
+                          source_for=lambda key: override_source(key, parsed, str(path)))
+    resolve_config_paths(cfg, Path(path).resolve().parent, config_source(path, overrides))
     return cfg
+
+
+def config_source(path: str | Path, overrides: Sequence[str] = ()) -> str:
+    """How errors found after validation name the config: the file, ``+ overrides`` when any."""
+    return f"{path} (with {len(overrides)} override{'s' if len(overrides) != 1 else ''})" if overrides else str(path)
 
 
 def _absolute(p: Optional[Path], base: Path) -> Optional[Path]:
@@ -379,3 +395,73 @@ def resolve_threads(threads: int) -> int:
     except AttributeError:  # not on Linux
         cores = os.cpu_count() or 1
     return max(1, cores // max(int(os.environ.get("LOCAL_WORLD_SIZE", "1")), 1))
+
+
+def check_pipeline_config(path: str | Path, overrides: Sequence[str] = (), *, runs_root: str | Path = "runs",
+                          read_meshes: bool = False) -> list[str]:
+    """``drpose-pipeline config validate``: everything that can be checked before a run, as report
+    lines (``warning: ...`` for what does not stop it). Raises ConfigError (or the mesh source's
+    FileNotFoundError / ValueError, BadMeshError with ``data.meshes.strict``) naming the file and key.
+
+    Checks: keys and types (with ``overrides``), the data section's mesh sources (folders,
+    ShapeNet synsets; with ``read_meshes`` every file loaded as rendering loads it), every stage's network overrides,
+    category lists and splits (:func:`pipelines.stages.validate_pipeline`).
+    """
+    from datagen.sources import list_models
+    from pipelines.stages import validate_pipeline
+
+    cfg = load_pipeline_config(path, overrides)
+    source = config_source(path, overrides)
+    validate_pipeline(cfg, source)
+    try:
+        models = list_models(cfg.data)
+    except (FileNotFoundError, ValueError) as e:
+        raise ConfigError(f"{source}: data.categories: {e}") from None
+    lines = [f"{source}: ok, run folder {Path(runs_root) / cfg.name}",
+             f"  data: {len(cfg.data.categories)} categor{'y' if len(cfg.data.categories) == 1 else 'ies'}; frames "
+             + ", ".join(f"{k} {v}" for k, v in cfg.data.frames.items())]
+    skipped: dict[str, list[str]] = {}
+    if read_meshes:
+        skipped = _read_meshes(cfg.data, models)
+    for cat in cfg.data.categories:
+        mine = [m for m in models if m.category == cat.name]
+        n_val = sum(m.split == "val" for m in mine)
+        bad = skipped.get(cat.name, [])
+        lines.append(f"  meshes: {cat.name}: {len(mine)} {cat.source} ({len(mine) - n_val} train, {n_val} held out)"
+                     + (f", {len(mine) - len(bad)} read" if read_meshes else ""))
+        held_out_split = [s for s in ("val", "test") if cfg.data.frames.get(s, 0) > 0]
+        if n_val == 0 and held_out_split:
+            lines.append(f"warning: {source}: data.categories[{cat.name}]: no held-out instance, so the "
+                         f"{'/'.join(held_out_split)} frames never show this category (more models, or "
+                         "data.meshes.val_fraction > 0)")
+        lines += [f"warning: {reason} (skipped when rendering)" for reason in bad]
+    lines.append("  stages: networks, category lists and splits of prior, segment, completion, deformation, "
+                 "registration, evaluate check out")
+    if cfg.tensorboard:
+        from pipelines.curves import tensorboard_problem
+
+        problem = tensorboard_problem()
+        if problem:
+            lines.append(f"warning: {source}: {problem}")
+    return lines
+
+
+def _read_meshes(cfg: DataConfig, models: list) -> dict[str, list[str]]:
+    """Load every mesh file of ``models`` as rendering does (read, geometry checks, cleaning;
+    no cache), with a progress bar; ``{category: [reason, ...]}`` of the bad ones, or
+    BadMeshError at the first with ``data.meshes.strict``."""
+    from tqdm import tqdm
+
+    from datagen.meshes import BadMeshError, load_canonical
+
+    cats = {c.name: c for c in cfg.categories}
+    bad: dict[str, list[str]] = {}
+    files = [m for m in models if m.path is not None]
+    for m in tqdm(files, desc="meshes", unit="file", disable=len(files) < 20):
+        try:
+            load_canonical(m, cats[m.category], cfg.meshes, cache_dir=None)
+        except BadMeshError as e:
+            if cfg.meshes.strict:
+                raise
+            bad.setdefault(m.category, []).append(str(e))
+    return bad

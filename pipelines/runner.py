@@ -20,6 +20,10 @@ Before each stage body the runner sets torch's intra-op thread count from the co
 stage computes the same floats whether it runs after the data stage in one ``all`` process or
 alone after a restart; the caller's count is restored when :func:`run_stages` returns.
 
+A training stage's logger also draws its curves (``curves.png``, ``metrics.csv``) while it
+runs and once more when it ends, and feeds TensorBoard when the config sets ``tensorboard``
+(:mod:`pipelines.curves`).
+
 The bodies of the stages live elsewhere and are passed in as a registry
 ``{stage: callable(StageContext) -> dict | None}``; the returned dict is the marker's summary.
 """
@@ -28,12 +32,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import time
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Optional
+from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
 
 import torch
 import yaml
@@ -117,12 +122,15 @@ class JsonlLogger:
     """Append one JSON object per call to ``path`` (``time`` and ``stage`` added).
 
     Disabled loggers (non-zero ranks) accept calls and write nothing. ``echo`` (e.g. ``print``)
-    also receives a one-line rendering of each record.
+    also receives a one-line rendering of each record. ``mirrors`` get every record after it is
+    written (``observe(event, fields)``) and :meth:`close` (the runner gives a training stage
+    :class:`pipelines.curves.LiveCurves` and, when the config asks, a TensorBoard mirror).
     """
 
     def __init__(self, path: str | Path, *, stage: str = "", enabled: bool = True,
-                 echo: Optional[Callable[[str], None]] = None):
+                 echo: Optional[Callable[[str], None]] = None, mirrors: Sequence[Any] = ()):
         self.path, self.stage, self.enabled, self.echo = Path(path), stage, enabled, echo
+        self.mirrors = list(mirrors) if enabled else []
 
     def __call__(self, event: str = "info", **fields: Any) -> None:
         if not self.enabled:
@@ -135,6 +143,14 @@ class JsonlLogger:
         if self.echo is not None:
             body = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
             self.echo(f"[{self.stage}] {event} {body}".rstrip())
+        for m in self.mirrors:
+            m.observe(event, fields)
+
+    def close(self) -> None:
+        """Close the mirrors (the curves' final draw); the log file itself needs no closing."""
+        mirrors, self.mirrors = self.mirrors, []
+        for m in mirrors:
+            m.close()
 
 
 @dataclass
@@ -321,6 +337,16 @@ def _last_write(stage_dir: Path) -> Optional[float]:
     return max(times) if times else None
 
 
+def _mirrors(stage: str, stage_dir: Path, tensorboard: bool) -> list[Any]:
+    """What a stage's logger feeds besides log.jsonl: a training stage's live curves
+    (curves.png, metrics.csv) and, when asked for and importable, TensorBoard."""
+    if stage not in TRAINING_STAGES:
+        return []
+    from pipelines.curves import LiveCurves, TensorBoardMirror
+
+    return [LiveCurves(stage_dir)] + ([TensorBoardMirror(stage_dir)] if tensorboard else [])
+
+
 def _earlier_invocations(started: Optional[dict], stage_dir: Path) -> list[dict]:
     """``{started_at, seconds}`` of every earlier invocation of a stage being resumed.
 
@@ -374,9 +400,17 @@ def run_stages(
     unregistered = [s for s in order if s not in registry and (s in force or status0[s] != "done")]
     if unregistered:
         raise RunnerError(f"no implementation registered for stage(s) {unregistered}")
+    tb_ok = False
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_run_config(cfg, run_dir)
+        if cfg.tensorboard and any(s in TRAINING_STAGES for s in order):
+            from pipelines.curves import tensorboard_problem
+
+            problem = tensorboard_problem()
+            if problem:
+                print(f"warning: {problem}", file=sys.stderr)
+            tb_ok = problem is None
     _barrier()
 
     hashes = stage_hashes(cfg)
@@ -384,7 +418,7 @@ def run_stages(
     threads, caller_threads = resolve_threads(cfg.threads), torch.get_num_threads()
     try:
         for s in order:
-            ran = _run_one(s, cfg, run_dir, registry, force, hashes, threads, rank, main, device, echo)
+            ran = _run_one(s, cfg, run_dir, registry, force, hashes, threads, rank, main, device, echo, tb_ok)
             result[s] = "ran" if ran else "skipped"
     finally:
         torch.set_num_threads(caller_threads)
@@ -394,7 +428,7 @@ def run_stages(
 
 def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, StageFn], force: set[str],
              hashes: dict[str, str], threads: int, rank: int, main: bool, device: torch.device,
-             echo: Optional[Callable[[str], None]]) -> bool:
+             echo: Optional[Callable[[str], None]], tensorboard: bool = False) -> bool:
     """Run stage ``s`` unless it is done (then False); see :func:`run_stages`."""
     _barrier()  # every rank decides on the same state of the markers
     status = stage_status(run_dir, cfg)
@@ -427,7 +461,8 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
         stage_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(stage_dir / STARTED, started)
     _barrier()
-    log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None)
+    log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None,
+                      mirrors=_mirrors(s, stage_dir, tensorboard))
     ctx = StageContext(stage=s, run_dir=run_dir, stage_dir=stage_dir, cfg=cfg, device=device, log=log,
                        inputs={u: run_dir / u for u in upstream_of(s)}, resume=resume, rank=rank)
     torch.set_num_threads(threads)  # after the previous stage: rendering and bodies may change it
@@ -443,7 +478,12 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
                 write_json_atomic(stage_dir / STARTED, {**started, "seconds": round(seconds, 3)})
         except OSError:
             pass  # e.g. the disk is full: the original error is the one to report
+        try:  # the curves up to the failure (a NaN stop is where they help most)
+            log.close()
+        except Exception:
+            pass  # never mask the original error
         raise
+    log.close()  # the final curves, before DONE.json: a done stage has them
     seconds = time.perf_counter() - t0
     if summary is not None and not isinstance(summary, Mapping):
         raise RunnerError(f"stage '{s}' returned {type(summary).__name__}; expected a dict summary or None")

@@ -401,29 +401,15 @@ class _MetricWindow:
         return rec
 
 
-def _tensorboard(stage_dir: Path, purge_step: int):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # tensorboard is optional
-        return None
-    try:
-        return SummaryWriter(str(stage_dir / "tb"), purge_step=purge_step or None)
-    except Exception:
-        return None
-
-
-def _publish(kind: str, rec: Mapping[str, float], step: int, log: LogFn, tb: Any) -> None:
-    """Log a ``train`` / ``val`` record and mirror its values to tensorboard."""
+def _publish(kind: str, rec: Mapping[str, float], log: LogFn) -> None:
+    """Log a ``train`` / ``val`` record. The stage's logger also feeds them to the curves
+    (curves.png, metrics.csv) and, when the config asks, TensorBoard (pipelines.curves)."""
     log(kind, **rec)
-    if tb is not None:
-        for k, v in rec.items():
-            if k not in ("step", "epoch"):
-                tb.add_scalar(f"{kind}/{k}", v, step)
 
 
 # ---------------------------------------------------------------------- the loop
-def _validate(val_fn: ValFn, model: nn.Module, st: _State, cfg: TrainConfig, best_path: Path, log: LogFn,
-              tb: Any) -> dict[str, float]:
+def _validate(val_fn: ValFn, model: nn.Module, st: _State, cfg: TrainConfig, best_path: Path,
+              log: LogFn) -> dict[str, float]:
     """Run ``val_fn`` on the unwrapped model in eval mode; keep ``best.pt`` at the lowest loss."""
     m = unwrap_model(model)
     was_training = m.training
@@ -433,7 +419,7 @@ def _validate(val_fn: ValFn, model: nn.Module, st: _State, cfg: TrainConfig, bes
     m.train(was_training)
     if "loss" not in vals:
         raise ValueError(f"val_fn must return a dict with 'loss', got keys {sorted(vals)}")
-    _publish("val", {"step": st.step, "epoch": st.epoch, **vals}, st.step, log, tb)
+    _publish("val", {"step": st.step, "epoch": st.epoch, **vals}, log)
     if math.isfinite(vals["loss"]) and (st.best_val is None or vals["loss"] < st.best_val):
         st.best_val = vals["loss"]
         _save_best(best_path, m, st, vals, cfg)
@@ -522,8 +508,8 @@ def train_loop(
         val_fn: ``val_fn(model) -> {"loss": float, ...}``, run on rank 0 with the unwrapped
             model in eval mode every ``cfg.val_every`` steps and at the end; the lowest
             ``loss`` is kept in ``best.pt``.
-        log: ``log(event, **fields)`` (e.g. :class:`pipelines.runner.JsonlLogger`); called on
-            rank 0 only.
+        log: ``log(event, **fields)`` (e.g. :class:`pipelines.runner.JsonlLogger`, which also
+            draws the training curves and feeds TensorBoard); called on rank 0 only.
         seed: seeds the sampler permutation and, on a fresh start, the global torch/numpy/python
             RNGs (``seed * 1009 + rank``); a resumed run restores them from last.pt instead.
         resume: False ignores an existing last.pt (it is overwritten).
@@ -557,7 +543,6 @@ def train_loop(
             model, device_ids=[device.index if device.index is not None else info.local_rank]
             if device.type == "cuda" else None)
     loader = _Loader(dataset, cfg, info, seed, collate_fn, device)
-    tb = _tensorboard(stage_dir, st.step) if main else None
     bar = None
     if progress and main:
         from tqdm import tqdm
@@ -567,7 +552,7 @@ def train_loop(
     def run_val() -> Optional[dict]:
         if val_fn is None or not main:
             return None
-        return _validate(val_fn, model, st, cfg, best_path, log, tb)
+        return _validate(val_fn, model, st, cfg, best_path, log)
 
     t0 = time.perf_counter()
     window = _MetricWindow()
@@ -592,7 +577,7 @@ def train_loop(
                     bar.update(1)
                 if st.step % cfg.log_every == 0 or st.step == cfg.steps:
                     rec = window.record(st.step, st.epoch, optim.lr)
-                    _publish("train", rec, st.step, log, tb)
+                    _publish("train", rec, log)
                     if bar is not None:
                         bar.set_postfix(loss=f"{rec.get('loss', float('nan')):.4g}",
                                         sps=f"{rec['samples_per_s']:.1f}")
@@ -612,7 +597,5 @@ def train_loop(
     finally:
         if bar is not None:
             bar.close()
-        if tb is not None:
-            tb.close()
     return TrainResult(step=st.step, epoch=st.epoch, seconds=time.perf_counter() - t0, best_val=st.best_val,
                        last_val=last_val, resumed_from=resumed_from, nonfinite_steps=st.nonfinite_total)

@@ -1,7 +1,8 @@
 """Human-readable evaluation report (report.md) and the Chamfer-distance table.
 
 Columns follow the paper: 3D25 3D50 3D75 5°2cm 5°5cm 10°2cm 10°5cm, one row per category
-and a mean row, one table per IoU convention.
+and a mean row, one table per IoU convention. :func:`failures_markdown` is the section that
+links the failure overlays (``vis/``, :mod:`drpose.eval.failures`).
 """
 from __future__ import annotations
 
@@ -115,3 +116,27 @@ def render_chamfer_markdown(table: Mapping[str, Any]) -> str:
     cnt = "| instances | " + " | ".join(str(table["count"][n]) for n in names) + \
         f" | {sum(table['count'].values())} |"
     return "\n".join([head, sep, row, cnt])
+
+
+def failures_markdown(vis: Mapping[str, Any]) -> str:
+    """The report's "Failure cases" section from :func:`drpose.eval.failures.write_failure_vis`'s summary:
+    per category the instances with and without a prediction, median errors and the page of the worst."""
+    d = vis["dir"]
+    fmt = lambda v, p: "n/a" if v is None else f"{v:.{p}f}"  # noqa: E731
+    lines = ["## Failure cases", "",
+             f"Overlays of the {vis['worst']} worst instances per category by rotation error — the error the "
+             "metrics use (for symmetric GTs, and mugs with a hidden handle, the angle between the y axes): GT "
+             "box green, predicted box red, the mask the estimator used yellow; rotation, translation, 3D IoU "
+             "(correct convention) and the predicted / GT size ratio printed on each. Error histograms per "
+             f"category: [{d}/{vis['errors_png']}]({d}/{vis['errors_png']}).", "",
+             "| category | GT | predicted | missed | median rotation (°) | median translation (cm) | worst |",
+             "|---|---:|---:|---:|---:|---:|---|"]
+    for name, c in vis["per_class"].items():
+        page = f"[{c['page']}]({d}/{c['page']})" if c["page"] else "–"
+        lines.append(f"| {name} | {c['gt']} | {c['predicted']} | {c['missed']} | {fmt(c['median_deg'], 1)} | "
+                     f"{fmt(c['median_cm'], 2)} | {page} |")
+    lines += ["", f"Missed: {vis['missed']} GT instances without a usable prediction (not detected, or a fit that "
+                  "failed: too few points, RANSAC failure). They are misses in the metrics, not drawn here; "
+                  f"[{d}/{vis['failures_json']}]({d}/{vis['failures_json']}) lists each with its reason, and the "
+                  "drawn ones with their errors."]
+    return "\n".join(lines)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Callable, Optional, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -74,17 +74,22 @@ def validation_problems(err: ValidationError, prefix: str = "") -> list[tuple[st
     return out
 
 
-def format_validation_error(err: ValidationError, source: str, prefix: str = "") -> str:
-    """One line per error: ``<source>: <dotted key>: <what is wrong>``."""
-    return "\n".join(f"{source}: {key}: {msg}" for key, msg in validation_problems(err, prefix))
+def format_validation_error(err: ValidationError, source: str, prefix: str = "",
+                            source_for: Optional[Callable[[str], str]] = None) -> str:
+    """One line per error: ``<source>: <dotted key>: <what is wrong>``. ``source_for(key)``,
+    when given, names the source of each key instead (e.g. ``command line`` for an override)."""
+    return "\n".join(f"{source_for(key) if source_for else source}: {key}: {msg}"
+                     for key, msg in validation_problems(err, prefix))
 
 
-def validate_config(model: type[M], data: Any, source: str = "<config>", prefix: str = "") -> M:
-    """Validate ``data`` into ``model``; raise :class:`ConfigError` naming ``source`` and the key."""
+def validate_config(model: type[M], data: Any, source: str = "<config>", prefix: str = "",
+                    source_for: Optional[Callable[[str], str]] = None) -> M:
+    """Validate ``data`` into ``model``; raise :class:`ConfigError` naming ``source`` (or
+    ``source_for(key)``) and the key."""
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, source, prefix)) from None
+        raise ConfigError(format_validation_error(e, source, prefix, source_for)) from None
 
 
 def load_config(model: type[M], path: str | Path, section: str | None = None) -> M:

@@ -11,6 +11,12 @@ Writes into the stage folder:
 * ``metrics.json``, ``report.md``, ``ap_curves_*.png`` (:func:`pipelines.scoring.run_evaluate`).
   ``metrics.json`` gains ``chamfer`` (the deformation table), ``oracle`` (the headline
   means of the oracle variant) and ``estimator`` (status counts, stage timings).
+* ``vis/`` (``evaluate.vis_worst`` > 0, default 8) -- the failure cases (:mod:`drpose.eval.failures`,
+  docs/evaluation.md): ``worst_<category>.png`` (the N instances of largest rotation error, as the
+  metrics compute it, GT box green, predicted red, the mask used yellow, the errors printed),
+  ``errors.png`` (error histograms per category) and ``failures.json`` (the drawn instances and
+  the missed ones: not detected, too few points, RANSAC failure); report.md links them and
+  ``metrics.json`` → ``vis`` holds the counts. The GT-mask evaluation writes ``gt_masks/vis/``.
 * ``chamfer.json`` -- Chamfer distance x 1e-3 per category between each deformed prior and
   its instance's complete GT model points (SPD's squared-L2 CD,
   :func:`drpose.geometry.chamfer_distance`, ``models/<key>/points`` of the shard).
@@ -38,6 +44,11 @@ Masks (``evaluate.masks``):
   default 1). A frame without detections needs a file with N = 0; a missing file is an
   error naming it. The Chamfer table then pairs each detection with the same-class GT
   instance of highest mask IoU (>= 0.5, greedy by score); unpaired detections are left out.
+* a COCO results ``.json`` file (Mask R-CNN, YOLO-seg, SAM, ...; :mod:`drpose.eval.detections`,
+  docs/inference.md): ``image_id`` = the frame's ``frame_index`` (or ``file_name``
+  ``<frame_index:06d>.png``), ``category_id`` 1-based into the run's categories or
+  ``category_name``, ``score`` in [0, 1], ``segmentation`` RLE or polygons; frames without
+  an entry have no detections. The stage's own ``detections.json`` reads back this way.
 
 Under torch.distributed only rank 0 evaluates (the other ranks return at once).
 """
@@ -60,6 +71,7 @@ from drpose.eval.report import chamfer_table
 from drpose.geometry import chamfer_distance
 from drpose.utils.io import write_json_atomic, write_text_atomic
 from drpose.eval.coco import DetFrame
+from drpose.eval.detections import decode_detections, read_coco_detections
 from pipelines.scoring import category_lut, frame_ground_truth, run_evaluate, score_masks
 from pipelines.runner import StageContext
 from pipelines.stages import StageError, data_dir
@@ -72,6 +84,19 @@ GT_MASKS = "gt_masks"  # sub-folder of the GT-mask evaluation beside a detected-
 
 class DetectionError(ValueError):
     """A detections file is missing or malformed; the message names the file."""
+
+
+def _coco_detections(path: Path, ds: FrameDataset, categories: list[str]) -> list:
+    """Detections of a COCO results file per item of ``ds`` (:mod:`drpose.eval.detections`): an
+    entry's ``image_id`` is the frame's ``frame_index`` (as in ``detections.json``), a ``file_name``
+    stem its zero-padded index (``000012``); an entry of no frame of the split is an error."""
+    coco = read_coco_detections(path, categories)
+    ids: list[int] = []
+    for sh in ds.index.shards:  # the frame indices alone, without decoding any frame
+        with h5py.File(sh.path, "r") as f:
+            ids += ([int(v) for v in f["frame_index"][...]] if "frame_index" in f
+                    else list(range(sh.first_frame, sh.first_frame + sh.num_frames)))
+    return coco.by_frame([f"{v:06d}" for v in ids], ids, frames_label=f"the split {ds.root}")
 
 
 def load_detections(path: Path, shape: tuple[int, int], num_categories: int) -> tuple[np.ndarray, np.ndarray,
@@ -172,12 +197,15 @@ def evaluate_split(
     symmetric: list[str] | None = None,
     oracle: bool = True,
     plots: bool = True,
+    vis_worst: int = 0,
     progress: bool = True,
     log: Any = None,
 ) -> dict[str, Any]:
     """Predict every frame of ``data_dir`` and evaluate (the body of :func:`run`).
 
     Returns the metrics.json dict (with ``chamfer``, ``oracle`` and ``estimator`` added).
+    ``vis_worst`` > 0 also writes ``out_dir/vis/`` (the failure cases, :func:`_write_vis`) and
+    adds ``vis`` to the dict.
     """
     from tqdm import tqdm
 
@@ -187,9 +215,13 @@ def evaluate_split(
     predicted = str(masks) == "predicted"
     ds = FrameDataset(data_dir, load_nocs=oracle, load_color=predicted)
     lut = category_lut(ds.categories, cats)  # dataset category id -> estimator category id
-    det_dir = None if str(masks) in ("gt", "predicted") else Path(masks)
-    if det_dir is not None and not det_dir.is_dir():
-        raise DetectionError(f"{det_dir}: evaluate.masks is neither 'gt' nor a folder of detections")
+    det_dir = None if str(masks) in ("gt", "predicted") else Path(masks)  # .npz folder or COCO results file
+    coco_frames = None
+    if det_dir is not None and det_dir.is_file():
+        coco_frames = _coco_detections(det_dir, ds, cats)
+    elif det_dir is not None and not det_dir.is_dir():
+        raise DetectionError(f"{det_dir}: evaluate.masks is neither 'gt', 'predicted', a folder of .npz detections "
+                             "nor a COCO results .json file")
     models = _ModelPoints(ds)
     records, oracle_records = [], []
     cd_vals, cd_ids = [], []
@@ -197,6 +229,9 @@ def evaluate_split(
     stage_t: dict[str, float] = {}
     n_inst = 0
     coco_gt, coco_det = [], []
+    gt_pred: list[list[int]] = []  # per frame: GT g -> index of the estimate made for it, -1 (failure vis)
+    pred_status: list[str] = []
+    vis_masks: dict[tuple[int, int], tuple[int, int, np.ndarray]] = {}  # detected masks used, cropped
     seg_seconds = 0.0
     try:
         for i in tqdm(range(len(ds)), desc="evaluate", unit="frame", disable=not progress, dynamic_ncols=True):
@@ -224,6 +259,10 @@ def evaluate_split(
                 coco_det.append(DetFrame(int(fr["frame_index"]), dm, did, dsc))
             elif det_dir is None:
                 dm, did, dsc = gt_masks, gt["class_ids"], np.ones(len(gt["class_ids"]))
+            elif coco_frames is not None:
+                fd = decode_detections(coco_frames[i], tuple(fr["depth"].shape),
+                                       frame=f"frame {fr['frame_index']} of {data_dir}")
+                dm, did, dsc = fd.masks, fd.class_ids, fd.scores
             else:
                 dm, did, dsc = load_detections(det_dir / f"{int(fr['frame_index']):06d}.npz",
                                                tuple(fr["depth"].shape), len(cats))
@@ -244,6 +283,12 @@ def evaluate_split(
                 cd = chamfer_distance(torch.from_numpy(res[j].deformed_prior)[None], pts[None], variant="l2")
                 cd_vals.append(float(cd))
                 cd_ids.append(int(gt["class_ids"][g]))
+            pred_status += [r.status for r in res]
+            gt_pred.append([-1] * len(gt["class_ids"]))
+            for j, g in pairs.items():
+                gt_pred[-1][g] = j
+                if vis_worst > 0 and (predicted or det_dir is not None):
+                    vis_masks[(i, g)] = _crop_mask(dm[j])
             if oracle:
                 ores = estimator.estimate_from_nocs(fr["depth"], gt_masks, fr["nocs"], gt["class_ids"], None,
                                                     fr["K"], sizes=gt["scales"], seed=i) if len(gt_masks) else []
@@ -273,6 +318,9 @@ def evaluate_split(
     }
     if predicted:
         metrics["estimator"]["segment_seconds_per_frame"] = seg_seconds / max(len(records), 1)
+    if vis_worst > 0:
+        metrics["vis"] = _write_vis(records, gt_pred, pred_status, vis_masks, data_dir, out_dir, cats, symmetric,
+                                    vis_worst, progress)
     write_json_atomic(out_dir / "metrics.json", metrics)
     if log is not None:
         log("evaluated", frames=len(records), instances=n_inst, **{f"status_{k}": v for k, v in status.items()})
@@ -299,15 +347,18 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     else:
         symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in cats]
     gt_block = None
+    vis_worst = int(getattr(ev, "vis_worst", 8))  # evaluate.vis_worst: failure overlays per category, 0 = none
     if str(ev.masks) == "predicted":
         if estimator.segmenter is None:
             raise StageError(f"{ctx.run_dir / 'segment' / 'model.pt'}: missing; evaluate.masks: predicted needs the "
                              "segment stage (or set evaluate.masks: gt)")
         gm = evaluate_split(estimator, split_dir, ctx.stage_dir / GT_MASKS, masks="gt", symmetric=symmetric,
-                            oracle=False, plots=False, progress=progress, log=ctx.log)
+                            oracle=False, plots=False, vis_worst=vis_worst, progress=progress, log=ctx.log)
         gt_block = {"mean": gm["mean"], "metrics": f"{GT_MASKS}/metrics.json"}
+        if "vis" in gm:
+            gt_block["vis"] = f"{GT_MASKS}/{gm['vis']['dir']}"
     metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
-                             progress=progress and ctx.is_main, log=ctx.log)
+                             vis_worst=vis_worst, progress=progress and ctx.is_main, log=ctx.log)
     if gt_block is not None:
         metrics["gt_masks"] = gt_block
         # the deformation's quality is a property of the instances, not of the masks: the headline
@@ -333,6 +384,55 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     return json.loads(json.dumps(summary))
 
 
+def _crop_mask(mask: np.ndarray) -> tuple[int, int, np.ndarray]:
+    """(H, W) bool -> (row, column, crop): the mask's bounding box, kept instead of the frame-sized mask."""
+    ys, xs = np.nonzero(mask)
+    if not len(ys):
+        return 0, 0, np.zeros((0, 0), bool)
+    return int(ys.min()), int(xs.min()), np.asarray(mask[ys.min():ys.max() + 1, xs.min():xs.max() + 1], bool)
+
+
+def _write_vis(records: list[dict[str, Any]], gt_pred: list[list[int]], pred_status: list[str],
+               vis_masks: dict[tuple[int, int], tuple[int, int, np.ndarray]], data_dir: Path, out_dir: Path,
+               cats: list[str], symmetric: list[str] | None, n: int, progress: bool) -> dict[str, Any]:
+    """``out_dir/vis/``: the ``n`` worst instances per category and the error histograms
+    (:mod:`drpose.eval.failures`), a "Failure cases" section appended to ``report.md``.
+
+    Reads back only the frames it draws (with colour). Overlays outline the mask the estimator
+    used: a detection's (``vis_masks``, by (frame row, GT)) or else the GT instance's own.
+    Returns the vis summary (``metrics.json`` → ``vis``).
+    """
+    from drpose.eval.failures import instance_errors, write_failure_vis
+    from drpose.eval.predictions import PredictionSet
+    from drpose.eval.protocol import resolve_settings
+    from drpose.eval.report import failures_markdown
+
+    settings = resolve_settings(cats, symmetric)  # the metrics' own symmetry rules (run_evaluate)
+    preds = PredictionSet.from_records(records, source=str(out_dir / "predictions.jsonl"), num_categories=len(cats))
+    errors = instance_errors(preds, gt_pred, settings, pred_status)
+    ds = FrameDataset(data_dir, load_color=True)
+
+    def load(i: int, gts: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        fr = ds[i]
+        mask, index = fr["mask"].numpy(), fr["instances"]["index"].numpy()
+        out = np.zeros((len(gts),) + mask.shape, bool)
+        for k, g in enumerate(gts):
+            if (i, g) in vis_masks:
+                y, x, crop = vis_masks[(i, g)]
+                out[k, y:y + crop.shape[0], x:x + crop.shape[1]] = crop
+            else:
+                out[k] = mask == index[g]
+        return fr["color"].numpy(), fr["K"].numpy(), out
+
+    try:
+        vis = write_failure_vis(errors, preds, cats, out_dir / "vis", n, load, progress=progress)
+    finally:
+        ds.close()
+    report = (out_dir / "report.md").read_text()
+    write_text_atomic(out_dir / "report.md", report.rstrip("\n") + "\n\n" + failures_markdown(vis) + "\n")
+    return vis
+
+
 def masks_markdown(metrics: dict[str, Any]) -> str:
     """Pose accuracy with detected masks beside GT masks (both IoU conventions), and the mask AP."""
     fmt = lambda v: "–" if v is None else f"{v:.1f}"  # noqa: E731
@@ -346,6 +446,9 @@ def masks_markdown(metrics: dict[str, Any]) -> str:
             lines.append(f"| {label} | {conv} | " + " | ".join(fmt(mean[conv][k]) for k in METRIC_KEYS) + " |")
     lines += ["", "The Chamfer table above pairs detections with GT instances (mask IoU >= 0.5); "
                   "`metrics.json` → `chamfer` is the GT-mask table of every instance (`gt_masks/report.md`)."]
+    if metrics["gt_masks"].get("vis"):
+        v = metrics["gt_masks"]["vis"]
+        lines += ["", f"Failure cases with GT masks: [{v}/]({v}/) (linked from `{GT_MASKS}/report.md`)."]
     seg = metrics.get("segmentation")
     if seg:
         lines += ["", f"COCO mask AP (pycocotools, `{seg['files'][0]}` / `{seg['files'][1]}`): "
