@@ -80,9 +80,11 @@ def export_frames(run: Path, split: str, out: Path, count: int, objects: int, wi
                     Image.fromarray(img).save(out / kind / f"{stem}.png")
                 n_obj.append(len(inst["index"]))
                 size = [int(fr["depth"].shape[1]), int(fr["depth"].shape[0])]
-                if with_detections:
-                    masks = (fr["mask"][None] == inst["index"][:, None, None].to(fr["mask"].dtype)).numpy()
-                    ids = np.array([lut[int(c)] for c in inst["category"].tolist()], np.int64)
+                if with_detections:  # instances of categories the run lacks are left out, as evaluate does
+                    keep = [j for j, c in enumerate(inst["category"].tolist()) if int(c) in lut]
+                    idx = inst["index"][keep]
+                    masks = (fr["mask"][None] == idx[:, None, None].to(fr["mask"].dtype)).numpy()
+                    ids = np.array([lut[int(inst["category"][j])] for j in keep], np.int64)
                     dets.append(DetFrame(int(fr["frame_index"]), masks, ids, np.ones(len(ids))))
     finally:
         ds.close()
@@ -114,6 +116,9 @@ def measure(run: Path, frames: Path, passes: int, device: str, detections: Path 
         with tempfile.TemporaryDirectory() as tmp:
             runs.append(predict_folder(run, frames, Path(tmp) / "out", estimator=est, progress=True,
                                        detections=detections))
+    if not all(r["predicted"] for r in runs):
+        first = runs[0]["failures"][0]["error"] if runs[0]["failures"] else "no frames"
+        raise SystemExit(f"error: {frames}: no frame could be predicted (first: {first})")
     fps = [r["frames_per_second"] for r in runs]
     med = runs[int(np.argsort(fps)[len(fps) // 2])]
     return {"passes": passes, "frames_per_second": fps, "median": med, "device": str(est.device),
@@ -175,6 +180,9 @@ def main() -> None:
         export["split"] = args.split
         print(json.dumps(export))
     det = args.frames / "detections.json"
+    if not has_segmenter and not det.is_file():
+        raise SystemExit(f"error: {args.run}: no segment/model.pt and no {det}: the frames need masks "
+                         "(use --export N, which writes the GT masks as detections.json)")
     m = measure(args.run, args.frames, args.passes, args.device, None if has_segmenter or not det.is_file() else det)
     print(json.dumps({k: v for k, v in m.items() if k != "median"}, indent=1))
     text = render(m, export, args.run, args.threads)

@@ -52,13 +52,17 @@ def _override(model: Any, key: str, value: Any, option: str, given: Any) -> None
 
 @app.command()
 def render(
+    overrides: Optional[list[str]] = typer.Argument(
+        None, metavar="KEY=VALUE", show_default=False,
+        help="config overrides of the data section, merged before validation: a dotted key and a YAML value, "
+             "e.g. render.egl_devices=[0,1] frames.train=200 (docs/pipeline.md, 'Overrides on the command line')"),
     config: Path = typer.Option(..., "--config", "-c", help="YAML config (a pipeline config's 'data' section is used)"),
     out: Path = typer.Option(..., "--out", "-o", help="dataset directory (resumes if it exists)"),
     split: str = typer.Option("train", help="split to render: train | val | test"),
     shard_index: Optional[int] = typer.Option(
-        None, "--shard-index", help="this job's partition of the shards [default: SLURM_ARRAY_TASK_ID, else 0]"),
+        None, "--shard-index", help="this job's partition of the shards (default: from SLURM_ARRAY_TASK_ID, else 0)"),
     num_shards: Optional[int] = typer.Option(
-        None, "--num-shards", help="number of partitions [default: SLURM_ARRAY_TASK_COUNT, else 1]"),
+        None, "--num-shards", help="number of partitions (default: SLURM_ARRAY_TASK_COUNT, else 1)"),
     workers: int = typer.Option(1, "--workers", "-j", help="local worker processes (one GL context each)"),
     strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="a bad mesh is an error"),
     platform: Optional[str] = typer.Option(None, help="override render.platform: egl | osmesa"),
@@ -73,7 +77,7 @@ def render(
 
     try:
         part = resolve_partition(shard_index, num_shards, os.environ)
-        cfg = load_data_config(config)
+        cfg = load_data_config(config, overrides or ())
         if platform is not None:
             _override(cfg.render, "platform", platform, "--platform", platform)
         if seed is not None:
@@ -87,7 +91,8 @@ def render(
                                log=lambda m: typer.echo(m, err=True))
     except _errors() as e:  # finished shards stay; a rerun resumes after them
         _report(e)
-    fps = summary.frames / summary.seconds if summary.seconds > 0 and summary.shards_written else 0.0
+    # the frames this call rendered: a partition or a resume renders fewer than the split holds
+    fps = summary.frames_written / summary.seconds if summary.seconds > 0 and summary.frames_written else 0.0
     typer.echo(
         f"{summary.out}: split {summary.split}, {summary.shards_written} shard(s) written, "
         f"{summary.shards_skipped} already complete, {summary.shards_total} total"

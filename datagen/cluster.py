@@ -116,7 +116,7 @@ def nvidia_device_minors(dev: Path = Path("/dev")) -> list[int]:
 def visible_gpus(env: Mapping[str, str], nvidia_minors: Sequence[int]) -> tuple[Optional[list[int]], str]:
     """The GPUs this process may render on, as integers, and where that came from.
 
-    ``CUDA_VISIBLE_DEVICES`` decides when set: its integer entries (Slurm and torchrun set
+    ``CUDA_VISIBLE_DEVICES`` decides when set: its integer entries (Slurm sets
     these), an empty list for ``""`` or ``-1``, and None when it names GPUs by UUID (``GPU-...``,
     ``MIG-...``), which EGL's device list cannot be matched with. Unset: every GPU of the driver
     (``nvidia_minors``, from :func:`nvidia_device_minors`).

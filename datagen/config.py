@@ -4,8 +4,9 @@ Units: metres and degrees. Every random choice derives from ``seed``.
 """
 from __future__ import annotations
 
+import copy
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Any, Literal, Optional, Sequence
 
 from pydantic import Field, field_validator, model_validator
 
@@ -148,9 +149,10 @@ class RenderConfig(StrictModel):
     handle_min_pixels: int = Field(20, ge=1)
     min_visible_pixels: int = Field(1, ge=0)  # instances below are dropped from the tables
     # EGL device index per render worker, round-robin (datagen.cluster.egl_device_plan); None:
-    # spread over the visible GPUs. Which GPU renders changes no pixel, so it is left out of
-    # model_dump: not in the data stage's hash, dataset.json or a run's config.yaml.
-    egl_devices: Optional[list[Annotated[int, Field(ge=0)]]] = Field(None, exclude=True)
+    # spread over the visible GPUs. A machine setting (MACHINE_KEYS): which GPU renders changes
+    # no pixel, so it is recorded with the config (a run's config.yaml, ``config show``) but
+    # left out of what identifies the data (data_record: dataset.json, the data stage's hash).
+    egl_devices: Optional[list[Annotated[int, Field(ge=0)]]] = Field(None, min_length=1)
 
 
 class DataConfig(StrictModel):
@@ -188,13 +190,54 @@ class DataConfig(StrictModel):
         return [c.name for c in self.categories]
 
 
-def load_data_config(path: str | Path) -> DataConfig:
-    """Load a data config: a pipeline config's ``data`` section, or a file that is only that."""
+# Dotted keys of DataConfig that say where rendering runs, not what it renders: kept in the
+# config's own dump, dropped by data_record.
+MACHINE_KEYS = ("render.egl_devices",)
+
+
+def without_machine_keys(record: Any) -> Any:
+    """A copy of a dumped data config (a dict) without :data:`MACHINE_KEYS`; anything else as it is."""
+    if not isinstance(record, dict):
+        return record
+    out = copy.deepcopy(record)
+    for key in MACHINE_KEYS:
+        *path, last = key.split(".")
+        node = out
+        for part in path:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
+
+
+def data_record(cfg: DataConfig) -> dict:
+    """What identifies a dataset: ``cfg.model_dump(mode="json")`` without :data:`MACHINE_KEYS`.
+    dataset.json records it, the pipeline's data stage hashes it and compares it to adopt
+    splits rendered by ``drpose-data render``."""
+    return without_machine_keys(cfg.model_dump(mode="json"))
+
+
+def load_data_config(path: str | Path, overrides: Sequence[str] = ()) -> DataConfig:
+    """Load a data config: a pipeline config's ``data`` section, or a file that is only that.
+
+    ``overrides``: ``KEY=VALUE`` with a dotted key into the data section (``render.egl_devices=[0,1]``;
+    a leading ``data.`` is optional), merged before validation by the rules of
+    :mod:`pipelines.overrides` (docs/pipeline.md, "Overrides on the command line"): an error in a
+    key they set names ``command line``, a relative path they give is relative to the current directory.
+    """
     raw = read_yaml(path)
-    if "data" in raw:
-        cfg = validate_config(DataConfig, raw["data"], str(path), prefix="data")
+    wrapped = "data" in raw
+    section = raw["data"] if wrapped else raw
+    prefix = "data" if wrapped else ""
+    if overrides:
+        from pipelines.overrides import apply_overrides, override_source, parse_data_override
+
+        parsed = [parse_data_override(o) for o in overrides]
+        section = apply_overrides({"data": section}, parsed)["data"]
+        cfg = validate_config(DataConfig, section, str(path), prefix=prefix, source_for=lambda key: override_source(
+            key if wrapped else f"data.{key}", parsed, str(path)))
     else:
-        cfg = validate_config(DataConfig, raw, str(path))
+        cfg = validate_config(DataConfig, section, str(path), prefix=prefix)
     base = Path(path).resolve().parent
     # Relative mesh/background folders are relative to the config file.
     for c in cfg.categories:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.config import DataConfig
+from datagen.config import DataConfig, data_record
 from datagen.distractors import distractor_keys, distractor_mesh
 from datagen.nocs import handle_pixels, mug_body_radius, nocs_map, visible_pixels
 from datagen.noise import add_depth_noise
@@ -61,6 +61,7 @@ class RenderSummary:
     models: dict[str, dict] = field(default_factory=dict)  # dataset.json's "models" record of the split
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)  # summed per-step seconds
+    frames_written: int = 0  # frames of the shards this call rendered (its partition, not resumed)
 
 
 def stable_seed(*parts) -> int:
@@ -339,7 +340,7 @@ def write_split_index(cfg: DataConfig, out: Path, split: str, *, models: dict[st
     n = cfg.frames[split]
     cats = [{"id": i, "name": c.name, "symmetry": c.symmetry} for i, c in enumerate(cfg.categories, start=1)]
     return write_dataset_index(
-        Path(out), split=split, seed=cfg.seed, config=cfg.model_dump(mode="json"), categories=cats, K=intrinsics(cfg),
+        Path(out), split=split, seed=cfg.seed, config=data_record(cfg), categories=cats, K=intrinsics(cfg),
         image_size=(cfg.camera.width, cfg.camera.height), num_frames=n, frames_per_shard=cfg.frames_per_shard,
         expected_shards=math.ceil(n / cfg.frames_per_shard), skipped=skipped, models=models, verified=verified,
         log=log,
@@ -450,6 +451,7 @@ def render_split(cfg: DataConfig, out: Path, split: str = "train", *, shard_inde
     if write_index:
         complete = write_split_index(cfg, out, split, models=record, skipped=skipped, verified=verified,
                                      log=log)["complete"]
-    return RenderSummary(out=out, split=split, frames=n, shards_total=n_shards, shards_written=len(todo),
+    return RenderSummary(out=out, split=split, frames=n, frames_written=frames_todo, shards_total=n_shards,
+                         shards_written=len(todo),
                          shards_skipped=len(mine) - len(todo), complete=complete, skipped_meshes=skipped,
                          models=record, seconds=time.perf_counter() - t_start, timings=timings)

@@ -14,10 +14,12 @@ is recognised by its keys:
   ``plumb_bob`` and ``rational_polynomial`` are OpenCV's pinhole model, ``equidistant`` its fisheye.
 * **librealsense intrinsics JSON**: the fields of a stream's ``rs2_intrinsics`` (``width, height,
   ppx, ppy, fx, fy, model, coeffs``; optionally ``depth_scale``). ``brown_conrady`` and
-  ``inverse_brown_conrady`` are undistorted with OpenCV's pinhole model, which is what
-  librealsense's own ``rs2_deproject_pixel_to_point`` computes for both; ``kannala_brandt4`` is
+  ``inverse_brown_conrady`` are undistorted with OpenCV's pinhole model: exactly librealsense's
+  ``rs2_deproject_pixel_to_point`` for the first; for the second librealsense applies the
+  tangential terms to the radially distorted coordinates, a difference of order k1 p r^4
+  (docs/inference.md); ``kannala_brandt4`` is
   OpenCV's fisheye; ``modified_brown_conrady`` and ``ftheta`` cannot be deprojected (librealsense
-  refuses them too) and are errors.
+  refuses them too) and are errors unless their coefficients are all zero.
 
 Distortion is undone on the pixels that are back-projected (:func:`undistort_pixels`, with
 OpenCV's ``undistortPoints``), not on the image: a depth pixel keeps its value, only its ray
@@ -36,7 +38,7 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 import yaml
-from pydantic import Field, ValidationError
+from pydantic import ConfigDict, Field, ValidationError
 
 from drpose.utils.config import StrictModel, validation_problems
 from drpose.utils.errors import not_text_reason, oserror_words
@@ -155,12 +157,15 @@ def _camera(src: str, w: Any, h: Any, fx: Any, fy: Any, cx: Any, cy: Any, names:
 
 # ---------------------------------------------------------------------------------------------- layouts
 class _DistortionFile(StrictModel):
+    model_config = ConfigDict(**StrictModel.model_config, strict=True)  # "600" is not a number here
     model: str
     coefficients: list[float]
 
 
 class _DrposeFile(StrictModel):
-    """The drpose camera YAML (unknown keys are errors)."""
+    """The drpose camera YAML (unknown keys are errors; numbers must be numbers, not strings)."""
+
+    model_config = ConfigDict(**StrictModel.model_config, strict=True)
 
     width: int = Field(gt=0)
     height: int = Field(gt=0)
@@ -225,9 +230,10 @@ def _ros_message(obj: Mapping, src: str) -> Camera:
                    k[0, 2], k[1, 2], ("width", "height", f"{kk} fx", f"{kk} fy", f"{kk} cx", f"{kk} cy"), None, dist)
 
 
-def _rs_model(v: Any, src: str) -> Optional[str]:
+def _rs_model(v: Any, src: str, deproject: bool = True) -> Optional[str]:
     """librealsense's model (enum value, 'distortion.brown_conrady', 'Brown Conrady', 'RS2_DISTORTION_...')
-    -> our model name ('' for none)."""
+    -> our model name ('' for none; None for a model that cannot be deprojected, an error when
+    ``deproject``)."""
     if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < len(_RS_ENUM):
         name = _RS_ENUM[v]
     elif isinstance(v, str):
@@ -237,7 +243,7 @@ def _rs_model(v: Any, src: str) -> Optional[str]:
     if name not in _RS_MODELS:
         raise CameraError(f"{src}: model: unknown distortion model {v!r} (librealsense's: {', '.join(_RS_MODELS)})")
     ours = _RS_MODELS[name]
-    if ours is None:
+    if ours is None and deproject:
         raise CameraError(f"{src}: model: {name} cannot be undistorted for back-projection (librealsense cannot "
                           "deproject it either); use a stream with brown_conrady, inverse_brown_conrady, "
                           "kannala_brandt4 or no distortion")
@@ -256,8 +262,8 @@ def _realsense(obj: Mapping, src: str) -> Camera:
             if isinstance(coeffs, (list, tuple)) and model == "fisheye":
                 coeffs = list(coeffs)[:4]  # rs2_intrinsics always holds 5; Kannala-Brandt uses the first 4
             dist = _distortion(model, coeffs, src, "coeffs")
-    elif "model" in obj:
-        _rs_model(obj["model"], src)  # an unknown model is an error even without coefficients
+    elif "model" in obj:  # all-zero coefficients: no distortion, whatever the (known) model
+        _rs_model(obj["model"], src, deproject=False)  # an unknown model is an error even without coefficients
     return _camera(src, _get(obj, "width", src, layout), _get(obj, "height", src, layout), _get(obj, "fx", src, layout),
                    _get(obj, "fy", src, layout), _get(obj, "ppx", src, layout), _get(obj, "ppy", src, layout),
                    ("width", "height", "fx", "fy", "ppx", "ppy"), obj.get("depth_scale"), dist)
@@ -265,6 +271,8 @@ def _realsense(obj: Mapping, src: str) -> Camera:
 
 def parse_camera(obj: Any, src: str = "camera") -> Camera:
     """A camera from the parsed content of a camera file (any layout of the module docstring)."""
+    if obj is None:
+        raise CameraError(f"{src}: the camera file is empty")
     if not isinstance(obj, Mapping):
         raise CameraError(f"{src}: a camera file must hold a mapping, got {type(obj).__name__}")
     if "image_width" in obj or "camera_matrix" in obj:

@@ -169,6 +169,12 @@ def _nan_pose() -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
     return np.full((4, 4), np.nan), math.nan, np.full((3, 3), np.nan), np.full(3, np.nan)
 
 
+def _check_camera_size(shape: tuple[int, ...], cam: Camera) -> None:
+    """Raise :class:`EstimatorInputError` unless a depth of ``shape`` (H, W) is the camera's size."""
+    if (cam.height, cam.width) != tuple(shape):
+        raise EstimatorInputError(f"depth is {shape[1]}x{shape[0]} but the camera ({cam.source}) is {cam.size}")
+
+
 class PoseEstimator:
     """DR-Pose inference: completion -> deformation -> registration -> RANSAC-Umeyama.
 
@@ -353,9 +359,7 @@ class PoseEstimator:
             raise EstimatorInputError(f"depth must be (H, W), got shape {tuple(d.shape)}")
         cam = K if isinstance(K, Camera) else None
         if cam is not None:
-            if (cam.height, cam.width) != tuple(d.shape):
-                raise EstimatorInputError(f"depth is {d.shape[1]}x{d.shape[0]} but the camera ({cam.source}) is "
-                                          f"{cam.size}")
+            _check_camera_size(tuple(d.shape), cam)
             K = cam.K
         if not d.is_floating_point():
             raise EstimatorInputError(f"depth must be float metres, got {d.dtype} (multiply raw depth by its unit)")
@@ -489,6 +493,8 @@ class PoseEstimator:
         """A frame in, poses out: :meth:`detect`, then :meth:`estimate` on its masks, categories and
         scores (``K`` as there: a matrix or a :class:`drpose.camera.Camera`). Returns the detections
         and one :class:`InstanceResult` per detection (same order)."""
+        if isinstance(K, Camera) and np.ndim(depth) == 2:  # before the segmenter: an error even with no detection
+            _check_camera_size(tuple(np.shape(depth)), K)
         dets = self.detect(color, depth)
         if not len(dets):
             return dets, []

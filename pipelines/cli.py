@@ -455,8 +455,9 @@ def predict(
     depth: Optional[Path] = typer.Option(None, "--depth", help="Depth image (16-bit PNG, TIFF) or .npy of one "
                                          "frame."),
     input_dir: Optional[Path] = typer.Option(None, "--input-dir", help="A folder of frames instead of --depth: "
-                                             "color/<stem>.png + depth/<stem>.png, or <stem>_color.png + "
-                                             "<stem>_depth.png (networks load once; --out is then a folder)."),
+                                             "color/<stem>.png (or images/, as export-coco writes) + "
+                                             "depth/<stem>.png, or <stem>_color.png + <stem>_depth.png (networks "
+                                             "load once; --out is then a folder)."),
     masks: Optional[Path] = typer.Option(None, "--masks", help="Instance-id image or .npy: 0 background, k = "
                                          "instance k (default: the run's segmenter finds the instances)."),
     categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated category of instance 1, "

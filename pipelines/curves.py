@@ -177,6 +177,12 @@ def metrics_csv(c: Curves) -> str:
     return buf.getvalue()
 
 
+def _log_scale(values) -> bool:
+    """A log y axis for positive values spanning at least a decade. Within less, the log
+    axis has (almost) no decade tick, and its labels repeat one rounded value."""
+    return bool(values.size and (values > 0).all() and values.max() >= 10 * values.min())
+
+
 def _panel(ax, rows: list[dict], names: list[str], title: str, empty: str) -> None:
     import numpy as np
 
@@ -186,13 +192,12 @@ def _panel(ax, rows: list[dict], names: list[str], title: str, empty: str) -> No
         ax.text(0.5, 0.5, empty, transform=ax.transAxes, ha="center", va="center", color="0.4", fontsize=9)
         return
     steps = np.array([r["step"] for r in rows], float)
-    positive = True
+    values = []
     for name in names:
         y = np.array([r.get(name, math.nan) for r in rows], float)
-        finite = y[np.isfinite(y)]
-        positive &= bool(finite.size == 0 or (finite > 0).all())
+        values.append(y[np.isfinite(y)])
         ax.plot(steps, y, lw=1.3, marker="o" if len(rows) < 12 else None, ms=3, label=name)
-    if positive:  # loss terms of different sizes share the panel
+    if _log_scale(np.concatenate(values)):  # loss terms of different sizes share the panel
         from matplotlib.ticker import LogFormatter
 
         ax.set_yscale("log")
@@ -221,6 +226,9 @@ def draw_curves(c: Curves, path: str | Path, title: str, dpi: int = 100) -> Path
         axes[0].plot(c.nonfinite, [0.02] * len(c.nonfinite), "|", color="red", ms=8,
                      transform=axes[0].get_xaxis_transform(), label="non-finite")
     axes[2].set_xlabel("step")
+    from matplotlib.ticker import MaxNLocator
+
+    axes[2].xaxis.set_major_locator(MaxNLocator(integer=True))  # steps are whole (the x axis is shared)
     fig.suptitle(title, fontsize=11)
     fig.subplots_adjust(left=0.1, right=0.97, bottom=0.06, top=0.93, hspace=0.22)  # tight_layout doubles the cost
     path = Path(path)
@@ -275,6 +283,7 @@ class LiveCurves:
                  clock: Callable[[], float] = time.monotonic):
         self.stage_dir, self.min_interval_s, self.max_share, self.clock = Path(stage_dir), min_interval_s, max_share, clock
         self.last_draw, self.cost, self.draws = clock(), 0.0, 0
+        self.failed = False  # a draw failed (said once): the curves are a view, training goes on
 
     def _due(self, kind: str) -> bool:
         waited = self.clock() - self.last_draw
@@ -282,7 +291,14 @@ class LiveCurves:
 
     def _draw(self, prefixes: Optional[Sequence[str]]) -> None:
         t0 = self.clock()
-        write_curves(self.stage_dir, prefixes)
+        try:
+            write_curves(self.stage_dir, prefixes)
+        except Exception as e:  # a full disk, a plotting error: say so once, never stop the training
+            if not self.failed:
+                why = next((s for s in str(e).splitlines() if s.strip()), "")
+                print(f"warning: {self.stage_dir / CURVES_PNG}: not drawn ({type(e).__name__}: {why}); training "
+                      "goes on, `drpose-pipeline plot` redraws it from log.jsonl", file=sys.stderr)
+            self.failed = True
         self.last_draw = self.clock()
         self.cost, self.draws = self.last_draw - t0, self.draws + 1
 
@@ -300,7 +316,8 @@ def tensorboard_problem() -> Optional[str]:
     try:
         from torch.utils.tensorboard import SummaryWriter  # noqa: F401
     except Exception as e:  # ImportError, or a broken install (protobuf versions, ...)
-        return (f"tensorboard: true, but torch.utils.tensorboard does not import ({type(e).__name__}: {e}); "
+        why = next((s for s in str(e).splitlines() if s.strip()), "")  # protobuf's text spans lines
+        return (f"tensorboard: true, but torch.utils.tensorboard does not import ({type(e).__name__}: {why}); "
                 "install the extra with pip install -e .[tb]. Training goes on without it "
                 "(curves.png and metrics.csv are written anyway)")
     return None

@@ -26,7 +26,8 @@ import yaml
 
 from drpose.utils.config import ConfigError
 
-__all__ = ["PATH_KEYS", "Override", "parse_override", "apply_overrides", "override_source"]
+__all__ = ["PATH_KEYS", "Override", "parse_override", "parse_data_override", "apply_overrides",
+           "override_source"]
 
 # Dotted keys whose values are paths ('*' stands for a list index); the file's own relative
 # paths are relative to the file (pipelines.config.resolve_config_paths).
@@ -91,6 +92,14 @@ def parse_override(text: str, cwd: Optional[Path] = None) -> Override:
         p = Path(value).expanduser()
         value = str(p if p.is_absolute() else (cwd or Path.cwd()) / p)
     return Override(text, parts, value)
+
+
+def parse_data_override(text: str, cwd: Optional[Path] = None) -> Override:
+    """An override of ``drpose-data render``, whose config is the data section alone: the key
+    may leave out the leading ``data.`` (``render.egl_devices=[0,1]`` is
+    ``data.render.egl_devices=[0,1]``). Returns the ``data.``-prefixed :class:`Override`."""
+    key = text.partition("=")[0].strip()
+    return parse_override(text if key == "data" or key.startswith("data.") else f"data.{text.lstrip()}", cwd)
 
 
 def _set(data: dict[str, Any], ov: Override) -> None:

@@ -87,7 +87,20 @@ def _read_array(path: Path, what: str) -> np.ndarray:
     except PredictInputError:
         raise
     except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
-        raise PredictInputError(f"{path}: cannot read {what} ({type(e).__name__}: {e})") from None
+        raise PredictInputError(f"{path}: cannot read {what} ({_read_reason(e)})") from None
+
+
+def _read_reason(e: BaseException) -> str:
+    """Why an image or array file could not be read, without repeating its path."""
+    from PIL import UnidentifiedImageError
+
+    if isinstance(e, UnidentifiedImageError):
+        return "not an image file PIL can decode"
+    if isinstance(e, OSError) and e.errno is not None:
+        from drpose.utils.errors import oserror_words
+
+        return oserror_words(e)
+    return f"{type(e).__name__}: {e}"
 
 
 def load_depth(path: str | Path, depth_scale: float = 0.001) -> np.ndarray:
@@ -133,7 +146,7 @@ def load_color(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
         with Image.open(path) as im:
             rgb = np.asarray(im.convert("RGB"))
     except Exception as e:  # noqa: BLE001
-        raise PredictInputError(f"{path}: cannot read color ({type(e).__name__}: {e})") from None
+        raise PredictInputError(f"{path}: cannot read color ({_read_reason(e)})") from None
     if rgb.shape[:2] != tuple(shape):
         raise PredictInputError(
             f"{path}: color is {rgb.shape[1]}x{rgb.shape[0]} but the depth is {shape[1]}x{shape[0]}")
@@ -275,7 +288,7 @@ def _coco_instances(dets: Sequence[Detection], shape: tuple[int, int], frame: st
 
 def _check_min_score(min_score: float) -> float:
     if not (isinstance(min_score, (int, float)) and 0.0 <= min_score <= 1.0):
-        raise PredictInputError(f"min_score must be in [0, 1], got {min_score!r}")
+        raise PredictInputError(f"--min-score (min_score) must be in [0, 1], got {min_score!r}")
     return float(min_score)
 
 
@@ -431,8 +444,9 @@ _EXTENSIONS = {"color": (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"),
                "depth": (".png", ".tif", ".tiff", ".npy"),
                "masks": (".png", ".tif", ".tiff", ".npy")}
 _FLAT = re.compile(r"(.+)_(color|depth|mask)")  # NOCS's file names: <stem>_color.png, <stem>_depth.png, ...
-_LAYOUTS = ("color/<stem>.png + depth/<stem>.png (+ masks/<stem>.png), or <stem>_color.png + <stem>_depth.png "
-            "(+ <stem>_mask.png)")
+_COCO_IMAGES = "images"  # the colour folder of `drpose-data export-coco --depth`, used when color/ is absent
+_LAYOUTS = ("color/<stem>.png (or images/<stem>.png) + depth/<stem>.png (+ masks/<stem>.png), or <stem>_color.png "
+            "+ <stem>_depth.png (+ <stem>_mask.png)")
 
 
 @dataclass
@@ -460,7 +474,8 @@ def _natural(s: str) -> list:
 def find_frames(input_dir: str | Path) -> list[FramePaths]:
     """The frames of a folder, paired by file stem, in natural stem order.
 
-    Layouts: sub-folders ``color/``, ``depth/`` and optionally ``masks/`` holding ``<stem>.<ext>``
+    Layouts: sub-folders ``color/`` (or, without it, ``images/``: the layout ``drpose-data
+    export-coco --depth`` writes), ``depth/`` and optionally ``masks/`` holding ``<stem>.<ext>``
     (used when ``depth/`` exists), else flat files ``<stem>_color.<ext>``, ``<stem>_depth.<ext>``,
     ``<stem>_mask.<ext>``. Colour: png, jpg, bmp, tif; depth and masks: png, tif, npy. A stem
     with colour or depth is a frame (a missing partner is that frame's error); other files are ignored.
@@ -476,8 +491,11 @@ def find_frames(input_dir: str | Path) -> list[FramePaths]:
 
     if (d / "depth").is_dir():
         for kind in _EXTENSIONS:
-            if (d / kind).is_dir():
-                for p in sorted((d / kind).iterdir()):
+            sub = d / kind
+            if kind == "color" and not sub.is_dir():
+                sub = d / _COCO_IMAGES  # drpose-data export-coco's layout: images/ + depth/ (--depth)
+            if sub.is_dir():
+                for p in sorted(sub.iterdir()):
                     add(kind, p.stem, p)
     else:
         for p in sorted(d.iterdir()):
@@ -563,6 +581,8 @@ def predict_folder(
         raise PredictInputError("give --categories (the folder's masks) or --detections, not both")
     min_score = _check_min_score(min_score)
     cam_file = _file_camera(camera)
+    if intrinsics is not None:
+        intrinsics = parse_intrinsics(intrinsics)  # a bad value is the run's error, not every frame's
     scale = _depth_scale(depth_scale, cam_file)
     frames = find_frames(input_dir)
     det_path = Path(detections) if detections is not None else None

@@ -43,6 +43,7 @@ from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
 import torch
 import yaml
 
+from datagen.config import data_record, without_machine_keys
 from drpose.utils.config import config_hash
 from drpose.utils.io import write_json_atomic, write_text_if_changed
 from drpose.utils.device import resolve_device
@@ -203,11 +204,17 @@ def upstream_of(stage: str) -> list[str]:
     return [s for s in STAGES if s in seen]
 
 
+def _hashed_section(cfg: PipelineConfig, stage: str) -> dict[str, Any]:
+    """The part of a stage's section its hash covers: all of it, but the data section's machine
+    settings (:data:`datagen.config.MACHINE_KEYS`, e.g. ``render.egl_devices``)."""
+    return data_record(cfg.data) if stage == "data" else getattr(cfg, stage).model_dump(mode="json")
+
+
 def stage_hashes(cfg: PipelineConfig) -> dict[str, str]:
     """Input hash of every stage: own section (+ run seed for training stages) + dependencies'."""
     out: dict[str, str] = {}
     for s in STAGES:  # STAGES is topologically ordered
-        payload: dict[str, Any] = {"stage": s, "section": getattr(cfg, s).model_dump(mode="json"),
+        payload: dict[str, Any] = {"stage": s, "section": _hashed_section(cfg, s),
                                    "deps": {d: out[d] for d in DEPENDENCIES[s]}}
         if s != "data":  # the data section has its own seed
             payload["seed"] = cfg.seed
@@ -239,7 +246,7 @@ def prerendered_data(data_dir: Path, cfg: PipelineConfig) -> bool:
     """Whether an unmarked ``data/`` folder holds splits rendered by ``drpose-data render`` from
     this very data config (each split folder has a dataset.json whose recorded config equals
     ``cfg.data``), so the data stage can adopt it and render only what is missing."""
-    found, record = False, cfg.data.model_dump(mode="json")
+    found, record = False, data_record(cfg.data)
     for entry in data_dir.iterdir():
         if entry.name in _BOOKKEEPING or entry.name.startswith("."):
             continue
@@ -251,7 +258,7 @@ def prerendered_data(data_dir: Path, cfg: PipelineConfig) -> bool:
             return False
         if not isinstance(index, dict) or index.get("split") != entry.name:
             return False
-        if index.get("config") != record:
+        if without_machine_keys(index.get("config")) != record:  # rendered on other GPUs: the same data
             return False
         found = True
     return found

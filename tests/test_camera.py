@@ -95,6 +95,29 @@ def test_drpose_yaml(tmp_path):
     assert read_camera(p0).distortion is None
 
 
+def _doc_yaml_blocks(doc: str) -> list[str]:
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / doc).read_text()
+    return [b for lang, b in re.findall(r"```(\w*)\n(.*?)```", text, re.S) if lang == "yaml"]
+
+
+def test_the_docs_camera_files_parse_as_shown(tmp_path):
+    """docs/inference.md's drpose and ROS examples and docs/real-data.md's REAL275 camera, copied
+    into files, read back with the numbers the docs print."""
+    drpose, ros = _doc_yaml_blocks("inference.md")
+    c = read_camera(_write(tmp_path, "doc.yaml", drpose))
+    assert (c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.depth_scale) == (640, 480, 591.0125, 590.16775, 322.525,
+                                                                         244.11084, 0.001)
+    assert c.distortion.model == "opencv" and c.distortion.coefficients == (0.05, -0.1, 0.0, 0.0, 0.02)
+    r = read_camera(_write(tmp_path, "ros.yaml", ros))
+    assert (r.width, r.height, r.fx, r.fy, r.cx, r.cy, r.depth_scale) == (640, 480, 600.5, 601.0, 318.25, 242.5, None)
+    assert r.distortion.model == "opencv" and r.distortion.coefficients == tuple(DIST5)
+    (real,) = _doc_yaml_blocks("real-data.md")
+    n = read_camera(_write(tmp_path, "real275.yaml", real))
+    assert (n.fx, n.cx, n.depth_scale, n.distortion) == (591.0125, 322.525, 0.001, None)
+
+
 def test_ros_camera_info_yaml_and_message(tmp_path):
     c = read_camera(_write(tmp_path, "head_camera.yaml", ROS_YAML))
     assert (c.width, c.height, c.fx, c.fy, c.cx, c.cy) == (640, 480, 600.5, 601.0, 318.25, 242.5)
@@ -122,6 +145,10 @@ def test_librealsense_json(tmp_path):
     depth = read_camera(_write(tmp_path, "depth.json", json.dumps({**RS_JSON, "model": "distortion.brown_conrady",
                                                                     "coeffs": [0, 0, 0, 0, 0]})))
     assert depth.distortion is None
+    # all-zero coefficients are no distortion even for a model librealsense cannot deproject
+    zero = read_camera(_write(tmp_path, "z.json", json.dumps({**RS_JSON, "model": "distortion.modified_brown_conrady",
+                                                                "coeffs": [0, 0, 0, 0, 0]})))
+    assert zero.distortion is None
 
 
 @pytest.mark.parametrize("name,text,expected", [
@@ -144,6 +171,9 @@ def test_librealsense_json(tmp_path):
     ("u.yaml", "resolution: [640, 480]\nfocal: 600\n", r"u\.yaml: unknown camera file layout \(keys: resolution, "
                                                        r"focal\); expected a drpose camera YAML"),
     ("l.yaml", "- 1\n- 2\n", r"l\.yaml: a camera file must hold a mapping, got list"),
+    ("e.yaml", "# nothing yet\n", r"e\.yaml: the camera file is empty"),
+    ("t.yaml", 'width: 640\nheight: 480\nfx: "600"\nfy: 600\ncx: 320\ncy: 240\ndepth_scale: 0.001\n',
+     r"t\.yaml: fx: Input should be a valid number"),  # a quoted number is a typo, not a number
     ("b.yaml", "width: [640\n", r"b\.yaml: invalid YAML"),
     ("r.yaml", ROS_YAML.replace("plumb_bob", "fisheye_fov"),
      r"r\.yaml: distortion_model: unknown distortion model 'fisheye_fov' \(known: plumb_bob, rational_polynomial, "
@@ -246,3 +276,6 @@ def test_estimator_undoes_the_distortion(estimator):
     with pytest.raises(EstimatorInputError, match=r"depth is 160x120 but the camera \(lens\.yaml\) is 320x240"):
         estimator.estimate(depth, mask[None], [1], None, Camera(320, 240, 130.0, 130.0, 159.5, 119.5,
                                                                  source="lens.yaml"))
+    # estimate_rgbd checks the size before the segmenter runs (here there is none to run)
+    with pytest.raises(EstimatorInputError, match=r"depth is 160x120 but the camera \(lens\.yaml\) is 320x240"):
+        estimator.estimate_rgbd(None, depth, Camera(320, 240, 130.0, 130.0, 159.5, 119.5, source="lens.yaml"))

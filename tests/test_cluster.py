@@ -1,8 +1,10 @@
 """Cluster rendering: Slurm job-array partitions, one EGL device per render worker (datagen.cluster)."""
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
+from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -11,10 +13,11 @@ import pytest  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from datagen.cli import app  # noqa: E402
+from pipelines.cli import app as pipeline_app  # noqa: E402
 from datagen.cluster import (  # noqa: E402
     DevicePlan, egl_device_plan, nvidia_device_minors, resolve_partition, visible_gpus,
 )
-from datagen.config import DataConfig  # noqa: E402
+from datagen.config import DataConfig, data_record  # noqa: E402
 from datagen.generate import RenderSummary, device_plan  # noqa: E402
 
 ARRAY = {"SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_COUNT": "8"}
@@ -96,6 +99,37 @@ def test_render_cli_says_which_partition_the_array_gave(tmp_path, monkeypatch):
         "error: SLURM_ARRAY_TASK_ID=8: partition 8 is outside [0, 8) (SLURM_ARRAY_TASK_COUNT=8)"]
 
 
+def test_render_cli_takes_overrides_of_the_data_section(tmp_path, monkeypatch):
+    """`drpose-data render -c X KEY=VALUE`: keys into the data section, with or without `data.`,
+    for a pipeline config and for a data-only file; errors name the command line."""
+    seen = {}
+
+    def fake(cfg, out, split, **kw):
+        seen["cfg"] = cfg
+        return RenderSummary(out=out, split=split, frames=8, frames_written=2, shards_total=4, shards_written=1,
+                             shards_skipped=0, seconds=2.0)
+
+    monkeypatch.setattr("datagen.generate.render_split", fake)
+    pipeline, data_only = tmp_path / "pipeline.yaml", tmp_path / "data.yaml"
+    pipeline.write_text("data:\n  frames: {train: 8}\n")
+    data_only.write_text("frames: {train: 8}\n")
+    for path in (pipeline, data_only):
+        base = ["render", "-c", str(path), "-o", str(tmp_path / "ds"), "-q"]
+        r = CliRunner().invoke(app, base + ["render.egl_devices=[1, 0]", "data.frames.train=6",
+                                            "scene.background=bg"], env={})
+        assert r.exit_code == 0, r.output
+        cfg = seen["cfg"]
+        assert cfg.render.egl_devices == [1, 0] and cfg.frames == {"train": 6}
+        assert cfg.scene.background == Path.cwd() / "bg"  # an override's path: from the current directory
+        assert "1.0 frames/s" in r.stdout  # the 2 frames rendered, not the split's 8
+        r = CliRunner().invoke(app, base + ["render.egl_devices=[-1]"], env={})
+        assert r.exit_code == 2 and "Traceback" not in r.output
+        key = "data.render.egl_devices.0" if path == pipeline else "render.egl_devices.0"
+        assert r.stderr.strip() == f"error: command line: {key}: Input should be greater than or equal to 0"
+        r = CliRunner().invoke(app, base + ["render.egl_device=[0]"], env={})
+        assert r.exit_code == 2 and "command line" in r.stderr and "unknown key" in r.stderr
+
+
 # ----------------------------------------------------------------------------- EGL devices
 def test_visible_gpus_from_cuda_visible_devices_or_the_driver():
     assert visible_gpus({}, [1, 0]) == ([0, 1], "")
@@ -143,16 +177,48 @@ def test_device_plan_precedence_config_then_env_then_none():
         egl_device_plan(1, configured=[-1], env={})
 
 
-def test_egl_devices_config_key_is_checked_and_left_out_of_the_record():
+def test_egl_devices_config_key_is_checked_and_left_out_of_the_data_record():
     cfg = DataConfig.model_validate({"render": {"egl_devices": [0, 2]}})
     assert cfg.render.egl_devices == [0, 2]
-    # the GPU changes no pixel: not in the data stage's hash, dataset.json or config.yaml
-    assert cfg.model_dump(mode="json") == DataConfig().model_dump(mode="json")
-    with pytest.raises(ValueError):
-        DataConfig.model_validate({"render": {"egl_devices": [-1]}})
+    assert cfg.model_dump(mode="json")["render"]["egl_devices"] == [0, 2]  # recorded with the config
+    # the GPU changes no pixel: what identifies the data (dataset.json, the hash) is without it
+    assert data_record(cfg) == data_record(DataConfig())
+    assert "egl_devices" not in data_record(cfg)["render"]
+    for bad in ([-1], []):
+        with pytest.raises(ValueError):
+            DataConfig.model_validate({"render": {"egl_devices": bad}})
     assert device_plan(DataConfig.model_validate({"render": {"platform": "osmesa", "egl_devices": [1]}}),
                        2).devices == (None, None)  # OSMesa has no devices
     assert device_plan(cfg, 3, first_slot=1).devices == (2, 0, 2)
+
+
+def test_egl_devices_survive_the_run_config_round_trip_without_changing_a_hash(tmp_path):
+    """Kept in config.yaml (a run resumed with --run renders on the same devices) and in
+    ``config show``, but no stage hash and no adopted dataset.json sees it."""
+    from pipelines.config import PipelineConfig, load_pipeline_config
+    from pipelines.runner import prerendered_data, stage_hashes, write_run_config
+
+    base = PipelineConfig.model_validate({"name": "r"})
+    cfg = PipelineConfig.model_validate({"name": "r", "data": {"render": {"egl_devices": [1, 0]}}})
+    assert stage_hashes(cfg) == stage_hashes(base)
+    write_run_config(cfg, tmp_path)
+    again = load_pipeline_config(tmp_path / "config.yaml")
+    assert again.data.render.egl_devices == [1, 0]
+    assert stage_hashes(again) == stage_hashes(base)
+    # a split rendered without the key (drpose-data render) is adopted by a run that sets it
+    split = tmp_path / "data" / "train"
+    split.mkdir(parents=True)
+    (split / "dataset.json").write_text(json.dumps({"split": "train", "config": data_record(base.data)}))
+    assert prerendered_data(tmp_path / "data", cfg)
+    other_gpus = base.data.model_dump(mode="json")
+    other_gpus["render"]["egl_devices"] = [7]  # a record that kept the key: still the same data
+    (split / "dataset.json").write_text(json.dumps({"split": "train", "config": other_gpus}))
+    assert prerendered_data(tmp_path / "data", cfg)
+
+    out = CliRunner().invoke(pipeline_app, ["config", "show", "-c", str(tmp_path / "config.yaml"),
+                                            "data.render.egl_devices=[3]"])
+    assert out.exit_code == 0, out.output
+    assert "egl_devices:\n    - 3" in out.output
 
 
 def test_scene_renderer_sets_egl_device_id_while_the_context_is_made(monkeypatch):
@@ -227,3 +293,41 @@ def test_a_device_past_egls_list_is_one_line_naming_the_setting(monkeypatch):
         SceneRenderer(32, 24, np.eye(3), "egl", egl_device=5)
     assert str(e.value) == ("render.egl_devices / EGL_DEVICE_ID: EGL device 5 does not exist here "
                             "(pyrender: Invalid device ID (5))")
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_a_failed_merge_on_rank_0_stops_every_rank(tmp_path, monkeypatch, rank):
+    """Under torchrun rank 0 writes dataset.json after the others rendered: if that fails, the
+    others must learn it in a collective of their own (not wait in the next split's sum)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import pipelines.stages.data as data_stage
+    from pipelines.config import PipelineConfig
+    from pipelines.stages import StageError
+
+    sums = []
+
+    def fake_sum(values, dist, device):
+        sums.append(list(values))
+        return [0, 0, 0] if len(values) == 3 else [1]  # the merge failed on rank 0
+
+    def fake_render(cfg, out, split, **kw):
+        return RenderSummary(out=out, split=split, frames=2, shards_total=1, shards_written=1, shards_skipped=0)
+
+    def broken_index(*a, **kw):
+        raise OSError(28, "No space left on device", str(tmp_path / "train" / "dataset.json"))
+
+    monkeypatch.setattr(data_stage, "_world", lambda: (rank, 2, object()))
+    monkeypatch.setattr(data_stage, "_sum_over_ranks", fake_sum)
+    monkeypatch.setattr(data_stage, "render_split", fake_render)
+    monkeypatch.setattr(data_stage, "write_split_index", broken_index)
+    cfg = PipelineConfig.model_validate({"name": "x", "data": {"frames": {"train": 2, "val": 2}}})
+    ctx = SimpleNamespace(cfg=cfg, stage_dir=tmp_path, is_main=rank == 0, log=lambda *a, **k: None,
+                          device=torch.device("cpu"))
+    with pytest.raises(OSError if rank == 0 else StageError) as e:
+        data_stage.run(ctx, progress=False)
+    assert sums == [[1, 0, 0], [1 if rank == 0 else 0]]  # both ranks stop after the train split's merge
+    if rank == 1:
+        assert "rank 0 could not write dataset.json" in str(e.value)

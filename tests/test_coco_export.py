@@ -107,3 +107,31 @@ def test_cli_export_and_one_line_errors(fixture, tmp_path):
              f"{damaged / 'shard-00001.h5'}: not a valid shard: sha256 does not match dataset.json: the file "
              f"changed after it was written; run drpose-data validate on {damaged} and re-render it")
     assert not (tmp_path / "y").exists()  # nothing written for a damaged dataset
+
+
+def test_an_export_reads_back_through_predict_input_dir(fixture, tmp_path, one_thread):
+    """docs/datagen.md: with --depth the export is a `predict --input-dir` folder (images/ + depth/)
+    and its instances.json the folder's --detections; every annotation becomes one instance."""
+    from types import SimpleNamespace
+
+    from test_estimator import make_run
+
+    from pipelines.predict import predict_folder
+
+    out = tmp_path / "coco"
+    export_coco(fixture.root, out, depth=True)
+    meta = json.loads((fixture.root / "dataset.json").read_text())
+    K = fixture.K
+    cam = SimpleNamespace(camera=SimpleNamespace(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2],
+                                                 width=fixture.width, height=fixture.height))
+    run = make_run(tmp_path / "run", [c["name"] for c in meta["categories"]], [], data_cfg=cam, with_completion=False)
+    s = predict_folder(run, out, tmp_path / "pred", detections=out / "instances.json", progress=False,
+                       overlays=False, device="cpu")
+    assert (s["frames"], s["predicted"], s["failed"], s["mask_source"]) == (5, 5, 0, ["detections"])
+    coco = _load(out / "instances.json")
+    lines = [json.loads(x) for x in (tmp_path / "pred" / "predictions.jsonl").read_text().splitlines()]
+    assert [r["frame"] for r in lines] == [f"{i:06d}" for i in range(5)]
+    for r in lines:
+        anns = coco.loadAnns(coco.getAnnIds(imgIds=[int(r["frame"])]))
+        assert r["pred_class_ids"] == [a["category_id"] for a in anns] and r["pred_scores"] == [1.0] * len(anns)
+        assert r["pred_num_points"] == [a["area"] for a in anns]  # the exported masks, pixel for pixel

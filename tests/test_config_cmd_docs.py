@@ -7,8 +7,9 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
+from datagen.config import RenderConfig
 from pipelines.cli import app
-from pipelines.config import PipelineConfig
+from pipelines.config import EvaluateStage, PipelineConfig, load_pipeline_config
 
 from test_pipeline_stages import _widget_meshes
 
@@ -44,3 +45,47 @@ def test_tutorial_validate_names_the_missing_folder_then_passes_with_meshes(tmp_
     r = cli.invoke(app, ["config", "validate", "-c", str(EXAMPLE), *folders])
     assert r.exit_code == 0, r.output
     assert "meshes: power_drill: 5 folder (4 train, 1 held out)" in r.output
+
+
+def _table_rows(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.startswith("| `")]
+
+
+def test_config_tables_list_every_key():
+    """pipeline.md's sections table has every top-level key and every evaluate key (vis_worst);
+    datagen.md's table every render key (egl_devices); the data row points at the machine setting."""
+    rows = _table_rows((ROOT / "docs" / "pipeline.md").read_text())
+    firsts = " ".join(r.split(" | ")[0] for r in rows)
+    for key in PipelineConfig.model_fields:
+        assert f"`{key}`" in firsts or f"`{key}." in firsts, key  # e.g. tensorboard, or ablate.variants
+    evaluate = next(r for r in rows if r.startswith("| `evaluate` |"))
+    for key in EvaluateStage.model_fields:
+        assert f"`{key}`" in evaluate, key
+    data = next(r for r in rows if r.startswith("| `data` |"))
+    assert "`render.egl_devices`" in data
+    datagen = " ".join(r.split(" | ")[0] for r in _table_rows((ROOT / "docs" / "datagen.md").read_text()))
+    for key in RenderConfig.model_fields:
+        assert f"`render.{key}`" in datagen, key
+
+
+def test_override_examples_in_the_docs_load():
+    """Every `drpose-pipeline ... -c configs/X KEY=VALUE ...` line of the docs gives a valid config."""
+    found = 0
+    for doc in ("pipeline.md", "custom-categories.md", "datagen.md"):
+        text = (ROOT / "docs" / doc).read_text().replace("\n", " ")
+        for m in re.finditer(r"drpose-pipeline [a-z ]+?-c (configs/[\w.-]+\.yaml)((?: [\w.]+=[^\s`]+)+)", text):
+            overrides = m.group(2).split()
+            cfg = load_pipeline_config(ROOT / m.group(1), overrides)
+            assert cfg.name, m.group(0)
+            found += 1
+    assert found >= 2  # pipeline.md's `all` example and the tutorial's `config show`
+
+
+def test_render_override_example_in_datagen_md_loads():
+    from datagen.config import load_data_config
+
+    text = (ROOT / "docs" / "datagen.md").read_text()
+    m = re.search(r"drpose-data render +--config (configs/[\w.-]+\.yaml) --out \S+((?: [\w.]+=[^\s`]+)+)", text)
+    assert m, "datagen.md shows render with KEY=VALUE overrides"
+    cfg = load_data_config(ROOT / m.group(1), m.group(2).split())
+    assert cfg.frames["train"] == 200 and cfg.render.egl_devices == [0, 1]

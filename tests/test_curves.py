@@ -75,6 +75,14 @@ def test_nested_loop_prefix_goes_to_its_own_folder(tmp_path):
             assert im.format == "PNG" and im.size[0] >= 600 and im.size[1] >= 600
 
 
+def test_log_scale_only_for_positive_values_over_a_decade():
+    import numpy as np
+
+    assert curves._log_scale(np.array([1e-5, 6e-4]))  # a decayed lr
+    assert not curves._log_scale(np.array([0.0354, 0.0457]))  # a log axis would repeat "4e-02"
+    assert not curves._log_scale(np.array([-1.0, 100.0])) and not curves._log_scale(np.array([]))
+
+
 def test_png_is_redrawn_only_when_the_records_change(tmp_path):
     _log(tmp_path / "log.jsonl", {"event": "train", "step": 1, "epoch": 0, "lr": 1.0, "samples_per_s": 1.0, "loss": 1.0})
     write_curves(tmp_path)
@@ -123,6 +131,20 @@ def test_live_curves_draw_at_val_records_and_keep_their_share_of_the_time(tmp_pa
     live.observe("nonfinite", {"step": 5})
     live.close()
     assert draws == [(5.0, [""]), (16.5, ["classifier_"]), (48.0, [""]), (49.0, None)]
+
+
+def test_a_failed_draw_is_one_warning_and_never_stops_training(tmp_path, monkeypatch, capsys):
+    def broken(stage_dir, prefixes=None, **kw):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(curves, "write_curves", broken)
+    live = LiveCurves(tmp_path, min_interval_s=0.0, max_share=1.0)
+    live.observe("val", {"step": 1})
+    live.observe("val", {"step": 2})
+    live.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"warning: {tmp_path / 'curves.png'}: not drawn (OSError")
+    assert "drpose-pipeline plot" in err[0] and live.failed and live.draws >= 2  # close drew too
 
 
 def test_a_training_stage_writes_curves_during_and_at_the_end(tmp_path):

@@ -70,6 +70,26 @@ def test_polygons_names_file_names_and_category_tables(tmp_path):
     assert [d.category_id for d in ga] == [1] and [d.category_id for d in gb] == [3]
 
 
+def test_a_coco_instances_file_reads_as_detections_of_score_1(tmp_path):
+    """Ground truth (export-coco's instances.json): annotations have no score (1) and crowd regions
+    are left out; a results list without scores is still an error."""
+    m = _masks(2, 2)
+    rles = [coco_results([DetFrame(0, m[k:k + 1], np.array([1]), np.array([1.0]))])[0]["segmentation"]
+            for k in range(2)]
+    gt = {"images": [{"id": 5, "file_name": "000005.png", "height": H, "width": W}],
+          "categories": [{"id": 1, "name": "mug"}, {"id": 2, "name": "can"}],
+          "annotations": [{"id": 1, "image_id": 5, "category_id": 2, "segmentation": rles[0], "iscrowd": 0},
+                          {"id": 2, "image_id": 5, "category_id": 1, "segmentation": rles[1], "iscrowd": 1},
+                          {"id": 3, "image_id": 5, "category_id": 1, "segmentation": rles[1], "score": 0.3}]}
+    (g,) = read_coco_detections(_file(tmp_path, gt, "instances.json"), CATS).by_frame(["000005"])
+    fd = decode_detections(g, (H, W))
+    assert fd.class_ids.tolist() == [1, 3] and fd.scores.tolist() == [1.0, 0.3]  # the crowd region is out
+    np.testing.assert_array_equal(fd.masks, m)
+    results = [{k: v for k, v in a.items() if k != "score"} for a in gt["annotations"][:1]]
+    with pytest.raises(DetectionsError, match=r"res\.json\[0\]: missing 'score'"):
+        read_coco_detections(_file(tmp_path, results, "res.json"), CATS)
+
+
 def _entry(**kw):
     return {"image_id": 1, "category_id": 1, "score": 0.5,
             "segmentation": {"size": [H, W], "counts": [H * W]}, **kw}
@@ -163,3 +183,12 @@ def test_evaluate_reads_a_coco_file_like_the_npz_folder(fixture_run, tmp_path):
     write_coco(tmp_path / "bad.json", bad)
     with pytest.raises(DetectionsError, match=r"bad\.json\[0\]: image_id 99 is not a frame of the split"):
         evaluate_split(est, split, tmp_path / "c", masks=tmp_path / "bad.json", **kw)
+
+
+def test_an_image_id_two_frames_share_is_an_error(tmp_path):
+    # stems 12 and 000012 both read as id 12: an integer image_id cannot say which frame it means
+    coco = read_coco_detections(_file(tmp_path, [_entry(image_id=12)]), CATS)
+    with pytest.raises(DetectionsError, match=r"image_id 12 names several frames \(12, 000012\); give 'file_name'"):
+        coco.by_frame(["12", "000012"], [12, 12])
+    (a, b, c) = coco.by_frame(["12", "000012", "000013"], [None, 12, 13])
+    assert (len(a), len(b), len(c)) == (0, 1, 0)

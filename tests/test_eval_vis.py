@@ -207,6 +207,19 @@ def test_write_failure_vis_draws_the_worst_and_loads_only_their_frames(tmp_path)
         write_failure_vis(E, P, CATS, vis_dir, 0, load)
 
 
+def test_category_names_with_the_same_file_stem_get_their_own_pages(tmp_path):
+    P, E = synthetic_errors()
+    K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
+
+    def load(f, gts):
+        return np.full((120, 160, 3), 60, np.uint8), K, np.zeros((len(gts), 120, 160), bool)
+
+    vis = write_failure_vis(E, P, ["power drill", "power_drill", "mug"], tmp_path / "vis", 1, load)
+    pages = [vis["per_class"][n]["page"] for n in ("power drill", "power_drill")]
+    assert pages == ["worst_power_drill.png", "worst_power_drill_2.png"]
+    assert all((tmp_path / "vis" / p).is_file() for p in pages)
+
+
 # ------------------------------------------------------------------------- the evaluate stage
 @pytest.fixture(scope="module")
 def fixture_run(tmp_path_factory):

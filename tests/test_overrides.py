@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from drpose.utils.config import ConfigError
 from pipelines.cli import app
 from pipelines.config import load_pipeline_config
-from pipelines.overrides import apply_overrides, override_source, parse_override
+from pipelines.overrides import apply_overrides, override_source, parse_data_override, parse_override
 from pipelines.runner import STAGES, run_stages, stage_hashes
 
 cli = CliRunner()
@@ -38,6 +38,13 @@ def test_path_overrides_are_relative_to_the_current_directory(tmp_path):
     assert parse_override("evaluate.masks=gt", cwd=tmp_path).value == "gt"
     assert parse_override("data.categories.2.folder=m", cwd=tmp_path).value == str(tmp_path / "m")
     assert parse_override("data.meshes.shapenet_root=/abs", cwd=tmp_path).value == "/abs"
+
+
+def test_data_overrides_may_leave_out_the_data_prefix(tmp_path):
+    """drpose-data render's overrides: keys into the data section, ``data.`` optional."""
+    assert parse_data_override("render.egl_devices=[0, 1]").key == "data.render.egl_devices"
+    assert parse_data_override("data.frames.train=5").key == "data.frames.train"
+    assert parse_data_override("scene.background=bg", cwd=tmp_path).value == str(tmp_path / "bg")  # a path key
 
 
 @pytest.mark.parametrize("text, words", [

@@ -118,9 +118,37 @@ def test_pyopengl_exception_is_resolved_by_setup_sh_and_documented():
     install = next(i for i, s in enumerate(lines) if re.search(r"pip_ install -e \"\.\[", s))
     upgrade = next(i for i, s in enumerate(lines) if 'install "PyOpenGL>=3.1.7"' in s)
     assert install < upgrade, "setup.sh must upgrade PyOpenGL after installing the package"
-    assert any("pip check" in s and PIN_LINE in s for s in lines[upgrade:]), "setup.sh checks pip check"
+    check = next(i for i, s in enumerate(lines) if "pip check 2>&1 | pip_check_lines" in s)
+    assert upgrade < check, "setup.sh runs pip check after the upgrade"
     readme = (ROOT / "README.md").read_text()  # what pip alone gives and the one exception
     assert "`pip install -e .` alone" in readme and PIN_LINE.split(",")[0] in readme
+
+
+def _pip_check_lines(output: str) -> list[str]:
+    """setup.sh's pip_check_lines (the function, cut out of the script) run on ``output``."""
+    m = re.search(r"^pip_check_lines\(\) \{\n.*?^\}\n", SETUP.read_text(), re.S | re.M)
+    assert m, "setup.sh defines pip_check_lines"
+    r = subprocess.run(["bash", "-c", m.group(0) + "pip_check_lines"], input=output, capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.splitlines()
+
+
+def test_setup_sh_stops_only_on_broken_requirements():
+    pin = PIN_LINE + " pyopengl 3.1.9."
+    assert _pip_check_lines(pin + "\n") == []  # the documented exception
+    assert _pip_check_lines("No broken requirements found.\n") == []
+    # pip >= 24.1 also checks wheel tags and misfires on some multi-platform wheels
+    # (pypa/pip#13709): said, but no reason to fail an install
+    assert _pip_check_lines(f"{pin}\nfoo-bin 1.4.0 is not supported on this platform\n") == [
+        "warning: foo-bin 1.4.0 is not supported on this platform"]
+    # pip's own notes on stderr, e.g. after an interrupted install
+    assert _pip_check_lines("WARNING: Ignoring invalid distribution ~orch (/v/site-packages)\n") == [
+        "warning: WARNING: Ignoring invalid distribution ~orch (/v/site-packages)"]
+    assert _pip_check_lines("trimesh 4.0.0 requires numpy, which is not installed.\n"
+                            "scipy 1.10.0 has requirement numpy<1.27, but you have numpy 2.1.0.\n") == [
+        "error: trimesh 4.0.0 requires numpy, which is not installed.",
+        "error: scipy 1.10.0 has requirement numpy<1.27, but you have numpy 2.1.0."]
 
 
 def test_installed_environment_has_only_the_documented_pip_check_exception():

@@ -78,6 +78,21 @@ def test_find_frames_pairs_by_stem(folder, tmp_path):
     assert [f.stem for f in flat] == ["f2", "f10"] and flat[0].masks[0].name == "f2_mask.png"
 
 
+def test_find_frames_reads_the_export_coco_layout(tmp_path):
+    """images/ stands for color/ (what `drpose-data export-coco --depth` writes); color/ wins when both exist."""
+    for kind in ("images", "depth"):
+        (tmp_path / kind).mkdir()
+        for stem in ("000001", "000000"):
+            Image.fromarray(np.zeros((4, 4), np.uint8)).save(tmp_path / kind / f"{stem}.png")
+    frames = find_frames(tmp_path)
+    assert [(f.stem, f.color[0].parent.name, f.depth[0].parent.name) for f in frames] == [
+        ("000000", "images", "depth"), ("000001", "images", "depth")]
+    (tmp_path / "color").mkdir()
+    Image.fromarray(np.zeros((4, 4), np.uint8)).save(tmp_path / "color" / "000000.png")
+    assert [(f.stem, [p.parent.name for p in f.color]) for f in find_frames(tmp_path)] == [
+        ("000000", ["color"]), ("000001", [])]
+
+
 def test_folder_loads_once_skips_bad_frames_and_writes_evaluate_records(run, folder, tmp_path, monkeypatch):
     from drpose.estimator import PoseEstimator
 
@@ -226,6 +241,9 @@ def test_cli_folder_run_and_its_errors(run, folder, tmp_path):
     _one_error_line(_cli("--run", run, "--input-dir", empty, "--out", tmp_path / "e"),
                     f"error: {empty}: no frames: no file stem has both a colour and a depth file")
     _one_error_line(_cli("--run", run, "--input-dir", d), "--out DIR is required with --input-dir")
+    _one_error_line(_cli("--run", run, "--input-dir", d, "--out", tmp_path / "i", "--intrinsics", "144,144"),
+                    "error: intrinsics '144,144': expected 4 numbers 'fx,fy,cx,cy', got 2")  # once, not per frame
+    assert not (tmp_path / "i").exists()
     bad_cam = tmp_path / "bad.yaml"
     bad_cam.write_text(f"width: {W}\nheight: {H}\nfx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\ncy: 0\n"
                        "depth_scale: 0.001\n")
@@ -261,6 +279,29 @@ def test_cli_folder_run_and_its_errors(run, folder, tmp_path):
         "no valid (> 0) pixel)"]
 
 
+def test_cli_folder_reports_and_skips_corrupt_depth_files(run, folder, tmp_path):
+    d, files = folder
+    bad = tmp_path / "corrupt"
+    for k in ("color", "depth", "masks"):
+        (bad / k).mkdir(parents=True)
+    for stem in ("a", "b", "c"):
+        for k, key in (("color", "color"), ("depth", "depth"), ("masks", "mask")):
+            (bad / k / f"{stem}.png").write_bytes(files[0][key].read_bytes())
+    raw = (bad / "depth" / "b.png").read_bytes()
+    (bad / "depth" / "b.png").write_bytes(raw[: len(raw) // 2])  # truncated mid-stream
+    (bad / "depth" / "c.png").write_bytes(b"not a png at all")
+    r = _cli("--run", run, "--input-dir", bad, "--categories", "can,mug", "--out", tmp_path / "o")
+    assert r.exit_code == 0, r.output
+    assert "predicted 1 of 3 frames (2 failed)" in r.stdout and "frames/s" in r.stdout
+    warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert warnings[0].startswith(f"warning: skipped frame 'b': {bad / 'depth' / 'b.png'}: cannot read depth (")
+    assert warnings[1] == (f"warning: skipped frame 'c': {bad / 'depth' / 'c.png'}: cannot read depth (not an image "
+                           "file PIL can decode)")
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert (s["predicted"], s["failed"], [f["frame"] for f in s["failures"]]) == (1, 2, ["b", "c"])
+    assert [json.loads(x)["frame"] for x in (tmp_path / "o" / "predictions.jsonl").read_text().splitlines()] == ["a"]
+
+
 def test_cli_single_frame_of_another_size_is_an_error_not_a_guess(run, tmp_path):
     depth, inst = synthetic_frame(OBJECTS[0], h=100, w=200, K=K)
     Image.fromarray(np.round(depth * 1000).astype(np.uint16)).save(tmp_path / "d.png")
@@ -273,3 +314,44 @@ def test_cli_single_frame_of_another_size_is_an_error_not_a_guess(run, tmp_path)
              "--intrinsics", "144.4,144.4,99.5,49.5", "--out", tmp_path / "p.json")
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "p.json").read_text())["camera"]["width"] == 200
+
+
+def test_the_docs_python_api_example_runs(run, folder, tmp_path, monkeypatch):
+    """docs/inference.md's Python API block, run as written on a tiny random-weight run (the
+    segmenter stubbed), with the file names it uses."""
+    import re
+    import shutil
+
+    from drpose.estimator import PoseEstimator
+
+    d, files = folder
+    text = (Path(__file__).resolve().parents[1] / "docs" / "inference.md").read_text()
+    code = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "PoseEstimator.from_run" in b][0]
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "small").symlink_to(run)
+    (tmp_path / "realsense.json").write_text(json.dumps(
+        {"width": W, "height": H, "ppx": K[0, 2], "ppy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
+         "model": "distortion.inverse_brown_conrady", "coeffs": [0.02, 0, 0, 0, 0], "depth_scale": 0.001}))
+    shutil.copyfile(files[0]["color"], tmp_path / "color.png")
+    shutil.copyfile(files[0]["depth"], tmp_path / "depth.png")
+    inst = np.asarray(Image.open(files[0]["mask"]))
+    write_coco(tmp_path / "maskrcnn.json", coco_results([DetFrame(0, inst[None] == np.array([1, 2])[:, None, None],
+                                                                  np.array([1, 3]), np.array([0.9, 0.4]))]))
+    for k in ("color", "depth"):
+        (tmp_path / "frames" / k).mkdir(parents=True)
+        for f in files:
+            shutil.copyfile(f[k], tmp_path / "frames" / k / f[k].name)
+    real = PoseEstimator.from_run.__func__
+
+    def with_stub(cls, *a, **kw):
+        est = real(cls, *a, **{**kw, "device": "cpu"})
+        est.segmenter = _StubSegmenter()
+        return est
+
+    monkeypatch.setattr(PoseEstimator, "from_run", classmethod(with_stub))
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(code, "docs/inference.md", "exec"), scope)  # noqa: S102 - the docs' own example
+    assert len(scope["poses"]) == 1 and scope["poses"][0].category == "can"  # min_score 0.5 drops the mug
+    assert scope["summary"]["predicted"] == 2 and scope["summary"]["frames_per_second"] > 0
+    assert (tmp_path / "pred" / "predictions.jsonl").is_file()

@@ -13,7 +13,9 @@ file for ``drpose-pipeline predict --detections`` and ``evaluate.masks``
 * the category: ``category_name``, or ``category_id`` = k, the k-th of the run's categories
   (1-based, as drpose's own ``detections.json``) or, when the file has ``categories``, the
   name that table gives the id. Names the run does not have are an error listing the run's.
-* ``score`` in [0, 1];
+* ``score`` in [0, 1]; in a COCO instances file (an object with ``images`` and ``categories``,
+  e.g. ``drpose-data export-coco``'s ``instances.json``) an annotation without one counts as 1, and
+  crowd regions (``iscrowd`` 1) are left out;
 * ``segmentation``: an RLE (compressed or uncompressed counts, checked as
   :mod:`drpose.eval.coco` checks them) or polygons ``[[x1, y1, x2, y2, ...], ...]``, decoded
   by pycocotools. An RLE whose size differs from the frame's is an error naming both.
@@ -126,14 +128,16 @@ def _segmentation(seg: Any, where: str) -> Any:
 
 
 def _entry(d: Any, where: str, categories: Sequence[str], table: Optional[Mapping[int, str]],
-           images: Optional[Mapping[Hashable, str]]) -> Detection:
+           images: Optional[Mapping[Hashable, str]], default_score: Optional[float] = None) -> Detection:
+    """A checked :class:`Detection`; ``default_score`` is the score of an entry without one
+    (ground-truth annotations: 1; None: ``score`` is required, as in COCO results)."""
     if not isinstance(d, Mapping):
         raise DetectionsError(f"{where}: expected a detection object, got {type(d).__name__}")
     for k in ("score", "segmentation"):
-        if k not in d:
+        if k not in d and not (k == "score" and default_score is not None):
             raise DetectionsError(f"{where}: missing '{k}' (COCO results: image_id, category_id, score, "
                                   "segmentation)")
-    s = d["score"]
+    s = d.get("score", default_score)
     if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s):
         raise DetectionsError(f"{where}: score must be a finite number, got {s!r}")
     if not 0.0 <= s <= 1.0:
@@ -205,13 +209,23 @@ class CocoDetections:
         """
         ids = list(ids) if ids is not None else [None] * len(stems)
         by_stem = {s: i for i, s in enumerate(stems)}
-        by_id = {v: i for i, v in enumerate(ids) if v is not None}
+        by_id: dict[Hashable, int] = {}
+        twins: dict[Hashable, list[str]] = {}  # ids two frames share (stems 12 and 000012)
+        for i, v in enumerate(ids):
+            if v is None:
+                continue
+            if v in by_id:
+                twins.setdefault(v, [stems[by_id[v]]]).append(stems[i])
+            by_id[v] = i
         out: list[list[Detection]] = [[] for _ in stems]
         for d in self.detections:
             if d.file_stem is not None:
                 i = by_stem.get(d.file_stem)
                 what = f"file_name {d.file_stem!r}"
             elif isinstance(d.image_id, int):
+                if d.image_id in twins:
+                    raise DetectionsError(f"{d.where}: image_id {d.image_id} names several frames "
+                                          f"({', '.join(twins[d.image_id])}); give 'file_name' instead")
                 i, what = by_id.get(d.image_id), f"image_id {d.image_id}"
             elif isinstance(d.image_id, str):
                 i, what = by_stem.get(image_stem(d.image_id)), f"image_id {d.image_id!r}"
@@ -237,11 +251,16 @@ def read_coco_detections(path: str | Path, categories: Sequence[str]) -> CocoDet
 
         raise DetectionsError(f"{src}: cannot read detections: {oserror_words(e)}") from None
     table = images = None
+    # a COCO instances (ground-truth) file, e.g. `drpose-data export-coco`'s: its annotations have no
+    # score (each counts as 1) and its crowd regions (iscrowd 1) are not object instances
+    gt_file = isinstance(obj, Mapping) and "images" in obj and "categories" in obj
     if isinstance(obj, Mapping):
         obj, table, images = _tables(obj, src)
     if not isinstance(obj, list):
         raise DetectionsError(f"{src}: expected a list of COCO detections, got {type(obj).__name__}")
-    return CocoDetections(src, [_entry(d, f"{src}[{i}]", categories, table, images) for i, d in enumerate(obj)])
+    keep = [(i, d) for i, d in enumerate(obj) if not (gt_file and isinstance(d, Mapping) and d.get("iscrowd"))]
+    return CocoDetections(src, [_entry(d, f"{src}[{i}]", categories, table, images, 1.0 if gt_file else None)
+                                for i, d in keep])
 
 
 def decode_detections(dets: Sequence[Detection], shape: tuple[int, int], frame: str = "the frame",

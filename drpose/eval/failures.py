@@ -287,6 +287,8 @@ def write_failure_vis(errors: InstanceErrors, preds: PredictionSet, categories: 
         page = None
         if len(drawn):
             page = f"worst_{_file_stem(name)}.png"
+            if page in written:  # two names with the same file stem ("power drill", "power_drill")
+                page = f"worst_{_file_stem(name)}_{k}.png"
             sym = ("y-axis angle" if E.symmetric[ok].all() else "y-axis angle where symmetric"
                    if E.symmetric[ok].any() else "full rotation")
             head = [f"{name}: the {len(drawn)} worst of {len(ok)} predicted instances by rotation error ({sym}); "

@@ -68,6 +68,11 @@ def _logger(ctx: StageContext, rank: int, split: str):
     return lambda msg: print(f"[data] rank {rank} {split}: {msg}", file=sys.stderr)
 
 
+def _check_complete(complete: bool, out, shards_total: int) -> None:
+    if not complete:
+        raise StageError(f"{out}: rendering finished but the split is incomplete ({shards_total} shards expected)")
+
+
 def run(ctx: StageContext, *, workers: int = 1, progress: bool = True) -> dict[str, Any]:
     """Render (or resume) each split with frames > 0; returns per-split counts and seconds (rank 0)."""
     cfg = ctx.cfg.data
@@ -96,16 +101,25 @@ def run(ctx: StageContext, *, workers: int = 1, progress: bool = True) -> dict[s
                 raise error
             if failed:
                 raise StageError(f"{out}: rendering failed on {failed} other rank(s), which print their own error")
+            complete, error = False, None
+            if ctx.is_main:  # the merge: check every shard, write dataset.json
+                try:
+                    complete = write_split_index(cfg, out, split, models=res.models, skipped=res.skipped_meshes,
+                                                 log=log)["complete"]
+                    _check_complete(complete, out, res.shards_total)
+                except Exception as e:  # the other ranks wait below, not in the next split's sum
+                    error = e
+            (failed,) = _sum_over_ranks([int(error is not None)], dist, ctx.device)
+            if error is not None:
+                raise error
+            if failed:
+                raise StageError(f"{out}: rank 0 could not write dataset.json (it prints the error)")
             if not ctx.is_main:
                 continue
-            complete = write_split_index(cfg, out, split, models=res.models, skipped=res.skipped_meshes,
-                                         log=log)["complete"]
         else:
             complete = res.complete
         seconds = time.perf_counter() - t0
-        if not complete:
-            raise StageError(f"{out}: rendering finished but the split is incomplete "
-                             f"({res.shards_total} shards expected)")
+        _check_complete(complete, out, res.shards_total)
         counts = split_counts(out)
         counts.update(seconds=round(seconds, 3), shards_written=written,
                       shards_resumed=resumed, skipped_meshes=len(res.skipped_meshes))
