@@ -45,6 +45,8 @@ segment:
     train: {steps: 800, batch_size: 64, lr: 1.0e-3, checkpoint_every: 100, val_every: 200, log_every: 50,
             num_workers: 0}
     cache_mb: 1024
+    # a background class for distractors and table blobs: +1.8 mask AP in a one-seed probe (docs/status.md)
+    background: true
 
 completion:
   points: 1024

@@ -40,8 +40,7 @@ import numpy as np
 import yaml
 from pydantic import ConfigDict, Field, ValidationError
 
-from drpose.utils.config import StrictModel, validation_problems
-from drpose.utils.errors import not_text_reason, oserror_words
+from drpose.utils.config import StrictModel, read_text_file, validation_problems
 
 __all__ = ["Camera", "CameraError", "Distortion", "DISTORTION_MODELS", "read_camera", "parse_camera",
            "camera_from_matrix", "undistort_pixels", "backproject_pixels"]
@@ -294,15 +293,7 @@ def read_camera(path: str | Path) -> Camera:
     """Read a camera file (``.json``: JSON; anything else: YAML via ``yaml.safe_load``)."""
     path = Path(path)
     src = str(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise CameraError(f"{src}: cannot read camera file: {oserror_words(e)}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = raw.count(b"\n", 0, e.start) + 1
-        raise CameraError(f"{src}: {not_text_reason(e, line)}") from None
+    text = read_text_file(path, "camera file", CameraError)
     try:
         if path.suffix.lower() == ".json":
             obj = json.loads(text)

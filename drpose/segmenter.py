@@ -29,12 +29,32 @@ from drpose.models import MODEL_REGISTRY
 from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
 from drpose.models.segmentation import CropClassifier, Detections, SegmentationNet, detect, frame_height, instance_crops
 
-__all__ = ["Segmenter", "SegmenterInputError", "SEGMENTATION_KIND", "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
+__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "SEGMENTATION_KIND", "CLASSIFIER_KIND",
+           "CLASSIFIER_FILE"]
 
 SEGMENTATION_KIND = "segmentation"
 CLASSIFIER_KIND = "crop_classifier"
 CLASSIFIER_FILE = "classifier.pt"  # beside the segmentation net's model.pt
 _ASPECT_TOLERANCE = 0.02  # relative difference of W/H tolerated as "the same aspect ratio"
+
+
+def name_instances(prob: np.ndarray, background: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Classes from the instance classifier's softmax ``prob`` (K, C) or, with ``background``,
+    (K, C+1) (the last column = background).
+
+    Returns label (K,) int64 0-based = argmax over the C categories; named (K,) bool, False
+    where background is the likeliest column (the instance is dropped); p (K,) float64 = the
+    label's softmax probability, unrenormalised: with a background class it equals
+    P(label | object) x (1 - p_background), so a doubtful object ranks below a sure one.
+    """
+    prob = np.asarray(prob, dtype=np.float64)
+    if prob.ndim != 2 or prob.shape[1] < 1 + int(background):
+        raise ValueError(f"prob must have shape (K, C{' + 1' if background else ''}), got {prob.shape}")
+    cats = prob[:, :-1] if background else prob
+    label = cats.argmax(axis=1).astype(np.int64)
+    p = cats[np.arange(len(label)), label]
+    named = prob.argmax(axis=1) < cats.shape[1] if background else np.ones(len(label), bool)
+    return label, named, p
 
 
 class SegmenterInputError(ValueError):
@@ -141,9 +161,12 @@ class Segmenter:
 
         color (H, W, 3) uint8 and depth (H, W) float metres are the frame at the resolution of
         ``det.masks``. Each mask's crop (:func:`instance_crops`, with the classifier's crop size,
-        margin and channels) is classified; class = argmax, score = the detection's score x the
-        classifier's probability of that class (both must hold: a well-separated instance and a
-        confident name). Detections under ``score_threshold`` are dropped, the rest sorted by
+        margin and channels) is classified (:func:`name_instances`); class = argmax over the
+        categories, score = the detection's score x the classifier's probability of that class
+        (both must hold: a well-separated instance and a confident name). A classifier with a
+        background class drops the instances it finds likeliest background; for the others the
+        probability is the plain softmax one, i.e. P(class | object) x (1 - p_background).
+        Detections under ``score_threshold`` are dropped, the rest sorted by
         score (masks stay disjoint: none is changed). Without a classifier ``det`` is returned.
         """
         if self.classifier is None or len(det) == 0:
@@ -166,9 +189,9 @@ class Segmenter:
                 prob = self.classifier(crops.to(device)).float().softmax(dim=1).cpu().double().numpy()
         finally:
             self.classifier.train(was)
-        label = prob.argmax(axis=1)
-        scores = det.scores * prob[np.arange(len(label)), label]
-        keep = np.flatnonzero(scores >= score_threshold)
+        label, named, p = name_instances(prob, c.background)
+        scores = det.scores * p
+        keep = np.flatnonzero(named & (scores >= score_threshold))
         keep = keep[np.argsort(-scores[keep], kind="stable")]
         return Detections(masks=det.masks[keep], class_ids=(label[keep] + 1).astype(np.int64),
                           scores=scores[keep].astype(np.float64))

@@ -181,6 +181,12 @@ class SegmentClassifier(StrictModel):
     # memory (MB, per process) for the decoded crop windows: with train.num_workers 0 an epoch
     # after the first reads no shard (~4x faster on 2 cores); changes no value
     cache_mb: int = Field(0, ge=0)
+    # a background class (logit C): distractors and table blobs, `background_fraction` of the
+    # training and val samples, `blob_share` of those blobs; the segmenter drops instances it
+    # finds likeliest background (docs/networks.md, "Instance classifier")
+    background: bool = False
+    background_fraction: float = Field(0.2, ge=0.0, lt=1.0)
+    blob_share: float = Field(0.5, ge=0.0, le=1.0)
 
 
 class SegmentStage(_TrainStage):

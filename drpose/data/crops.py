@@ -15,6 +15,12 @@ depth units and mask, about 0.2 MB for an object of 130 pixels) stay in memory: 
 epoch a sample costs its augmentation and resampling (~2 ms) instead of decompressing a
 640x480 frame (~10 ms). The height channel's table plane is fitted once per frame on every
 4th pixel (:func:`frame_plane`) and kept (3 numbers a frame, whatever ``cache_mb``).
+
+With ``background`` the dataset also yields samples of the classifier's background class
+(label C, the last): crops of distractor instances (shard category 0, their shard masks,
+augmented as the objects) and table blobs (:func:`ellipse_mask` around a random non-object
+pixel of a random frame, object pixels cut out), the false proposals a bottom-up segmenter
+makes on clutter and table.
 """
 from __future__ import annotations
 
@@ -37,7 +43,7 @@ from .segmentation import ColorJitter, checked_augmentation, jitter_color
 from .shards import (ShardFormatError, ShardInfo, _LazyShards, _read, category_labels, check_run_categories,
                      checked_categories, read_dataset)
 
-__all__ = ["InstanceCropDataset", "coarsen_mask"]
+__all__ = ["InstanceCropDataset", "coarsen_mask", "ellipse_mask", "background_count"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,13 +74,32 @@ def coarsen_mask(mask: Tensor, radius: int, threshold: float) -> Tensor:
     return (mean > threshold).float()
 
 
+def ellipse_mask(shape: tuple[int, int], center: tuple[float, float], axes: tuple[float, float],
+                 angle: float) -> np.ndarray:
+    """(H, W) bool: pixels (centres at integers) inside the ellipse of semi-axes ``axes`` (along,
+    across; pixels) rotated by ``angle`` (radians) around ``center`` (row, column). The centre
+    pixel is always inside for axes >= 0.5."""
+    H, W = shape
+    y = np.arange(H, dtype=np.float64)[:, None] - center[0]
+    x = np.arange(W, dtype=np.float64)[None, :] - center[1]
+    c, s = math.cos(angle), math.sin(angle)
+    u, v = c * x + s * y, -s * x + c * y
+    return (u / max(axes[0], 0.5)) ** 2 + (v / max(axes[1], 0.5)) ** 2 <= 1.0
+
+
+def background_count(objects: int, fraction: float) -> int:
+    """Background samples beside ``objects`` object samples so that they are ``fraction`` of all
+    (0 <= fraction < 1): round(objects x fraction / (1 - fraction))."""
+    return int(round(objects * fraction / (1.0 - fraction)))
+
+
 class InstanceCropDataset(Dataset):
     """One sample per instance of ``categories`` with at least ``min_pixels`` visible pixels.
 
     Args:
         roots: dataset directories (each with dataset.json); samples are concatenated in order.
         categories: the run's category names; name j is label j. Instances of other categories
-            and distractors are left out.
+            are left out, and so are distractors unless ``background``.
         crop_size, margin: S and the box margin of :func:`instance_crops`.
         augment: per sample, in this order of draws: box jitter (centre shift uniform in
             +-``box_shift`` of the side, side x a log-uniform factor in ``box_scale``),
@@ -89,6 +114,16 @@ class InstanceCropDataset(Dataset):
         cache_mb: memory for decoded windows (per process; samples beyond it are read each
             time). Caching changes no value; it pays with ``num_workers`` 0 (workers are
             restarted every epoch and lose theirs).
+        background: add background samples (label C = len(categories)) after the object
+            samples, ``background_fraction`` of all samples (:func:`background_count`).
+            Background sample i draws, from its ``default_rng([seed, epoch, i])``: a table blob
+            with probability ``blob_share`` (always, when the split has no distractor),
+            otherwise a uniformly drawn distractor instance (with at least ``min_pixels``),
+            cropped and augmented exactly as an object sample. A blob: a uniformly drawn frame,
+            a uniformly drawn pixel of it that is no run-category object, an ellipse there
+            (long semi-axis log-uniform in ``blob_size`` / 2 full-resolution pixels, the other
+            0.3..1 of it, any angle) minus the object pixels, redrawn up to 3 times while under
+            ``min_pixels``; augmented by the flip and colour jitter only.
 
     Sample: crop (Cin, S, S) float32 (channels as :func:`instance_crops`), label () int64 0-based.
     """
@@ -113,6 +148,10 @@ class InstanceCropDataset(Dataset):
         noise_prob: float = 0.0,
         mask_jitter: float = 0.5,
         cache_mb: float = 0.0,
+        background: bool = False,
+        background_fraction: float = 0.2,
+        blob_share: float = 0.5,
+        blob_size: tuple[float, float] = (24.0, 160.0),
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -134,7 +173,11 @@ class InstanceCropDataset(Dataset):
             raise ValueError(f"box_scale must be (lo, hi) with 0 < lo <= hi, got {box_scale!r}")
         if not cache_mb >= 0:
             raise ValueError(f"cache_mb must be >= 0, got {cache_mb}")
-        for name, p in (("noise_prob", noise_prob), ("mask_jitter", mask_jitter)):
+        if not 0.0 <= background_fraction < 1.0:
+            raise ValueError(f"background_fraction must be in [0, 1), got {background_fraction}")
+        if not 1.0 <= blob_size[0] <= blob_size[1] < math.inf:
+            raise ValueError(f"blob_size must be (lo, hi) pixels with 1 <= lo <= hi, got {blob_size!r}")
+        for name, p in (("noise_prob", noise_prob), ("mask_jitter", mask_jitter), ("blob_share", blob_share)):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {p}")
         noise, color_jitter = checked_augmentation(noise, color_jitter)
@@ -145,12 +188,17 @@ class InstanceCropDataset(Dataset):
         self.box_shift, self.box_scale = float(box_shift), (float(box_scale[0]), float(box_scale[1]))
         self.color_jitter, self.noise, self.noise_prob = color_jitter, noise, float(noise_prob)
         self.mask_jitter = float(mask_jitter)
+        self.background, self.background_fraction = bool(background), float(background_fraction)
+        self.blob_share, self.blob_size = float(blob_share), (float(blob_size[0]), float(blob_size[1]))
 
         self.roots = [Path(r) for r in roots]
         indices = [read_dataset(r) for r in self.roots]
         self.categories: list[str] = check_run_categories(categories, indices, self.roots)
         self.shards: list[ShardInfo] = []
         cols: dict[str, list[np.ndarray]] = {k: [] for k in ("shard", "frame", "k", "label")}
+        dist: dict[str, list[np.ndarray]] = {k: [] for k in ("shard", "frame", "k", "label")}
+        # per frame with instances: (shard, frame, instance values of run-category objects)
+        self._frames: list[tuple[int, int, np.ndarray]] = []
         skipped = np.zeros(len(self.categories), np.int64)
         for idx, tables in indices:
             lut = category_labels(idx, self.categories)  # -1: not a run category
@@ -166,7 +214,22 @@ class InstanceCropDataset(Dataset):
                 cols["frame"].append(tab["frame"][keep].astype(np.int32))
                 cols["k"].append(tab["index"][keep].astype(np.int32))
                 cols["label"].append(label[keep].astype(np.int64))
-        self._index = {k: np.concatenate(v) for k, v in cols.items()}
+                if self.background:
+                    cat = tab["category"].astype(np.int64)
+                    dk = np.flatnonzero((cat == 0) & (tab["visible_pixels"] >= self.min_pixels))
+                    dist["shard"].append(np.full(dk.size, si, np.int32))
+                    dist["frame"].append(tab["frame"][dk].astype(np.int32))
+                    dist["k"].append(tab["index"][dk].astype(np.int32))
+                    dist["label"].append(np.full(dk.size, len(self.categories), np.int64))
+                    for fr in np.unique(tab["frame"]):
+                        at = tab["frame"] == fr
+                        self._frames.append((si, int(fr), tab["index"][at & ours].astype(np.int64)))
+        # rows: the object instances (the first samples), then the distractors (background only)
+        self._index = {k: np.concatenate(v + dist[k]) for k, v in cols.items()}
+        self.num_objects = sum(a.size for a in cols["label"])
+        self.num_distractors = sum(a.size for a in dist["label"])
+        self.num_background = (background_count(self.num_objects, self.background_fraction)
+                               if self.background and self._frames else 0)
         self.skipped: dict[str, int] = {c: int(n) for c, n in zip(self.categories, skipped)}
         self._files = _LazyShards([s.path for s in self.shards])
         self.cache_bytes = int(cache_mb * 2**20)
@@ -176,7 +239,7 @@ class InstanceCropDataset(Dataset):
 
     # -- bookkeeping
     def __len__(self) -> int:
-        return int(self._index["shard"].shape[0])
+        return self.num_objects + self.num_background
 
     def set_epoch(self, epoch: int) -> None:
         """Select the random stream of ``epoch`` (augmentation)."""
@@ -187,19 +250,41 @@ class InstanceCropDataset(Dataset):
 
     @property
     def labels(self) -> np.ndarray:
-        """(len,) int64 0-based category of every sample."""
-        return self._index["label"].copy()
+        """(len,) int64 0-based category of every sample (C = len(categories) for background)."""
+        bg = np.full(self.num_background, len(self.categories), np.int64)
+        return np.concatenate([self._index["label"][:self.num_objects], bg])
 
     def category_counts(self) -> dict[str, int]:
-        """Samples per category."""
-        counts = np.bincount(self._index["label"], minlength=len(self.categories))
-        return {c: int(n) for c, n in zip(self.categories, counts)}
+        """Samples per category (and ``background`` with ``background``)."""
+        counts = np.bincount(self._index["label"][:self.num_objects], minlength=len(self.categories))
+        out = {c: int(n) for c, n in zip(self.categories, counts)}
+        return {**out, "background": self.num_background} if self.background else out
 
     def describe(self, i: int) -> dict[str, Any]:
-        """Where sample ``i`` comes from: shard path, frame in shard, instance value k, category."""
+        """Where sample ``i`` comes from (at the current epoch): shard path, frame in shard,
+        instance value k (None for a table blob), category ('background' for label C)."""
         i = self._check_index(i)
-        return {"shard": str(self.shards[self._index["shard"][i]].path), "frame": int(self._index["frame"][i]),
-                "instance": int(self._index["k"][i]), "category": self.categories[int(self._index["label"][i])]}
+        kind, row = self._source(i, self._rng(i))
+        if kind == "blob":
+            si, fr, _ = self._frames[row]
+            return {"shard": str(self.shards[si].path), "frame": fr, "instance": None, "category": "background",
+                    "kind": "blob"}
+        label = int(self._index["label"][row])
+        return {"shard": str(self.shards[self._index["shard"][row]].path), "frame": int(self._index["frame"][row]),
+                "instance": int(self._index["k"][row]),
+                "category": self.categories[label] if label < len(self.categories) else "background", "kind": kind}
+
+    def _rng(self, i: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch, i])
+
+    def _source(self, i: int, rng: np.random.Generator) -> tuple[str, int]:
+        """What sample ``i`` shows: ('object', row), ('distractor', row) or ('blob', frame number
+        into ``_frames``); a background sample's first draws from ``rng`` decide it."""
+        if i < self.num_objects:
+            return "object", i
+        if self.num_distractors == 0 or rng.random() < self.blob_share:
+            return "blob", int(rng.integers(len(self._frames)))
+        return "distractor", self.num_objects + int(rng.integers(self.num_distractors))
 
     def _check_index(self, i: int) -> int:
         n = len(self)
@@ -254,8 +339,61 @@ class InstanceCropDataset(Dataset):
     # -- loading
     def __getitem__(self, i: int) -> dict[str, Tensor]:
         i = self._check_index(i)
+        rng = self._rng(i)
+        kind, row = self._source(i, rng)
+        crop = self._blob(row, rng) if kind == "blob" else self._instance(row, rng)
+        label = int(self._index["label"][row]) if kind == "object" else len(self.categories)
+        return {"crop": crop.contiguous(), "label": torch.tensor(label, dtype=torch.int64)}
+
+    def _blob(self, f: int, rng: np.random.Generator) -> Tensor:
+        """The (Cin, S, S) crop of a table blob in frame ``self._frames[f]`` (class docstring)."""
+        si, fr, objects = self._frames[f]
+        info, fh = self.shards[si], self._files.get(si)
+        inst = _read(fh, info.path, "mask", fr, fr)
+        free = ~np.isin(inst, objects)  # (H, W) no run-category object
+        cand = np.flatnonzero(free)
+        if cand.size == 0:
+            raise ShardFormatError(f"{info.path}: frame {fr} has no pixel outside its objects for a background blob")
+        H, W = inst.shape
+        lo, hi = self.blob_size
+        for _ in range(4):
+            cy, cx = divmod(int(cand[rng.integers(cand.size)]), W)
+            a = math.exp(rng.uniform(math.log(lo), math.log(hi))) / 2.0
+            b, angle = a * rng.uniform(0.3, 1.0), rng.uniform(0.0, math.pi)
+            r = int(math.ceil(max(a, 0.5))) + 1  # the ellipse lies in rows/columns centre +- r
+            ya, yb, xa, xb = max(cy - r, 0), min(cy + r + 1, H), max(cx - r, 0), min(cx + r + 1, W)
+            local = ellipse_mask((yb - ya, xb - xa), (cy - ya, cx - xa), (a, b), angle) & free[ya:yb, xa:xb]
+            if local.sum() >= self.min_pixels:
+                break
+        mask = np.zeros((H, W), bool)
+        mask[ya:yb, xa:xb] = local
+        # read only the crop box's part of the frame (the rest of the box is outside it: padded alike)
+        rows, cols = np.flatnonzero(local.any(1)) + ya, np.flatnonzero(local.any(0)) + xa
+        ext = torch.tensor([[rows[0], rows[-1], cols[0], cols[-1]]])
+        y0, x0, side = boxes_from_extents(ext, self.margin)[0].tolist()
+        ya, yb, xa, xb = max(y0, 0), min(y0 + side, H), max(x0, 0), min(x0 + side, W)
+        sel = (fr, slice(ya, yb), slice(xa, xb))
+        color = torch.from_numpy(_read(fh, info.path, "color", sel, fr)).permute(2, 0, 1).float().div_(255.0)
+        depth = _read(fh, info.path, "depth", sel, fr).astype(np.float32) * np.float32(info.depth_unit)
+        depth_t, mask = torch.from_numpy(depth), mask[ya:yb, xa:xb]
+        flip = False
+        if self.augment:
+            flip = bool(rng.random() < 0.5)
+            if self.color_jitter is not None:
+                color = jitter_color(color, *self.color_jitter.draw(rng))
+        height = None
+        if self.use_height:
+            if (si, fr) not in self._planes:
+                full = _read(fh, info.path, "depth", fr, fr).astype(np.float32) * np.float32(info.depth_unit)
+                self._planes[(si, fr)] = frame_plane(torch.from_numpy(full))
+            height = plane_height(depth_t, *self._planes[(si, fr)], origin=(ya, xa))
+        crop = instance_crops(color, depth_t, torch.from_numpy(mask)[None], self.crop_size, margin=self.margin,
+                              height=height, depth_scale=self.depth_scale, height_scale=self.height_scale)[0]
+        return crop.flip(-1) if flip else crop
+
+    def _instance(self, i: int, rng: np.random.Generator) -> Tensor:
+        """The (Cin, S, S) crop of instance row ``i`` (an object or a distractor), augmented."""
         w = self._window(i)
-        rng = np.random.default_rng([self.seed, self.epoch, i])
         jitter, flip, coarse = None, False, None
         (ya, yb), (xa, xb) = (0, w.mask.shape[0]), (0, w.mask.shape[1])
         if self.augment:
@@ -291,4 +429,4 @@ class InstanceCropDataset(Dataset):
             crop[4] = coarsen_mask(crop[4], *coarse)
         if flip:
             crop = crop.flip(-1)
-        return {"crop": crop.contiguous(), "label": torch.tensor(int(self._index["label"][i]), dtype=torch.int64)}
+        return crop

@@ -34,18 +34,24 @@ def _yaml_problem(e: yaml.YAMLError) -> str:
     return f"{what} (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else what
 
 
+def read_text_file(path: str | Path, what: str, error: type[Exception]) -> str:
+    """The UTF-8 text of a small input file; ``error("<path>: <reason>")`` when it cannot be
+    read or is not text (``what`` names the file's role: "config", "camera file")."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise error(f"{path}: cannot read {what}: {oserror_words(e)}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise error(f"{path}: {not_text_reason(e, line)}") from None
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML mapping with ``yaml.safe_load``; errors name the file (one line each)."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read config: {oserror_words(e)}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = raw.count(b"\n", 0, e.start) + 1
-        raise ConfigError(f"{path}: {not_text_reason(e, line)}") from None
+    text = read_text_file(path, "config", ConfigError)
     if "\x00" in text:
         raise ConfigError(f"{path}: not a text file (it contains NUL bytes)")
     try:

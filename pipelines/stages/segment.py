@@ -82,11 +82,11 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> Segmentatio
 
 def classifier_config(cfg: PipelineConfig, source: str = "<config>") -> CropClassifierConfig:
     """The instance classifier's config: its preset and overrides, with the run's categories
-    and ``segment.classifier``'s crop size and margin."""
+    and ``segment.classifier``'s crop size, margin and background class."""
     sec = cfg.segment.classifier
     return model_config(CropClassifierConfig, sec.model, "segment.classifier.model",
                         {"num_categories": len(category_names(cfg)), "crop_size": sec.crop_size,
-                         "margin": sec.margin}, source)
+                         "margin": sec.margin, "background": sec.background}, source)
 
 
 def segmenter_spec(cfg: PipelineConfig) -> SegmenterSpec:
@@ -122,14 +122,17 @@ def _dataset(ctx: StageContext, split: str, train: bool) -> SegmentationDataset:
 
 def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClassifierConfig) -> InstanceCropDataset:
     """Ground-truth instance crops of a split; augmented (box, flip, colour, mask jitter, the data
-    config's depth noise with ``segment.noise_prob``) in training when ``segment.augment``."""
+    config's depth noise with ``segment.noise_prob``) in training when ``segment.augment``; with
+    the classifier's background class also distractor and table-blob crops."""
     cfg, sec = ctx.cfg, ctx.cfg.segment
+    csec = sec.classifier
     return InstanceCropDataset([data_dir(ctx, split)], category_names(cfg), crop_size=net_cfg.crop_size,
                                margin=net_cfg.margin, augment=train and sec.augment, seed=cfg.seed,
                                min_pixels=sec.classifier.min_pixels, use_height=net_cfg.use_height,
                                depth_scale=net_cfg.depth_scale, height_scale=net_cfg.height_scale,
                                noise=_noise(cfg), noise_prob=sec.noise_prob,
-                               cache_mb=sec.classifier.cache_mb if train else 0)
+                               cache_mb=csec.cache_mb if train else 0, background=net_cfg.background,
+                               background_fraction=csec.background_fraction, blob_share=csec.blob_share)
 
 
 def classifier_terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -146,8 +149,11 @@ def _classifier_loss(net: nn.Module, batch: dict[str, Tensor]) -> tuple[Tensor, 
 
 def classifier_report(model: nn.Module, val: Validation, names: list[str]) -> dict[str, Any]:
     """Accuracy of ``model`` on ``val``'s crops, overall and per category (instances of that
-    category named right), and the confusion matrix (rows: true, columns: predicted)."""
+    category named right), and the confusion matrix (rows: true, columns: predicted); with the
+    classifier's background class, ``background`` is the last row and column."""
     dev = next(model.parameters()).device
+    if unwrap_model(model).config.background:
+        names = [*names, "background"]
     confusion = np.zeros((len(names), len(names)), np.int64)
     was = model.training
     model.eval()

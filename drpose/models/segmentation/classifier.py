@@ -49,6 +49,8 @@ class CropClassifierConfig(PresetConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = CLASSIFIER_PRESETS
 
     num_categories: int = Field(6, ge=1, description="C categories; logits (B, C), class k = category k+1")
+    background: bool = Field(False, description="one more logit (the last, index C) for 'no object of the run': "
+                                                "a distractor or a false proposal; logits (B, C+1)")
     crop_size: int = Field(64, ge=8, description="S: crops are S x S")
     margin: float = Field(0.15, ge=0.0, le=2.0, description="box side = longer bbox side x (1 + 2 margin)")
     use_height: bool = Field(True, description="add the height above the frame's dominant plane")
@@ -72,13 +74,19 @@ class CropClassifierConfig(PresetConfig):
         return self
 
     @property
+    def num_outputs(self) -> int:
+        """Logits per crop: C, + 1 (background, the last) with ``background``."""
+        return self.num_categories + int(self.background)
+
+    @property
     def in_channels(self) -> int:
         """RGB, relative depth, mask (5) + height (6) with ``use_height``."""
         return 5 + int(self.use_height)
 
 
 class CropClassifier(nn.Module):
-    """forward(crops (B, Cin, S, S) from :func:`instance_crops`) -> logits (B, C).
+    """forward(crops (B, Cin, S, S) from :func:`instance_crops`) -> logits (B, C), or (B, C+1)
+    with ``config.background`` (the last logit = background).
 
     Stem 3x3 conv (stride 1) -> residual basic-block stages (the first block of each strides 2)
     -> global average pooling -> dropout -> linear. Any S >= 1 works (the pooling is global);
@@ -98,7 +106,7 @@ class CropClassifier(nn.Module):
             cin = width
         self.stages = nn.Sequential(*stages)
         self.dropout = nn.Dropout(c.dropout)
-        self.fc = nn.Linear(cin, c.num_categories)
+        self.fc = nn.Linear(cin, c.num_outputs)
 
     def forward(self, crops: Tensor) -> Tensor:
         c = self.config
