@@ -55,20 +55,15 @@ def registration_errors(run_dir: Path, split: str, batch: int) -> dict[str, dict
     from pipelines.runner import JsonlLogger
     from pipelines.config import load_pipeline_config
     from pipelines.runner import StageContext
-    from pipelines.stages import MIN_POINTS, category_names, freeze, instance_dataset, load_priors
-    from pipelines.stages.deformation import InstancePoints, load_completion
-    from pipelines.stages.registration import Upstream, network_config
+    from pipelines.stages import MIN_POINTS, category_names, freeze, instance_dataset
+    from pipelines.stages.registration import frozen_upstream, network_config
 
     cfg = load_pipeline_config(run_dir / "config.yaml")
     dev = torch.device("cpu")
     names = category_names(cfg)
     ctx = StageContext("registration", run_dir, run_dir / "registration", cfg, dev,
                        JsonlLogger(run_dir / "registration" / "log.jsonl", enabled=False), {s: run_dir / s for s in ("data", "prior", "completion", "deformation")})
-    completion, _ = load_completion(run_dir / "completion", dev)
-    deform, dckpt = build_from_checkpoint(run_dir / "deformation" / "model.pt", MODEL_REGISTRY, dev, kind="deformation")
-    comp_cats = list(dckpt["extra"].get("completion_categories", []))
-    feed = InstancePoints(completion, [names.index(c) for c in comp_cats if c in names])
-    upstream = Upstream(feed, freeze(deform), load_priors(run_dir / "prior" / "priors.pt", names, dev))
+    upstream = frozen_upstream(ctx.inputs, names, dev)
     net, _ = build_from_checkpoint(run_dir / "registration" / "model.pt", MODEL_REGISTRY, dev, kind="registration")
     net = freeze(net)
     net_cfg = network_config(cfg)

@@ -27,7 +27,7 @@ import numpy as np
 from drpose.eval.errors import pose_errors, rotation_part
 from drpose.eval.iou import pair_ious
 from drpose.eval.predictions import PredictionSet
-from drpose.eval.protocol import EvalSettings
+from drpose.eval.protocol import EvalSettings, gt_symmetric
 from drpose.utils.io import atomic_path, write_json_atomic
 
 __all__ = ["InstanceErrors", "gt_symmetric", "instance_errors", "worst_instances", "instance_tile",
@@ -37,19 +37,6 @@ NOT_DETECTED = "not detected"
 GT_COLOR, PRED_COLOR, MASK_COLOR = (0, 230, 0), (255, 40, 40), (255, 220, 0)
 TILE = 256  # pixels per overlay tile (square)
 COLS = 4  # tiles per row of a category page
-
-
-def gt_symmetric(class_ids: np.ndarray, handle_visible: np.ndarray, settings: EvalSettings) -> np.ndarray:
-    """The protocol's y-symmetry of each GT (drpose.eval.protocol): its category is in
-    ``settings.symmetric``, or in ``settings.handle_symmetric`` with the handle hidden.
-
-    class_ids: (N,) 1-based; handle_visible: (N,) bool. Returns (N,) bool.
-    """
-    cats = settings.categories
-    sym = np.array([c in settings.symmetric for c in cats], bool)
-    hsym = np.array([c in settings.handle_symmetric for c in cats], bool)
-    c = np.asarray(class_ids, np.int64) - 1
-    return sym[c] | (hsym[c] & ~np.asarray(handle_visible, bool))
 
 
 @dataclass

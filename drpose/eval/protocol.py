@@ -233,6 +233,19 @@ def _pose_threshold_pairs(full: bool) -> np.ndarray:
     return mask
 
 
+def gt_symmetric(class_ids: np.ndarray, handle_visible: np.ndarray, settings: EvalSettings) -> np.ndarray:
+    """The protocol's y-symmetry of each GT (module docstring): its category is in
+    ``settings.symmetric``, or in ``settings.handle_symmetric`` with the handle hidden.
+
+    class_ids: (N,) 1-based; handle_visible: (N,) bool. Returns (N,) bool.
+    """
+    cats = settings.categories
+    sym = np.array([c in settings.symmetric for c in cats], bool)
+    hsym = np.array([c in settings.handle_symmetric for c in cats], bool)
+    c = np.asarray(class_ids, np.int64) - 1
+    return sym[c] | (hsym[c] & ~np.asarray(handle_visible, bool))
+
+
 def compute_metrics(predictions: PredictionSet, categories: Sequence[str] | None = None,
                     symmetric: Sequence[str] | None = None, handle_symmetric: Sequence[str] | None = None,
                     iou_conventions: Sequence[str] = DEFAULT_CONVENTIONS, full_pose_grid: bool = False,
@@ -242,8 +255,6 @@ def compute_metrics(predictions: PredictionSet, categories: Sequence[str] | None
     P = predictions
     C = len(st.categories)
     P.check_categories(C)
-    sym_cls = np.array([c in st.symmetric for c in st.categories])
-    hsym_cls = np.array([c in st.handle_symmetric for c in st.categories])
 
     # Canonical order: frame, class, then score high->low (ties: later original index first,
     # i.e. a reversed stable sort, as the published per-class argsort()[::-1]).
@@ -251,7 +262,7 @@ def compute_metrics(predictions: PredictionSet, categories: Sequence[str] | None
     go = np.lexsort((np.arange(ng), P.gt_class_ids, P.gt_frame))
     po = np.lexsort((-np.arange(npred), -P.pred_scores, P.pred_class_ids, P.pred_frame))
     g_cls, g_RT, g_sz = P.gt_class_ids[go] - 1, P.gt_RTs[go], P.gt_scales[go]
-    g_sym = sym_cls[g_cls] | (hsym_cls[g_cls] & ~P.gt_handle_visibility[go]) if ng else np.zeros(0, bool)
+    g_sym = gt_symmetric(P.gt_class_ids[go], P.gt_handle_visibility[go], st)
     p_cls, p_RT, p_sz, p_score = P.pred_class_ids[po] - 1, P.pred_RTs[po], P.pred_scales[po], P.pred_scores[po]
     g_key = P.gt_frame[go] * C + g_cls
     p_key = P.pred_frame[po] * C + p_cls

@@ -22,6 +22,7 @@ limits are part of its network config) and ``metrics.json`` (validation loss ter
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -115,6 +116,18 @@ class CachedTargets(nn.Module):
         return torch.stack([self.cache[i] for i in samples])
 
 
+def frozen_upstream(inputs: dict[str, Path], names: list[str], dev: torch.device) -> Upstream:
+    """The trained prior, completion and deformation of a run (``inputs``: stage -> folder) as one
+    frozen :class:`Upstream`, in the run's category order ``names``."""
+    completion, _ = load_completion(inputs["completion"], dev)
+    deform, dckpt = build_from_checkpoint(inputs["deformation"] / "model.pt", MODEL_REGISTRY, dev,
+                                          kind="deformation")
+    comp_cats = list(dckpt["extra"].get("completion_categories", []))
+    feed = InstancePoints(completion, [names.index(c) for c in comp_cats if c in names])
+    priors = load_priors(inputs["prior"] / "priors.pt", names, dev)
+    return Upstream(feed, freeze(deform), priors).to(dev)
+
+
 def checkpoint_extra(cfg: PipelineConfig) -> dict[str, Any]:
     """What ``model.pt`` of a registration net records for the estimator."""
     sec = cfg.registration
@@ -128,13 +141,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     net_cfg = network_config(cfg)
     loss_cfg = loss_config(sec)
 
-    completion, _ = load_completion(ctx.inputs["completion"], dev)
-    deform, dckpt = build_from_checkpoint(ctx.inputs["deformation"] / "model.pt", MODEL_REGISTRY, dev,
-                                          kind="deformation")
-    comp_cats = list(dckpt["extra"].get("completion_categories", []))
-    feed = InstancePoints(completion, [names.index(c) for c in comp_cats if c in names])
-    priors = load_priors(ctx.inputs["prior"] / "priors.pt", names, dev)
-    upstream = Upstream(feed, freeze(deform), priors).to(dev)
+    upstream = frozen_upstream(ctx.inputs, names, dev)
 
     min_points = max(MIN_POINTS, net_cfg.min_source_points)
     opts = dict(n_points=cfg.deformation.points, n_model_points=16, max_source_points=net_cfg.max_source_points,
