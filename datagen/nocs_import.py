@@ -67,6 +67,7 @@ from datagen.nocs_format import (
     relabel_pose,
 )
 from drpose.data.format import MIN_MODEL_POINTS
+from drpose.utils.io import natural_key
 
 __all__ = ["ImportSummary", "NocsModel", "default_gt_dirs", "import_nocs", "list_nocs_frames", "load_nocs_model",
            "parse_nocs_split"]
@@ -97,10 +98,6 @@ def parse_nocs_split(split: str) -> tuple[str, str, str]:
     return m.group(1), m.group(2), m.group(2)
 
 
-def _natural(name: str) -> tuple:
-    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name))
-
-
 def list_nocs_frames(split_dir: str | Path) -> list[tuple[str, str, dict[str, Path]]]:
     """Image prefixes under ``split_dir/<folder>/``: [(folder, img, {suffix: path})], sorted.
 
@@ -111,7 +108,7 @@ def list_nocs_frames(split_dir: str | Path) -> list[tuple[str, str, dict[str, Pa
     split_dir = Path(split_dir)
     out = []
     for folder in sorted((p for p in split_dir.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                         key=lambda p: _natural(p.name)):
+                         key=lambda p: natural_key(p.name)):
         groups: dict[str, dict[str, Path]] = {}
         for f in folder.iterdir():
             m = _FILE_RE.match(f.name)

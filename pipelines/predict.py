@@ -57,7 +57,7 @@ from drpose.camera import Camera, CameraError, camera_from_matrix, read_camera
 from drpose.estimator import EstimatorInputError, InstanceResult, PoseEstimator
 from drpose.eval.detections import CocoDetections, Detection, decode_detections, read_coco_detections
 from drpose.inference import InferenceSpecError, read_inference_spec
-from drpose.utils.io import atomic_path, write_json_atomic, write_text_atomic
+from drpose.utils.io import atomic_path, natural_key, write_json_atomic, write_text_atomic
 
 __all__ = ["PredictInputError", "predict_frame", "predict_folder", "find_frames", "FramePaths", "prediction_record",
            "resolve_camera", "load_depth", "load_instance_mask", "load_color", "parse_intrinsics",
@@ -466,11 +466,6 @@ class FramePaths:
         return files[0] if files else None
 
 
-def _natural(s: str) -> list:
-    """Sort key: digit runs compare as numbers (frame_2 before frame_10)."""
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
-
-
 def find_frames(input_dir: str | Path) -> list[FramePaths]:
     """The frames of a folder, paired by file stem, in natural stem order.
 
@@ -502,7 +497,7 @@ def find_frames(input_dir: str | Path) -> list[FramePaths]:
             m = _FLAT.fullmatch(p.stem)
             if m:
                 add("masks" if m[2] == "mask" else m[2], m[1], p)
-    return [frames[s] for s in sorted(frames, key=_natural) if frames[s].color or frames[s].depth]
+    return [frames[s] for s in sorted(frames, key=natural_key) if frames[s].color or frames[s].depth]
 
 
 def prediction_record(frame: str | int, results: Sequence[InstanceResult], **extra: Any) -> dict[str, Any]:

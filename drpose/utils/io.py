@@ -5,6 +5,7 @@ import errno
 import io
 import json
 import os
+import re
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -89,3 +90,11 @@ def torch_save_atomic(path: str | Path, obj: Any) -> None:
     with atomic_path(path, suffix=Path(path).suffix) as tmp:
         with open(tmp, "wb") as f:
             f.write(buf.getbuffer())
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key in which digit runs compare as numbers (``frame_2`` before ``frame_10``).
+
+    ``re.split`` with a group alternates text and digit runs, so equal positions hold equal types.
+    """
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name))
