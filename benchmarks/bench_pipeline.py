@@ -6,16 +6,18 @@
 For each config (``configs/<name>.yaml``) it runs ``drpose-pipeline all`` (a fresh process; a
 finished run is reused, a partial one resumes) and, unless ``--no-ablate``, ``drpose-pipeline
 ablate``. It reports the wall time of every stage (from the stages' DONE markers), the
-10deg5cm / 5deg2cm / 3D50 accuracies under both IoU conventions on the ``val`` split (mesh
-instances never seen in training), the GT-NOCS oracle (the same pose fitting fed ground-truth
-coordinates: ~100 means the fitting is right), the mean Chamfer distance, and the ablation table.
+10deg5cm / 5deg2cm / 3D50 / 3D75 accuracies under both IoU conventions on the ``val`` split (mesh
+instances never seen in training) with GT masks and, where the run has a segmenter, with its
+detected masks; the GT-NOCS oracle (the same pose fitting fed ground-truth coordinates: ~100
+means the fitting is right), the mean Chamfer distance, and the ablation table.
 
-``small`` takes about 95 min on 2 CPU cores (its ablation about 70 more). ``--max-minutes``
+``small`` takes 1.5 to 3 h on 2 CPU cores (per machine: docs/status.md). ``--max-minutes``
 stops a config after that long (the run resumes next time); ``--no-ablate`` reports the last
 study of ``runs/<name>-ablate`` if there is one, naming the rows the current config would
 re-train. ``--dry-run`` runs ``ci`` and only the first stage of the others, and writes nothing
 to the README. ``--write-readme`` puts the result between the ``<!-- bench:pipeline -->``
-markers of README.md.
+markers of README.md and copies each non-``ci`` run's evaluation (predictions and metrics, GT-
+and detected-mask) to ``benchmarks/results/<name>/`` (:func:`publish_results`).
 """
 from __future__ import annotations
 
@@ -35,7 +37,9 @@ from benchmarks.readme import machine_line, replace_block  # noqa: E402
 from pipelines.config import load_pipeline_config  # noqa: E402
 from pipelines.runner import STAGES, read_marker, stage_status  # noqa: E402
 
-HEADLINE = ("10deg5cm", "5deg2cm", "3D50")
+HEADLINE = ("10deg5cm", "5deg2cm", "3D50", "3D75")
+PER_CLASS = ("10deg5cm", "5deg2cm", "3D50")
+GZIP_OVER = 5 * 2**20  # committed result files larger than this are gzipped
 
 
 def _cli() -> list[str]:
@@ -81,15 +85,7 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
     # every invocation of a stage that was killed (deadline) and resumed counts
     out["stage_s"] = {s: d.get("seconds_total", d.get("seconds")) for s, d in done.items()}
     out["stage_threads"] = {s: d.get("threads") for s, d in done.items()}
-    m = _json(run_dir / "evaluate" / "metrics.json")
-    if m is not None:
-        out["metrics"] = {conv: {k: m["mean"][conv][k] for k in HEADLINE} for conv in m["iou_conventions"]}
-        out["oracle"] = {conv: {k: v[k] for k in HEADLINE}
-                         for conv, v in ((m.get("oracle") or {}).get("mean") or {}).items()}
-        out["chamfer_mean"] = (m.get("chamfer") or {}).get("mean")
-        out["instances"] = (m.get("estimator") or {}).get("instances")
-        out["per_class"] = {c: {conv: {k: v[conv][k] for k in ("10deg5cm", "3D50")} for conv in v}
-                            for c, v in (m.get("per_class") or {}).items()}
+    out.update(accuracy(run_dir / "evaluate"))
     abl = runs_root / f"{cfg.name}-ablate"
     if ablate and not first_only and rc == 0:
         arc, asecs, atimed = _invoke(["ablate", "--config", str(cfg_path), "--runs-root", str(runs_root),
@@ -103,6 +99,66 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
         out["ablation_md"] = (abl / "ablation.md").read_text()
         out["ablation_stale"] = stale_ablation_rows(cfg, runs_root)
     return out
+
+
+def _means(m: dict[str, Any]) -> dict[str, dict[str, float]]:
+    return {conv: {k: m["mean"][conv][k] for k in HEADLINE} for conv in m["iou_conventions"]}
+
+
+def _per_class(m: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
+    return {c: {conv: {k: v[conv][k] for k in PER_CLASS} for conv in v} for c, v in (m.get("per_class") or {}).items()}
+
+
+def accuracy(eval_dir: Path) -> dict[str, Any]:
+    """The figures of an evaluate folder: ``metrics`` / ``per_class`` with GT masks, and with
+    detected masks (``metrics_detected``, ``per_class_detected``, ``mask_ap``) when the stage ran
+    with ``evaluate.masks: predicted`` (its top level is then the detected-mask evaluation and
+    ``gt_masks/metrics.json`` the GT-mask one); the GT-NOCS ``oracle``, the GT-instance
+    ``chamfer_mean``. {} without a metrics.json."""
+    m = _json(eval_dir / "metrics.json")
+    if m is None:
+        return {}
+    gm = _json(eval_dir / "gt_masks" / "metrics.json") if "gt_masks" in m else m
+    if gm is None:
+        raise FileNotFoundError(f"{eval_dir / 'gt_masks' / 'metrics.json'}: missing beside a detected-mask evaluation")
+    out: dict[str, Any] = {
+        "metrics": _means(gm), "per_class": _per_class(gm),
+        "oracle": {conv: {k: v[k] for k in HEADLINE} for conv, v in ((m.get("oracle") or {}).get("mean") or {}).items()},
+        "chamfer_mean": (m.get("chamfer") or {}).get("mean"),
+        "instances": (gm.get("estimator") or {}).get("instances")}
+    if gm is not m:
+        out["metrics_detected"], out["per_class_detected"] = _means(m), _per_class(m)
+        seg = m.get("segmentation") or {}
+        out["mask_ap"] = {k: seg.get(k) for k in ("AP", "AP50", "AP75")}
+    return out
+
+
+def publish_results(run_dir: Path, dest: Path) -> list[Path]:
+    """Copy the evaluation's predictions and metrics (and, with detected masks, the COCO
+    detections and GT it scored) to ``dest``, so the README's accuracy can be re-scored by any
+    NOCS-protocol evaluator without re-training. Files over 5 MB are gzipped (``.gz``; the plain
+    twin is removed, and the other way round). Returns the written paths."""
+    import gzip
+
+    ev = run_dir / "evaluate"
+    names = ["predictions.jsonl", "metrics.json", "report.md", "detections.json", "gt_instances.json",
+             "gt_masks/predictions.jsonl", "gt_masks/metrics.json", "gt_masks/report.md"]
+    written = []
+    for name in names:
+        src = ev / name
+        if not src.is_file():
+            continue
+        data = src.read_bytes()
+        target = dest / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        gz = len(data) > GZIP_OVER
+        path, other = (target.with_name(target.name + ".gz"), target) if gz else (target, target.with_name(target.name + ".gz"))
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(gzip.compress(data, mtime=0) if gz else data)
+        tmp.replace(path)
+        other.unlink(missing_ok=True)
+        written.append(path)
+    return written
 
 
 def stale_ablation_rows(cfg: Any, runs_root: Path) -> list[str]:
@@ -147,21 +203,36 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
     lines.append("| torch threads | " + " | ".join(
         "/".join(sorted({str(t) for t in r.get("stage_threads", {}).values() if t is not None})) or "n/a"
         for r in results) + " |")
-    lines += ["", "Accuracy on the `val` split (held-out mesh instances), GT masks, percent:", "",
-              "| config | convention | " + " | ".join(HEADLINE) + " | oracle 10deg5cm | CD mean (×10⁻³) |",
-              "|---|---|" + "---:|" * (len(HEADLINE) + 2)]
+    lines += ["", "Accuracy on the `val` split (held-out mesh instances), percent; `gt`: ground-truth masks at "
+              "score 1, `detected`: the run's own segmenter (masks, categories, scores):", "",
+              "| config | masks | convention | " + " | ".join(HEADLINE) + " | oracle 10deg5cm | CD mean (×10⁻³) |",
+              "|---|---|---|" + "---:|" * (len(HEADLINE) + 2)]
     for r in results:
-        for conv, vals in (r.get("metrics") or {}).items():
-            orc = (r.get("oracle") or {}).get(conv, {}).get("10deg5cm")
-            lines.append(f"| `{r['config']}` | {conv} | " + " | ".join(_fmt(vals[k]) for k in HEADLINE)
-                         + f" | {_fmt(orc)} | {_fmt(r.get('chamfer_mean'), 2)} |")
+        for label, key in (("gt", "metrics"), ("detected", "metrics_detected")):
+            for conv, vals in (r.get(key) or {}).items():
+                orc = (r.get("oracle") or {}).get(conv, {}).get("10deg5cm") if label == "gt" else None
+                cd = r.get("chamfer_mean") if label == "gt" else None
+                lines.append(f"| `{r['config']}` | {label} | {conv} | " + " | ".join(_fmt(vals[k]) for k in HEADLINE)
+                             + f" | {_fmt(orc)} | {_fmt(cd, 2)} |")
     for r in results:
         per = r.get("per_class") or {}
         if per and r["config"] != "ci":
-            lines += ["", f"`{r['config']}` per category (legacy IoU), 10deg5cm / 3D50:", "",
-                      "| " + " | ".join(per) + " |", "|" + "---:|" * len(per),
-                      "| " + " | ".join(f"{_fmt(v['legacy']['10deg5cm'])} / {_fmt(v['legacy']['3D50'])}"
-                                        for v in per.values()) + " |"]
+            lines += ["", f"`{r['config']}` per category (legacy IoU), 10deg5cm / 5deg2cm / 3D50:", "",
+                      "| masks | " + " | ".join(per) + " |", "|---|" + "---:|" * len(per)]
+            for label, key in (("gt", "per_class"), ("detected", "per_class_detected")):
+                pc = r.get(key) or {}
+                if pc:
+                    lines.append(f"| {label} | " + " | ".join(
+                        " / ".join(_fmt(pc[c]["legacy"][k]) for k in PER_CLASS) if c in pc else "n/a" for c in per)
+                        + " |")
+        ap = r.get("mask_ap")
+        if ap and r["config"] != "ci":
+            lines += ["", f"`{r['config']}` detected masks: COCO mask AP {_fmt(ap['AP'])}, AP50 {_fmt(ap['AP50'])}, "
+                      f"AP75 {_fmt(ap['AP75'])} (the evaluate stage's `detections.json` against `gt_instances.json`)."]
+        if r.get("published"):
+            lines += ["", f"`{r['config']}`'s predictions and metrics behind these figures are committed in "
+                      f"`{r['published']}` (`predictions.jsonl`: detected masks; `gt_masks/predictions.jsonl`: "
+                      "GT masks), for re-scoring with any NOCS-protocol evaluator."]
     for r in results:
         if r.get("ablation_md") and r["config"] != "ci":  # ci's ablation only shows that the variants run
             body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")
@@ -192,6 +263,13 @@ def main(argv: list[str] | None = None) -> int:
     results = [run_config(n.strip(), args.runs_root, ablate=not args.no_ablate, max_minutes=args.max_minutes,
                           dry_run=args.dry_run, workers=args.workers)
                for n in args.configs.split(",") if n.strip()]
+    if args.write_readme and not args.dry_run:
+        for r in results:
+            if r["config"] != "ci" and r.get("metrics"):
+                dest = ROOT / "benchmarks" / "results" / r["config"]
+                for path in publish_results(Path(r["run_dir"]), dest):
+                    print(f"wrote {path}")
+                r["published"] = str(dest.relative_to(ROOT)) + "/"
     text = render(results, args.note)
     print(text)
     print(json.dumps([{k: v for k, v in r.items() if k != "ablation_md"} for r in results], indent=1))

@@ -19,7 +19,7 @@ What it measures, each from the run's own files or networks:
   GT-mask errors above 10° counted by angle band and by the NOCS axis the error turns about
   (:func:`relative_rotation`, :func:`flip_table`): a 180° turn about x, say, is a front/back
   confusion of a camera's lens axis.
-* **Per-category 10°5cm** (legacy IoU rows of ``evaluate/metrics.json``).
+* **Per-category 10°5cm** with GT masks (legacy IoU rows of the evaluation's metrics.json).
 
 Prints a markdown summary with the machine line; ``--out`` also writes it as JSON.
 """
@@ -188,10 +188,11 @@ def asymmetric_flips(eval_dir: Path, categories: list[str]) -> dict[str, Any]:
 
 
 def category_scores(eval_dir: Path) -> dict[str, Any]:
-    """Legacy-IoU 10°5cm / 5°2cm / 3D50 per category from evaluate/metrics.json (GT masks where both exist)."""
-    m = json.loads((eval_dir / "metrics.json").read_text())
-    gt = m.get("gt_masks", m)
-    return {c: {k: v["legacy"][k] for k in ("10deg5cm", "5deg2cm", "3D50")} for c, v in gt["per_class"].items()}
+    """Legacy-IoU 10°5cm / 5°2cm / 3D50 per category with GT masks (``gt_masks/metrics.json``
+    beside a detected-mask evaluation, else ``metrics.json``)."""
+    sub = eval_dir / "gt_masks" / "metrics.json"
+    m = json.loads((sub if sub.is_file() else eval_dir / "metrics.json").read_text())
+    return {c: {k: v["legacy"][k] for k in ("10deg5cm", "5deg2cm", "3D50")} for c, v in m["per_class"].items()}
 
 
 def main() -> None:

@@ -1,0 +1,70 @@
+"""The pure parts of benchmarks/bench_pipeline.py: reading an evaluation, the README block, the
+committed result files."""
+from __future__ import annotations
+
+import gzip
+import json
+
+from benchmarks import bench_pipeline as bp
+
+KEYS = ("3D25", "3D50", "3D75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
+
+
+def _metrics(base: float, **extra) -> dict:
+    mean = {conv: {k: base + i for i, k in enumerate(KEYS)} for conv in ("legacy", "correct")}
+    per = {c: {conv: {k: base + j for k in KEYS} for conv in ("legacy", "correct")} for j, c in enumerate(("mug", "can"))}
+    return {"iou_conventions": ["legacy", "correct"], "mean": mean, "per_class": per,
+            "estimator": {"instances": 7}, **extra}
+
+
+def _write_eval(tmp_path, detected: bool):
+    ev = tmp_path / "run" / "evaluate"
+    (ev / "gt_masks").mkdir(parents=True)
+    oracle = {"mean": {conv: {k: 100.0 for k in KEYS} for conv in ("legacy", "correct")}}
+    if detected:
+        top = _metrics(10.0, oracle=oracle, chamfer={"mean": 1.5}, gt_masks={"mean": {}},
+                       segmentation={"AP": 40.0, "AP50": 60.0, "AP75": 30.0})
+        (ev / "gt_masks" / "metrics.json").write_text(json.dumps(_metrics(50.0)))
+        (ev / "gt_masks" / "predictions.jsonl").write_text("{}\n")
+        (ev / "detections.json").write_text("[]")
+    else:
+        top = _metrics(50.0, oracle=oracle, chamfer={"mean": 1.5})
+    (ev / "metrics.json").write_text(json.dumps(top))
+    (ev / "predictions.jsonl").write_text("x" * 20000)
+    return ev
+
+
+def test_accuracy_takes_the_gt_mask_figures_from_gt_masks_beside_a_detected_mask_evaluation(tmp_path):
+    a = bp.accuracy(_write_eval(tmp_path, detected=True))
+    assert a["metrics"]["legacy"]["10deg5cm"] == 56.0 and a["metrics_detected"]["legacy"]["10deg5cm"] == 16.0
+    assert a["metrics"]["legacy"]["3D75"] == 52.0
+    assert a["per_class"]["can"]["legacy"]["10deg5cm"] == 51.0
+    assert a["per_class_detected"]["mug"]["legacy"]["3D50"] == 10.0
+    assert a["mask_ap"] == {"AP": 40.0, "AP50": 60.0, "AP75": 30.0} and a["instances"] == 7
+    text = bp.render([{"config": "small", "stage_s": {}, "timed_out": False, **a}])
+    assert "| `small` | gt | legacy | 56.0 | 53.0 | 51.0 | 52.0 | 100.0 | 1.50 |" in text
+    assert "| `small` | detected | legacy | 16.0 | 13.0 | 11.0 | 12.0 | n/a | n/a |" in text
+    assert "| gt | 50.0 / 50.0 / 50.0 | 51.0 / 51.0 / 51.0 |" in text
+    assert "| detected | 10.0 / 10.0 / 10.0 | 11.0 / 11.0 / 11.0 |" in text
+    assert "AP 40.0, AP50 60.0, AP75 30.0" in text
+
+
+def test_accuracy_of_a_gt_mask_evaluation_has_no_detected_rows(tmp_path):
+    a = bp.accuracy(_write_eval(tmp_path, detected=False))
+    assert a["metrics"]["legacy"]["10deg5cm"] == 56.0 and "metrics_detected" not in a and "mask_ap" not in a
+    assert bp.accuracy(tmp_path / "nothing") == {}
+
+
+def test_publish_results_copies_both_evaluations_and_gzips_large_files(tmp_path, monkeypatch):
+    ev = _write_eval(tmp_path, detected=True)
+    dest = tmp_path / "results"
+    monkeypatch.setattr(bp, "GZIP_OVER", 10000)  # the metrics files stay under it
+    dest.mkdir()
+    (dest / "predictions.jsonl").write_text("stale")  # replaced by its .gz twin
+    written = bp.publish_results(ev.parent, dest)
+    names = sorted(str(p.relative_to(dest)) for p in written)
+    assert names == ["detections.json", "gt_masks/metrics.json", "gt_masks/predictions.jsonl", "metrics.json",
+                     "predictions.jsonl.gz"]
+    assert gzip.decompress((dest / "predictions.jsonl.gz").read_bytes()) == b"x" * 20000
+    assert not (dest / "predictions.jsonl").exists()
+    assert json.loads((dest / "gt_masks" / "metrics.json").read_text())["mean"]["legacy"]["10deg5cm"] == 56.0
