@@ -1,7 +1,7 @@
 """Training pipeline end to end: wall time per stage, accuracy on held-out instances, ablations.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--configs ci,small] [--runs-root runs/bench]
-        [--no-ablate] [--max-minutes M] [--dry-run] [--write-readme] [--note TEXT]
+        [--no-ablate] [--no-run] [--max-minutes M] [--dry-run] [--write-readme] [--note TEXT]
 
 For each config (``configs/<name>.yaml``) it runs ``drpose-pipeline all`` (a fresh process; a
 finished run is reused, a partial one resumes) and, unless ``--no-ablate``, ``drpose-pipeline
@@ -14,7 +14,7 @@ means the fitting is right), the mean Chamfer distance, and the ablation table.
 ``small`` takes 1.5 to 3 h on 2 CPU cores (per machine: docs/status.md). ``--max-minutes``
 stops a config after that long (the run resumes next time); ``--no-ablate`` reports the last
 study of ``runs/<name>-ablate`` if there is one, naming the rows the current config would
-re-train. ``--dry-run`` runs ``ci`` and only the first stage of the others, and writes nothing
+re-train; ``--no-run`` runs nothing and reports the runs as they are. ``--dry-run`` runs ``ci`` and only the first stage of the others, and writes nothing
 to the README. ``--write-readme`` puts the result between the ``<!-- bench:pipeline -->``
 markers of README.md and copies each non-``ci`` run's evaluation (predictions and metrics, GT-
 and detected-mask) to ``benchmarks/results/<name>/`` (:func:`publish_results`).
@@ -67,15 +67,17 @@ def _json(path: Path) -> Optional[dict]:
 
 
 def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optional[float], dry_run: bool,
-               workers: int) -> dict[str, Any]:
-    """Run (or resume) one config and collect its figures."""
+               workers: int, run: bool = True) -> dict[str, Any]:
+    """Run (or resume) one config and collect its figures; ``run=False`` only collects them."""
     cfg_path = ROOT / "configs" / f"{name}.yaml"
     cfg = load_pipeline_config(cfg_path)
     run_dir = runs_root / cfg.name
     deadline = None if max_minutes is None else time.perf_counter() + 60 * max_minutes
     first_only = dry_run and name != "ci"
     common = ["--config", str(cfg_path), "--runs-root", str(runs_root), "--no-progress"]
-    if first_only:
+    if not run:
+        rc, secs, timed_out = 0, 0.0, False
+    elif first_only:
         rc, secs, timed_out = _invoke(["data", *common, "-j", str(workers)], deadline)
     else:
         rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers)], deadline)
@@ -87,7 +89,7 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
     out["stage_threads"] = {s: d.get("threads") for s, d in done.items()}
     out.update(accuracy(run_dir / "evaluate"))
     abl = runs_root / f"{cfg.name}-ablate"
-    if ablate and not first_only and rc == 0:
+    if ablate and run and not first_only and rc == 0:
         arc, asecs, atimed = _invoke(["ablate", "--config", str(cfg_path), "--runs-root", str(runs_root),
                                       "--no-progress", "-j", str(workers)], deadline)
         out["ablation_wall_s"], out["ablation_timed_out"] = asecs, atimed
@@ -253,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--configs", default="ci,small", help="comma-separated configs/<name>.yaml")
     ap.add_argument("--runs-root", type=Path, default=ROOT / "runs" / "bench")
     ap.add_argument("--no-ablate", action="store_true")
+    ap.add_argument("--no-run", action="store_true",
+                    help="only collect the figures of the runs as they are (e.g. a stage run with overrides)")
     ap.add_argument("--max-minutes", type=float, default=None, help="per config; the run resumes next time")
     ap.add_argument("--dry-run", action="store_true", help="ci fully, only the first stage of the others")
     ap.add_argument("--workers", type=int, default=2, help="rendering processes")
@@ -261,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     results = [run_config(n.strip(), args.runs_root, ablate=not args.no_ablate, max_minutes=args.max_minutes,
-                          dry_run=args.dry_run, workers=args.workers)
+                          dry_run=args.dry_run, workers=args.workers, run=not args.no_run)
                for n in args.configs.split(",") if n.strip()]
     if args.write_readme and not args.dry_run:
         for r in results:

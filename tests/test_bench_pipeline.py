@@ -68,3 +68,15 @@ def test_publish_results_copies_both_evaluations_and_gzips_large_files(tmp_path,
     assert gzip.decompress((dest / "predictions.jsonl.gz").read_bytes()) == b"x" * 20000
     assert not (dest / "predictions.jsonl").exists()
     assert json.loads((dest / "gt_masks" / "metrics.json").read_text())["mean"]["legacy"]["10deg5cm"] == 56.0
+
+
+def test_run_config_without_running_collects_the_run_as_it_is(tmp_path, monkeypatch):
+    from pipelines.config import load_pipeline_config
+
+    monkeypatch.setattr(bp, "_invoke", lambda *a, **k: (_ for _ in ()).throw(AssertionError("ran a command")))
+    name = load_pipeline_config(bp.ROOT / "configs" / "ci.yaml").name
+    ev = _write_eval(tmp_path, detected=False)
+    ev.parent.rename(tmp_path / name)
+    r = bp.run_config("ci", tmp_path, ablate=True, max_minutes=None, dry_run=False, workers=1, run=False)
+    assert r["exit_code"] == 0 and r["metrics"]["legacy"]["10deg5cm"] == 56.0
+    assert set(r["status"].values()) <= {"missing", "partial", "done", "stale"}
