@@ -1,5 +1,5 @@
 # Custom categories from folders of meshes (tutorial: docs/custom-categories.md).
-# Only the data section for now; the pipeline sections (prior, completion, deformation,
+# Only the data section for now; the pipeline sections (prior, segment, completion, deformation,
 # registration, evaluate) go beside it, see docs/pipeline.md.
 # Relative folders are relative to this file.
 data:

@@ -112,7 +112,7 @@ class CameraConfig(StrictModel):
 
 class SceneConfig(StrictModel):
     objects: tuple[int, int] = (1, 5)  # objects of the configured categories per frame
-    distractors: tuple[int, int] = (0, 1)  # category-0 objects (other categories' shapes, random boxes)
+    distractors: tuple[int, int] = (0, 1)  # category-0 objects (seeded primitives: box, cylinder, capsule, blob)
     tilt_deg: float = Field(8.0, ge=0, le=90)  # max tilt away from upright
     table_size: Range = (0.9, 1.6)  # metres, square side
     min_gap: float = Field(0.01, ge=0)  # metres between object footprints
@@ -222,7 +222,7 @@ def load_data_config(path: str | Path, overrides: Sequence[str] = ()) -> DataCon
 
     ``overrides``: ``KEY=VALUE`` with a dotted key into the data section (``render.egl_devices=[0,1]``;
     a leading ``data.`` is optional), merged before validation by the rules of
-    :mod:`pipelines.overrides` (docs/pipeline.md, "Overrides on the command line"): an error in a
+    :mod:`drpose.utils.overrides` (docs/pipeline.md, "Overrides on the command line"): an error in a
     key they set names ``command line``, a relative path they give is relative to the current directory.
     """
     raw = read_yaml(path)
@@ -230,7 +230,7 @@ def load_data_config(path: str | Path, overrides: Sequence[str] = ()) -> DataCon
     section = raw["data"] if wrapped else raw
     prefix = "data" if wrapped else ""
     if overrides:
-        from pipelines.overrides import apply_overrides, override_source, parse_data_override
+        from drpose.utils.overrides import apply_overrides, override_source, parse_data_override
 
         parsed = [parse_data_override(o) for o in overrides]
         section = apply_overrides({"data": section}, parsed)["data"]

@@ -16,7 +16,7 @@ from datagen.config import DataConfig
 from pipelines.ablations import ABLATION_VARIANTS, ABLATIONS, AblationVariant  # noqa: F401 (re-exported)
 from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
-from pipelines.overrides import apply_overrides, override_source, parse_override
+from drpose.utils.overrides import apply_overrides, override_source, parse_override
 
 __all__ = [
     "ScheduleConfig",
@@ -347,7 +347,7 @@ class PipelineConfig(StrictModel):
 def load_pipeline_config(path: str | Path, overrides: Sequence[str] = ()) -> PipelineConfig:
     """Load a pipeline YAML; ``name`` defaults to the file's stem. Errors name file and dotted key.
 
-    ``overrides`` (``KEY=VALUE`` with a dotted key, :mod:`pipelines.overrides`) are merged into
+    ``overrides`` (``KEY=VALUE`` with a dotted key, :mod:`drpose.utils.overrides`) are merged into
     the file's mapping before validation; an error in a key they set names ``command line``
     instead of the file. Relative paths (mesh folders, ``data.meshes.shapenet_root``,
     ``data.scene.background``, an ``evaluate.masks`` folder or file) are relative to the config file,

@@ -22,11 +22,14 @@ def test_defaults_table_is_the_configs_defaults():
     text = (ROOT / "docs" / "pipeline.md").read_text()
     table = text[text.index("### Defaults and where they come from"):text.index("SGPA creates a new Adam")]
     rows = {m.group(1): m.groups()[1:] for m in
-            re.finditer(r"^\| (\w+) \| ([^|]+) \| [^|]+ \| (\d+) \| ([\d ]+)[^|]*\|", table, re.M)}
+            re.finditer(r"^\| ([\w.]+) \| ([^|]+) \| [^|]+ \| (\d+) \| ([\d ]+)[^|]*\|", table, re.M)}
     defaults = PipelineConfig(name="x")
-    assert set(rows) == {"prior", "completion", "deformation", "registration"}
+    assert set(rows) == {"prior", "completion", "deformation", "registration", "segment", "segment.classifier"}
     for stage, (optimiser, batch, steps) in rows.items():
-        train = getattr(defaults, stage).train
+        section = defaults
+        for part in stage.split("."):
+            section = getattr(section, part)
+        train = section.train
         assert int(batch) == train.batch_size and int(steps.replace(" ", "")) == train.steps, stage
         name, lr = optimiser.split()[:2]
         assert name.lower() == train.optimizer and float(lr.rstrip(",")) == train.lr, stage

@@ -1,4 +1,4 @@
-"""Command-line config overrides (pipelines.overrides): KEY=VALUE merged before validation, the
+"""Command-line config overrides (drpose.utils.overrides): KEY=VALUE merged before validation, the
 same errors as in a file, recorded in the run's config.yaml and seen by the stage hashes."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from drpose.utils.config import ConfigError
 from pipelines.cli import app
 from pipelines.config import load_pipeline_config
-from pipelines.overrides import apply_overrides, override_source, parse_data_override, parse_override
+from drpose.utils.overrides import apply_overrides, override_source, parse_data_override, parse_override
 from pipelines.runner import STAGES, run_stages, stage_hashes
 
 cli = CliRunner()
