@@ -14,8 +14,8 @@ means the fitting is right), the mean Chamfer distance, and the ablation table.
 ``small`` takes 1.5 to 3 h on 2 CPU cores (per machine: docs/status.md). ``--max-minutes``
 stops a config after that long (the run resumes next time); ``--no-ablate`` reports the last
 study of ``runs/<name>-ablate`` if there is one, naming the rows the current config would
-re-train; ``--no-run`` runs nothing and reports the runs as they are. ``--dry-run`` runs ``ci`` and only the first stage of the others, and writes nothing
-to the README. ``--write-readme`` puts the result between the ``<!-- bench:pipeline -->``
+re-train; ``--no-run`` runs nothing and reports the runs as they are. ``--dry-run`` runs
+``ci`` and only the first stage of the others, and writes nothing to the README. ``--write-readme`` puts the result between the ``<!-- bench:pipeline -->``
 markers of README.md and copies each non-``ci`` run's evaluation (predictions and metrics, GT-
 and detected-mask) to ``benchmarks/results/<name>/`` (:func:`publish_results`).
 """
@@ -139,7 +139,9 @@ def publish_results(run_dir: Path, dest: Path) -> list[Path]:
     """Copy the evaluation's predictions and metrics (and, with detected masks, the COCO
     detections and GT it scored) to ``dest``, so the README's accuracy can be re-scored by any
     NOCS-protocol evaluator without re-training. Files over 5 MB are gzipped (``.gz``; the plain
-    twin is removed, and the other way round). Returns the written paths."""
+    twin is removed, and the other way round); a listed file the evaluation no longer has is
+    removed from ``dest`` (a GT-mask evaluation leaves no detections of an earlier one). Returns
+    the written paths."""
     import gzip
 
     ev = run_dir / "evaluate"
@@ -147,11 +149,12 @@ def publish_results(run_dir: Path, dest: Path) -> list[Path]:
              "gt_masks/predictions.jsonl", "gt_masks/metrics.json", "gt_masks/report.md"]
     written = []
     for name in names:
-        src = ev / name
+        src, target = ev / name, dest / name
         if not src.is_file():
+            target.unlink(missing_ok=True)
+            target.with_name(target.name + ".gz").unlink(missing_ok=True)
             continue
         data = src.read_bytes()
-        target = dest / name
         target.parent.mkdir(parents=True, exist_ok=True)
         gz = len(data) > GZIP_OVER
         path, other = (target.with_name(target.name + ".gz"), target) if gz else (target, target.with_name(target.name + ".gz"))
@@ -232,9 +235,10 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
             lines += ["", f"`{r['config']}` detected masks: COCO mask AP {_fmt(ap['AP'])}, AP50 {_fmt(ap['AP50'])}, "
                       f"AP75 {_fmt(ap['AP75'])} (the evaluate stage's `detections.json` against `gt_instances.json`)."]
         if r.get("published"):
+            which = ("`predictions.jsonl`: detected masks; `gt_masks/predictions.jsonl`: GT masks"
+                     if r.get("metrics_detected") else "`predictions.jsonl`: GT masks")
             lines += ["", f"`{r['config']}`'s predictions and metrics behind these figures are committed in "
-                      f"`{r['published']}` (`predictions.jsonl`: detected masks; `gt_masks/predictions.jsonl`: "
-                      "GT masks), for re-scoring with any NOCS-protocol evaluator."]
+                      f"`{r['published']}` ({which}), for re-scoring with any NOCS-protocol evaluator."]
     for r in results:
         if r.get("ablation_md") and r["config"] != "ci":  # ci's ablation only shows that the variants run
             body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")

@@ -68,6 +68,12 @@ def test_publish_results_copies_both_evaluations_and_gzips_large_files(tmp_path,
     assert gzip.decompress((dest / "predictions.jsonl.gz").read_bytes()) == b"x" * 20000
     assert not (dest / "predictions.jsonl").exists()
     assert json.loads((dest / "gt_masks" / "metrics.json").read_text())["mean"]["legacy"]["10deg5cm"] == 56.0
+    # a later GT-mask evaluation of the run leaves none of the detected-mask files behind
+    (ev / "detections.json").unlink()
+    (ev / "gt_masks" / "metrics.json").unlink()
+    bp.publish_results(ev.parent, dest)
+    assert not (dest / "detections.json").exists() and not (dest / "gt_masks" / "metrics.json").exists()
+    assert (dest / "predictions.jsonl.gz").exists()
 
 
 def test_run_config_without_running_collects_the_run_as_it_is(tmp_path, monkeypatch):
