@@ -203,6 +203,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
+    from pipelines.config import load_pipeline_config
+
     torch.set_num_threads(a.threads)
     res: dict[str, Any] = {"machine": machine_line(), "run": str(a.run)}
     dm = json.loads((a.run / "deformation" / "metrics.json").read_text())
