@@ -117,12 +117,15 @@ def accuracy(eval_dir: Path) -> dict[str, Any]:
     with ``evaluate.masks: predicted`` (its top level is then the detected-mask evaluation and
     ``gt_masks/metrics.json`` the GT-mask one); the GT-NOCS ``oracle``, the GT-instance
     ``chamfer_mean``. {} without a metrics.json."""
+    from pipelines.stages.evaluate import gt_mask_dir
+
     m = _json(eval_dir / "metrics.json")
     if m is None:
         return {}
-    gm = _json(eval_dir / "gt_masks" / "metrics.json") if "gt_masks" in m else m
-    if gm is None:
-        raise FileNotFoundError(f"{eval_dir / 'gt_masks' / 'metrics.json'}: missing beside a detected-mask evaluation")
+    gdir = gt_mask_dir(eval_dir)
+    gm = m if gdir == eval_dir else _json(gdir / "metrics.json")
+    if gm is None or ("gt_masks" in m and gm is m):
+        raise FileNotFoundError(f"{gdir / 'metrics.json'}: missing or unreadable beside a detected-mask evaluation")
     out: dict[str, Any] = {
         "metrics": _means(gm), "per_class": _per_class(gm),
         "oracle": {conv: {k: v[k] for k in HEADLINE} for conv, v in ((m.get("oracle") or {}).get("mean") or {}).items()},

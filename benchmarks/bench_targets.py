@@ -97,9 +97,9 @@ def lens_facing(gt_RT: np.ndarray) -> np.ndarray:
 def _gt_mask_predictions(eval_dir: Path) -> tuple[Path, Any, list[str]]:
     """The GT-mask predictions of an evaluate folder -> (path, Predictions, category names)."""
     from drpose.eval.predictions import read_predictions
+    from pipelines.stages.evaluate import gt_mask_dir
 
-    sub = eval_dir / "gt_masks" / "predictions.jsonl"
-    path = sub if sub.is_file() else eval_dir / "predictions.jsonl"
+    path = gt_mask_dir(eval_dir) / "predictions.jsonl"
     names = json.loads((eval_dir / "metrics.json").read_text())["categories"]
     return path, read_predictions(path), names
 
@@ -190,8 +190,9 @@ def asymmetric_flips(eval_dir: Path, categories: list[str]) -> dict[str, Any]:
 def category_scores(eval_dir: Path) -> dict[str, Any]:
     """Legacy-IoU 10°5cm / 5°2cm / 3D50 per category with GT masks (``gt_masks/metrics.json``
     beside a detected-mask evaluation, else ``metrics.json``)."""
-    sub = eval_dir / "gt_masks" / "metrics.json"
-    m = json.loads((sub if sub.is_file() else eval_dir / "metrics.json").read_text())
+    from pipelines.stages.evaluate import gt_mask_dir
+
+    m = json.loads((gt_mask_dir(eval_dir) / "metrics.json").read_text())
     return {c: {k: v["legacy"][k] for k in ("10deg5cm", "5deg2cm", "3D50")} for c, v in m["per_class"].items()}
 
 

@@ -80,6 +80,7 @@ def test_camera_errors_and_flips_read_the_gt_mask_predictions(tmp_path):
     ev = tmp_path / "evaluate"
     (ev / "gt_masks").mkdir(parents=True)
     (ev / "metrics.json").write_text(json.dumps({"categories": ["bottle", "camera", "laptop"]}))
+    (ev / "gt_masks" / "metrics.json").write_text(json.dumps({"categories": ["bottle", "camera", "laptop"]}))
     t = [0.0, 0.0, 1.0]
     facing, away = _sRT(_rot_y(90), t), _sRT(_rot_y(-90), t)
     recs = [  # frame 0: a facing camera off by 180° about its lens axis and a laptop off by 3°;

@@ -76,10 +76,17 @@ from pipelines.scoring import category_lut, frame_ground_truth, run_evaluate, sc
 from pipelines.runner import StageContext
 from pipelines.stages import StageError, data_dir
 
-__all__ = ["run", "DetectionError", "load_detections", "evaluate_split"]
+__all__ = ["run", "DetectionError", "load_detections", "evaluate_split", "gt_mask_dir"]
 
 MIN_MASK_IOU = 0.5
 GT_MASKS = "gt_masks"  # sub-folder of the GT-mask evaluation beside a detected-mask one
+
+
+def gt_mask_dir(eval_dir: Path) -> Path:
+    """The folder of an evaluate output that holds its GT-mask evaluation: ``gt_masks/`` beside a
+    detected-mask evaluation, else ``eval_dir`` itself."""
+    sub = Path(eval_dir) / GT_MASKS
+    return sub if (sub / "metrics.json").is_file() else Path(eval_dir)
 
 
 class DetectionError(ValueError):
