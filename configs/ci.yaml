@@ -41,6 +41,7 @@ segment:
     train: {steps: 20, batch_size: 16, checkpoint_every: 10, log_every: 10, num_workers: 0}
     val_max: 32
     cache_mb: 64
+    refine_masks: true   # as small.yaml: the mask head
 
 completion:
   points: 256

@@ -51,6 +51,7 @@ segment:
     crop_size: 96
     train: {steps: 20000, batch_size: 128, lr: 1.0e-3, checkpoint_every: 2000, val_every: 5000, num_workers: 6}
     val_max: 2048
+    refine_masks: true   # the mask head, as small.yaml (docs/networks.md, "Instance classifier")
 
 completion:
   points: 1024

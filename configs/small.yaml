@@ -47,6 +47,8 @@ segment:
     cache_mb: 1024
     # a background class for distractors and table blobs: +1.8 mask AP in a one-seed probe (docs/status.md)
     background: true
+    # a mask head that redraws each proposal's mask on its crop: mask AP 39.8 -> 47.8 (docs/status.md)
+    refine_masks: true
 
 completion:
   points: 1024

@@ -27,10 +27,11 @@ import torch
 from drpose.inference import SegmenterSpec
 from drpose.models import MODEL_REGISTRY
 from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
-from drpose.models.segmentation import CropClassifier, Detections, SegmentationNet, detect, frame_height, instance_crops
+from drpose.models.segmentation import (CropClassifier, Detections, SegmentationNet, crop_boxes, detect, frame_height,
+                                        instance_crops, paste_masks)
 
-__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "SEGMENTATION_KIND", "CLASSIFIER_KIND",
-           "CLASSIFIER_FILE"]
+__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "disjoint_masks", "SEGMENTATION_KIND",
+           "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
 
 SEGMENTATION_KIND = "segmentation"
 CLASSIFIER_KIND = "crop_classifier"
@@ -55,6 +56,20 @@ def name_instances(prob: np.ndarray, background: bool) -> tuple[np.ndarray, np.n
     p = cats[np.arange(len(label)), label]
     named = prob.argmax(axis=1) < cats.shape[1] if background else np.ones(len(label), bool)
     return label, named, p
+
+
+def disjoint_masks(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """Masks from per-instance probabilities ``prob`` (K, H, W): each pixel joins the instance of
+    highest probability (ties: the lower index) when that probability exceeds ``threshold``.
+    Returns (K, H, W) bool, disjoint."""
+    prob = np.asarray(prob)
+    if prob.ndim != 3:
+        raise ValueError(f"prob must have shape (K, H, W), got {prob.shape}")
+    if prob.shape[0] == 0:
+        return np.zeros(prob.shape, bool)
+    best = prob.argmax(axis=0)
+    top = np.take_along_axis(prob, best[None], axis=0)[0]
+    return (best[None] == np.arange(prob.shape[0])[:, None, None]) & (top > threshold)[None]
 
 
 class SegmenterInputError(ValueError):
@@ -167,7 +182,10 @@ class Segmenter:
         background class drops the instances it finds likeliest background; for the others the
         probability is the plain softmax one, i.e. P(class | object) x (1 - p_background).
         Detections under ``score_threshold`` are dropped, the rest sorted by
-        score (masks stay disjoint: none is changed). Without a classifier ``det`` is returned.
+        score. Masks stay as proposed, unless the classifier has a mask head: then each mask is
+        the head's redrawing of it at crop resolution, pasted back (:func:`paste_masks`) and made
+        disjoint (:func:`disjoint_masks`: a pixel joins the instance most sure of it), and an
+        instance left with no pixel is dropped. Without a classifier ``det`` is returned.
         """
         if self.classifier is None or len(det) == 0:
             return det
@@ -186,12 +204,21 @@ class Segmenter:
         self.classifier.eval()
         try:
             with torch.inference_mode():
-                prob = self.classifier(crops.to(device)).float().softmax(dim=1).cpu().double().numpy()
+                x = crops.to(device)
+                logits, mask_logits = self.classifier(x, with_masks=True) if c.mask_head else (self.classifier(x), None)
+                prob = logits.float().softmax(dim=1).cpu().double().numpy()
         finally:
             self.classifier.train(was)
         label, named, p = name_instances(prob, c.background)
         scores = det.scores * p
         keep = np.flatnonzero(named & (scores >= score_threshold))
+        masks = det.masks
+        if mask_logits is not None and keep.size:
+            boxes = crop_boxes(torch.from_numpy(det.masks[keep]), c.margin)
+            pasted = paste_masks(mask_logits[torch.from_numpy(keep)].cpu(), boxes, det.masks.shape[1:]).numpy()
+            masks = np.zeros_like(det.masks)
+            masks[keep] = disjoint_masks(pasted)
+            keep = keep[masks[keep].any(axis=(1, 2))]
         keep = keep[np.argsort(-scores[keep], kind="stable")]
-        return Detections(masks=det.masks[keep], class_ids=(label[keep] + 1).astype(np.int64),
+        return Detections(masks=masks[keep], class_ids=(label[keep] + 1).astype(np.int64),
                           scores=scores[keep].astype(np.float64))

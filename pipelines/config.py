@@ -187,6 +187,10 @@ class SegmentClassifier(StrictModel):
     background: bool = False
     background_fraction: float = Field(0.2, ge=0.0, lt=1.0)
     blob_share: float = Field(0.5, ge=0.0, le=1.0)
+    # a mask head: the classifier also redraws each proposal's mask at crop resolution (binary
+    # cross-entropy x `mask_weight` on the object samples; docs/networks.md, "Instance classifier")
+    refine_masks: bool = False
+    mask_weight: float = Field(1.0, gt=0.0)
 
 
 class SegmentStage(_TrainStage):

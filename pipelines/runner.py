@@ -52,6 +52,7 @@ from pipelines.config import PipelineConfig, resolve_threads
 __all__ = [
     "STAGES",
     "DEPENDENCIES",
+    "stage_dependencies",
     "TRAINING_STAGES",
     "RunnerError",
     "JsonlLogger",
@@ -78,6 +79,11 @@ DEPENDENCIES: dict[str, tuple[str, ...]] = {
     "evaluate": ("data", "segment", "completion", "deformation", "registration"),
 }
 TRAINING_STAGES = ("prior", "segment", "completion", "deformation", "registration")
+# Dependencies that only hold for some configs: evaluate reads the segmenter only when it
+# evaluates with the run's own detections (``evaluate.masks: predicted``).
+_CONDITIONAL: dict[tuple[str, str], Callable[[PipelineConfig], bool]] = {
+    ("evaluate", "segment"): lambda cfg: cfg.evaluate.masks == "predicted",
+}
 DONE = "DONE.json"
 STARTED = "STARTED.json"
 LOG = "log.jsonl"
@@ -191,16 +197,28 @@ def run_dir_for(cfg: PipelineConfig, root: str | Path = "runs") -> Path:
     return Path(root) / cfg.name
 
 
-def upstream_of(stage: str) -> list[str]:
-    """All stages ``stage`` depends on, directly or transitively, in STAGES order."""
+def stage_dependencies(stage: str, cfg: Optional[PipelineConfig] = None) -> tuple[str, ...]:
+    """Direct dependencies of ``stage`` under ``cfg``: :data:`DEPENDENCIES` less those that
+    ``cfg`` does not need (evaluate needs ``segment`` only with ``evaluate.masks: predicted``).
+    Without ``cfg``, all of :data:`DEPENDENCIES`."""
+    _check_stage(stage)
+    deps = DEPENDENCIES[stage]
+    if cfg is None:
+        return deps
+    return tuple(d for d in deps if _CONDITIONAL.get((stage, d), lambda c: True)(cfg))
+
+
+def upstream_of(stage: str, cfg: Optional[PipelineConfig] = None) -> list[str]:
+    """All stages ``stage`` depends on under ``cfg`` (:func:`stage_dependencies`), directly or
+    transitively, in STAGES order."""
     _check_stage(stage)
     seen: set[str] = set()
-    todo = list(DEPENDENCIES[stage])
+    todo = list(stage_dependencies(stage, cfg))
     while todo:
         d = todo.pop()
         if d not in seen:
             seen.add(d)
-            todo.extend(DEPENDENCIES[d])
+            todo.extend(stage_dependencies(d, cfg))
     return [s for s in STAGES if s in seen]
 
 
@@ -215,7 +233,7 @@ def stage_hashes(cfg: PipelineConfig) -> dict[str, str]:
     out: dict[str, str] = {}
     for s in STAGES:  # STAGES is topologically ordered
         payload: dict[str, Any] = {"stage": s, "section": _hashed_section(cfg, s),
-                                   "deps": {d: out[d] for d in DEPENDENCIES[s]}}
+                                   "deps": {d: out[d] for d in stage_dependencies(s, cfg)}}
         if s != "data":  # the data section has its own seed
             payload["seed"] = cfg.seed
         out[s] = config_hash(payload)
@@ -288,7 +306,7 @@ def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
         def upstream_ok(m: dict) -> bool:
             ups = m.get("upstream") or {}
             return all(status[dep] == "done" and markers[dep] is not None
-                       and ups.get(dep) == markers[dep].get("run_id") for dep in DEPENDENCIES[s])
+                       and ups.get(dep) == markers[dep].get("run_id") for dep in stage_dependencies(s, cfg))
 
         if done is not None:
             status[s] = "done" if done.get("hash") == hashes[s] and upstream_ok(done) else "stale"
@@ -445,7 +463,8 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
         return False
     if s not in registry:
         raise RunnerError(f"no implementation registered for stage '{s}'")
-    for dep in DEPENDENCIES[s]:
+    deps = stage_dependencies(s, cfg)
+    for dep in deps:
         if status[dep] != "done":
             raise RunnerError(f"stage '{s}' needs '{dep}', which is {status[dep]}: "
                               f"run '{dep}' first (or run all stages)")
@@ -455,7 +474,7 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
         started = read_marker(stage_dir / STARTED)
         fresh = started is not None and started.get("hash") != hashes[s]
     resume = status[s] == "partial" and not fresh
-    markers = {d: read_marker(run_dir / d / DONE) or {} for d in DEPENDENCIES[s]}
+    markers = {d: read_marker(run_dir / d / DONE) or {} for d in deps}
     upstream = {d: m.get("run_id") for d, m in markers.items()}
     earlier = _earlier_invocations(read_marker(stage_dir / STARTED), stage_dir) if resume else []
     started_at, started_unix = _now(), time.time()
@@ -471,7 +490,7 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
     log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None,
                       mirrors=_mirrors(s, stage_dir, tensorboard))
     ctx = StageContext(stage=s, run_dir=run_dir, stage_dir=stage_dir, cfg=cfg, device=device, log=log,
-                       inputs={u: run_dir / u for u in upstream_of(s)}, resume=resume, rank=rank)
+                       inputs={u: run_dir / u for u in upstream_of(s, cfg)}, resume=resume, rank=rank)
     torch.set_num_threads(threads)  # after the previous stage: rendering and bodies may change it
     log("start", hash=hashes[s], resume=resume, fresh=fresh, threads=threads)
     t0 = time.perf_counter()

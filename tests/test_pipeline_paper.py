@@ -157,7 +157,9 @@ def test_paper_config_runs_every_stage_on_cpu(tmp_path):
     clf = load_checkpoint(run / "segment" / "classifier.pt")
     sec = cfg["segment"]["classifier"]
     assert clf["config"] == _expected_config(CropClassifierConfig, models["classifier"], num_categories=n_cats,
-                                             crop_size=sec.get("crop_size", 64), margin=sec.get("margin", 0.15))
+                                             crop_size=sec.get("crop_size", 64), margin=sec.get("margin", 0.15),
+                                             mask_head=sec.get("refine_masks", False))
+    assert clf["config"]["mask_head"]  # paper.yaml redraws the masks as small.yaml does
     assert (clf["config"]["crop_size"], clf["config"]["widths"], clf["config"]["depths"]) == (
         96, [32, 64, 128, 256], [2, 2, 2, 2])
     ck["classifier"] = clf

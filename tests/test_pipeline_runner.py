@@ -14,6 +14,7 @@ from pipelines.runner import (
     RunnerError,
     read_marker,
     run_stages,
+    stage_dependencies,
     stage_hashes,
     stage_status,
     upstream_of,
@@ -160,6 +161,37 @@ def test_errors(tmp_path):
     with pytest.raises(RunnerError, match="returned int"):
         run_stages(cfg, tmp_path, ["data"], registry=bad)
     assert stage_status(tmp_path, cfg)["data"] != "done"
+
+
+def test_evaluate_needs_segment_only_with_predicted_masks(tmp_path):
+    """evaluate.masks gt (or a folder) runs, hashes and stays done without the segment stage;
+    with predicted masks it refuses to run before segment and goes stale when segment re-runs."""
+    gt, predicted = config(evaluate={"masks": "gt"}), config()
+    assert "segment" not in stage_dependencies("evaluate", gt) and "segment" not in upstream_of("evaluate", gt)
+    assert stage_dependencies("evaluate", predicted) == DEPENDENCIES["evaluate"]
+    assert stage_dependencies("evaluate") == DEPENDENCIES["evaluate"]
+    # a segment section edit changes the evaluate hash only where evaluate reads the segmenter
+    seg = {"segment": {"score_threshold": 0.3}}
+    assert stage_hashes(config(evaluate={"masks": "gt"}, **seg))["evaluate"] == stage_hashes(gt)["evaluate"]
+    assert stage_hashes(config(**seg))["evaluate"] != stage_hashes(predicted)["evaluate"]
+
+    run_dir = tmp_path / "gt"
+    no_segment = [s for s in STAGES if s != "segment"]
+    rec = Recorder()
+    assert run_stages(gt, run_dir, no_segment, registry=rec.registry()) == {s: "ran" for s in no_segment}
+    assert "segment" not in rec.ctx["evaluate"].inputs
+    status = stage_status(run_dir, gt)
+    assert status["evaluate"] == "done" and status["segment"] == "missing"
+    assert set(read_marker(run_dir / "evaluate" / "DONE.json")["upstream"]) == set(DEPENDENCIES["evaluate"]) - {"segment"}
+    # training the segmenter afterwards leaves the GT-mask evaluation done
+    run_stages(gt, run_dir, ["segment"], registry=Recorder().registry())
+    assert stage_status(run_dir, gt)["evaluate"] == "done"
+    # the same folder under masks: predicted: evaluate's inputs changed, so it is stale
+    assert stage_status(run_dir, predicted)["evaluate"] == "stale"
+
+    run_dir = tmp_path / "predicted"
+    with pytest.raises(RunnerError, match="stage 'evaluate' needs 'segment', which is missing"):
+        run_stages(predicted, run_dir, no_segment, registry=Recorder().registry())
 
 
 def test_dependency_graph():

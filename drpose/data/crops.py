@@ -124,8 +124,12 @@ class InstanceCropDataset(Dataset):
             (long semi-axis log-uniform in ``blob_size`` / 2 full-resolution pixels, the other
             0.3..1 of it, any angle) minus the object pixels, redrawn up to 3 times while under
             ``min_pixels``; augmented by the flip and colour jitter only.
+        mask_targets: also yield ``mask``, the instance's exact mask in the crop (before the
+            mask coarsening; all 0 for background samples), the target of the classifier's
+            mask head.
 
-    Sample: crop (Cin, S, S) float32 (channels as :func:`instance_crops`), label () int64 0-based.
+    Sample: crop (Cin, S, S) float32 (channels as :func:`instance_crops`), label () int64 0-based
+    (and mask (S, S) float32 0/1 with ``mask_targets``).
     """
 
     def __init__(
@@ -152,6 +156,7 @@ class InstanceCropDataset(Dataset):
         background_fraction: float = 0.2,
         blob_share: float = 0.5,
         blob_size: tuple[float, float] = (24.0, 160.0),
+        mask_targets: bool = False,
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -190,6 +195,7 @@ class InstanceCropDataset(Dataset):
         self.mask_jitter = float(mask_jitter)
         self.background, self.background_fraction = bool(background), float(background_fraction)
         self.blob_share, self.blob_size = float(blob_share), (float(blob_size[0]), float(blob_size[1]))
+        self.mask_targets = bool(mask_targets)
 
         self.roots = [Path(r) for r in roots]
         indices = [read_dataset(r) for r in self.roots]
@@ -341,12 +347,16 @@ class InstanceCropDataset(Dataset):
         i = self._check_index(i)
         rng = self._rng(i)
         kind, row = self._source(i, rng)
-        crop = self._blob(row, rng) if kind == "blob" else self._instance(row, rng)
+        crop, exact = self._blob(row, rng) if kind == "blob" else self._instance(row, rng)
         label = int(self._index["label"][row]) if kind == "object" else len(self.categories)
-        return {"crop": crop.contiguous(), "label": torch.tensor(label, dtype=torch.int64)}
+        out = {"crop": crop.contiguous(), "label": torch.tensor(label, dtype=torch.int64)}
+        if self.mask_targets:
+            out["mask"] = exact.contiguous() if kind == "object" else torch.zeros_like(crop[4])
+        return out
 
-    def _blob(self, f: int, rng: np.random.Generator) -> Tensor:
-        """The (Cin, S, S) crop of a table blob in frame ``self._frames[f]`` (class docstring)."""
+    def _blob(self, f: int, rng: np.random.Generator) -> tuple[Tensor, Tensor]:
+        """The (Cin, S, S) crop of a table blob in frame ``self._frames[f]`` (class docstring) and
+        its mask channel (S, S)."""
         si, fr, objects = self._frames[f]
         info, fh = self.shards[si], self._files.get(si)
         inst = _read(fh, info.path, "mask", fr, fr)
@@ -389,10 +399,12 @@ class InstanceCropDataset(Dataset):
             height = plane_height(depth_t, *self._planes[(si, fr)], origin=(ya, xa))
         crop = instance_crops(color, depth_t, torch.from_numpy(mask)[None], self.crop_size, margin=self.margin,
                               height=height, depth_scale=self.depth_scale, height_scale=self.height_scale)[0]
-        return crop.flip(-1) if flip else crop
+        crop = crop.flip(-1) if flip else crop
+        return crop, crop[4].clone()
 
-    def _instance(self, i: int, rng: np.random.Generator) -> Tensor:
-        """The (Cin, S, S) crop of instance row ``i`` (an object or a distractor), augmented."""
+    def _instance(self, i: int, rng: np.random.Generator) -> tuple[Tensor, Tensor]:
+        """The (Cin, S, S) crop of instance row ``i`` (an object or a distractor), augmented, and
+        its exact mask (S, S) before the coarsening."""
         w = self._window(i)
         jitter, flip, coarse = None, False, None
         (ya, yb), (xa, xb) = (0, w.mask.shape[0]), (0, w.mask.shape[1])
@@ -425,8 +437,9 @@ class InstanceCropDataset(Dataset):
         crop = instance_crops(color, depth_t, mask[None], self.crop_size, margin=self.margin,
                               height=height, boxes_jitter=jitter, depth_scale=self.depth_scale,
                               height_scale=self.height_scale)[0]
+        exact = crop[4].clone()
         if coarse is not None:
             crop[4] = coarsen_mask(crop[4], *coarse)
         if flip:
-            crop = crop.flip(-1)
-        return crop
+            crop, exact = crop.flip(-1), exact.flip(-1)
+        return crop, exact

@@ -86,7 +86,8 @@ def classifier_config(cfg: PipelineConfig, source: str = "<config>") -> CropClas
     sec = cfg.segment.classifier
     return model_config(CropClassifierConfig, sec.model, "segment.classifier.model",
                         {"num_categories": len(category_names(cfg)), "crop_size": sec.crop_size,
-                         "margin": sec.margin, "background": sec.background}, source)
+                         "margin": sec.margin, "background": sec.background, "mask_head": sec.refine_masks},
+                        source)
 
 
 def segmenter_spec(cfg: PipelineConfig) -> SegmenterSpec:
@@ -132,18 +133,35 @@ def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClass
                                depth_scale=net_cfg.depth_scale, height_scale=net_cfg.height_scale,
                                noise=_noise(cfg), noise_prob=sec.noise_prob,
                                cache_mb=csec.cache_mb if train else 0, background=net_cfg.background,
-                               background_fraction=csec.background_fraction, blob_share=csec.blob_share)
+                               background_fraction=csec.background_fraction, blob_share=csec.blob_share,
+                               mask_targets=net_cfg.mask_head)
 
 
-def classifier_terms(net: nn.Module, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Cross-entropy (``loss``) and accuracy of a batch of :class:`InstanceCropDataset` samples."""
-    logits = net(batch["crop"])
-    return {"loss": F.cross_entropy(logits, batch["label"]),
+def classifier_terms(net: nn.Module, batch: dict[str, Tensor], *, mask_weight: float = 1.0) -> dict[str, Tensor]:
+    """Cross-entropy and accuracy of a batch of :class:`InstanceCropDataset` samples; with a mask
+    head also its binary cross-entropy over the object samples' crops (``mask``; 0 for a batch
+    of background samples only, which have no mask to learn). ``loss`` = cross-entropy +
+    ``mask_weight`` x mask loss. (No mask IoU here: un-augmented validation crops carry the exact
+    mask as input, so the head's quality shows in the stage's mask AP on the proposals instead.)"""
+    cfg = unwrap_model(net).config
+    if not cfg.mask_head:
+        logits = net(batch["crop"])
+        ce = F.cross_entropy(logits, batch["label"])
+        return {"loss": ce, "accuracy": (logits.argmax(dim=1) == batch["label"]).float().mean()}
+    logits, mask_logits = net(batch["crop"], with_masks=True)
+    ce = F.cross_entropy(logits, batch["label"])
+    obj = batch["label"] < cfg.num_categories
+    if bool(obj.any()):
+        mask = F.binary_cross_entropy_with_logits(mask_logits[obj], batch["mask"][obj])
+    else:
+        mask = mask_logits.sum() * 0.0  # keeps the head in the graph (DDP expects every parameter used)
+    return {"loss": ce + mask_weight * mask, "cross_entropy": ce.detach(), "mask": mask.detach(),
             "accuracy": (logits.argmax(dim=1) == batch["label"]).float().mean()}
 
 
-def _classifier_loss(net: nn.Module, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-    terms = classifier_terms(net, batch)
+def _classifier_loss(net: nn.Module, batch: dict[str, Tensor], *, mask_weight: float = 1.0
+                     ) -> tuple[Tensor, dict[str, Tensor]]:
+    terms = classifier_terms(net, batch, mask_weight=mask_weight)
     return terms.pop("loss"), terms
 
 
@@ -206,7 +224,8 @@ def classifier_data(ctx: StageContext) -> ClassifierData:
     if sec.val_split is not None:
         val_ds = _crop_dataset(ctx, sec.val_split, False, net_cfg)
         idx = evenly_spaced(len(val_ds), csec.val_max)
-        val = Validation(val_ds, idx, csec.train.batch_size, classifier_terms, collate=default_collate) if idx else None
+        terms = partial(classifier_terms, mask_weight=csec.mask_weight)
+        val = Validation(val_ds, idx, csec.train.batch_size, terms, collate=default_collate) if idx else None
     return ClassifierData(net_cfg, train_ds, val)
 
 
@@ -220,7 +239,8 @@ def train_classifier(ctx: StageContext, data: ClassifierData, *, progress: bool 
     torch.manual_seed(cfg.seed)  # initial weights, whatever the segmentation net's training drew
     model = CropClassifier(data.config)
     val = data.val
-    result = train_loop(model, _classifier_loss, data.train_set, cfg.segment.classifier.train, stage_dir,
+    loss = partial(_classifier_loss, mask_weight=cfg.segment.classifier.mask_weight)
+    result = train_loop(model, loss, data.train_set, cfg.segment.classifier.train, stage_dir,
                         collate_fn=default_collate, val_fn=None if val is None else (lambda m: validate(m, val)),
                         device=ctx.device, log=lambda event, **kw: ctx.log(f"classifier_{event}", **kw),
                         seed=cfg.seed, resume=ctx.resume, progress=progress and ctx.is_main)

@@ -18,6 +18,7 @@ from .classifier import (
     CropClassifierConfig,
     crop_boxes,
     instance_crops,
+    paste_masks,
 )
 from .plane import frame_height, frame_plane, plane_height
 from .config import OUTPUT_STRIDE, SEGMENTATION_PRESETS, SegmentationConfig
@@ -50,6 +51,7 @@ __all__ = [
     "frame_height",
     "frame_plane",
     "instance_crops",
+    "paste_masks",
     "plane_height",
     "DEFAULT_LOSS_WEIGHTS",
     "OUTPUT_STRIDE",

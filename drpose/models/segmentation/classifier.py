@@ -7,9 +7,15 @@ sees a mug as 3x3 cells, too few to tell the categories apart. Each mask is ther
 of the ORIGINAL frame as a square crop around its bounding box, resampled to S x S, and a
 small residual CNN classifies it.
 
+With ``mask_head`` the same network also redraws each proposal's mask at crop resolution
+(Mask R-CNN's per-region mask head, He et al., "Mask R-CNN", ICCV 2017, on the bottom-up
+proposals instead of box proposals, the proposal's own mask being one of the crop's input
+channels): the stride-4 masks are ragged at the edges and lose thin parts, and the crop sees
+the object at up to 16x the network's resolution.
+
 Pieces: :func:`crop_boxes` (integer square boxes), :func:`instance_crops` (the crops' input
-encoding; its height channel from :func:`.plane.frame_height`), :class:`CropClassifierConfig`
-and :class:`CropClassifier`.
+encoding; its height channel from :func:`.plane.frame_height`), :class:`CropClassifierConfig`,
+:class:`CropClassifier` and :func:`paste_masks` (crop-resolution mask logits back into the frame).
 """
 from __future__ import annotations
 
@@ -30,6 +36,7 @@ __all__ = [
     "crop_boxes",
     "boxes_from_extents",
     "instance_crops",
+    "paste_masks",
 ]
 
 CLASSIFIER_PRESETS: dict[str, dict[str, Any]] = {
@@ -63,6 +70,9 @@ class CropClassifierConfig(PresetConfig):
     widths: tuple[int, ...] = (32, 64, 128, 256)
     depths: tuple[int, ...] = (2, 2, 2, 2)
     dropout: float = Field(0.2, ge=0.0, lt=1.0, description="before the final linear layer (training only)")
+    mask_head: bool = Field(False, description="also predict the instance's mask at crop resolution "
+                                               "(forward(crops, with_masks=True))")
+    mask_width: int = Field(32, ge=1, description="channels of the mask head's top-down path")
 
     @model_validator(mode="after")
     def _check(self) -> CropClassifierConfig:
@@ -91,6 +101,12 @@ class CropClassifier(nn.Module):
     Stem 3x3 conv (stride 1) -> residual basic-block stages (the first block of each strides 2)
     -> global average pooling -> dropout -> linear. Any S >= 1 works (the pooling is global);
     the config's ``crop_size`` is what the pipeline trains and infers with.
+
+    With ``config.mask_head``, ``forward(crops, with_masks=True)`` also returns mask logits (B, S, S):
+    a top-down path (FPN-like: 1x1 laterals on the stem and on every stage but the last two,
+    nearest 2x upsampling and a 3x3 conv per level) ends at the stem's resolution, a 1x1 conv
+    gives the logits, upsampled bilinearly to S x S, plus a learnt multiple of the input mask
+    channel (2 m - 1), so the head starts from the proposal and learns its corrections.
     """
 
     config_class = CropClassifierConfig
@@ -107,14 +123,48 @@ class CropClassifier(nn.Module):
         self.stages = nn.Sequential(*stages)
         self.dropout = nn.Dropout(c.dropout)
         self.fc = nn.Linear(cin, c.num_outputs)
+        # index of each stage's last block in the flat ``stages`` (its output is that stage's feature)
+        self._stage_ends = [sum(c.depths[:i + 1]) - 1 for i in range(len(c.depths))]
+        if c.mask_head:
+            # levels: the stem (stride s), then stages 0 .. n-3 (strides 2s, 4s, ...); the top of the
+            # path is the deepest of those stages (the last two, at 1/16-1/32 of S, are too coarse)
+            levels = [c.stem_width, *c.widths[:max(len(c.widths) - 2, 1)]]
+            w = c.mask_width
+            self.mask_laterals = nn.ModuleList(nn.Conv2d(ch, w, 1) for ch in levels)
+            self.mask_smooth = nn.ModuleList(_conv_norm_act(w, w, 3, c.norm) for _ in levels)
+            self.mask_logits = nn.Conv2d(w, 1, 1)
+            self.mask_prior = nn.Parameter(torch.tensor(2.0))  # logit per unit of (2 m - 1), learnt
 
-    def forward(self, crops: Tensor) -> Tensor:
+    def _check(self, crops: Tensor) -> None:
         c = self.config
         if not isinstance(crops, Tensor) or crops.dim() != 4 or crops.shape[1] != c.in_channels:
             shape = tuple(crops.shape) if isinstance(crops, Tensor) else type(crops).__name__
             raise ValueError(f"crops must have shape (B, {c.in_channels}, S, S), got {shape}")
-        x = self.stages(self.stem(crops))
-        return self.fc(self.dropout(x.mean(dim=(2, 3))))
+
+    def forward(self, crops: Tensor, with_masks: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """crops (B, Cin, S, S) -> class logits (B, C[+1]); with ``with_masks`` (a mask head
+        only) also mask logits (B, S, S). A flag rather than a second method, so that a
+        DistributedDataParallel wrapper syncs the mask head's gradients too."""
+        c = self.config
+        self._check(crops)
+        if with_masks and not c.mask_head:
+            raise ValueError("this classifier has no mask head (config.mask_head is false)")
+        x = self.stem(crops)
+        feats = [x]
+        for i, block in enumerate(self.stages):
+            x = block(x)
+            if with_masks and i in self._stage_ends[:len(self.mask_laterals) - 1]:
+                feats.append(x)
+        logits = self.fc(self.dropout(x.mean(dim=(2, 3))))
+        if not with_masks:
+            return logits
+        top = None
+        for level in reversed(range(len(self.mask_laterals))):
+            lat = self.mask_laterals[level](feats[level])
+            top = lat if top is None else lat + F.interpolate(top, size=lat.shape[2:], mode="nearest")
+            top = self.mask_smooth[level](top)
+        mask = F.interpolate(self.mask_logits(top), size=crops.shape[2:], mode="bilinear", align_corners=False)[:, 0]
+        return logits, mask + self.mask_prior * (2.0 * crops[:, 4] - 1.0)
 
 
 # ----------------------------------------------------------------------------- crops
@@ -259,3 +309,31 @@ def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, ma
     if not out:
         return torch.zeros((0, 5 + int(height is not None), S, S), dtype=torch.float32, device=depth.device)
     return torch.stack(out)
+
+
+def paste_masks(mask_logits: Tensor, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
+    """Crop-resolution mask logits back into the frame.
+
+    Args:
+        mask_logits: (K, S, S) from ``CropClassifier.forward(crops, with_masks=True)``.
+        boxes: (K, 3) int64 [y0, x0, side], the crops' boxes (:func:`crop_boxes` with the
+            classifier's margin), possibly reaching outside the frame.
+        image_size: (H, W).
+
+    Returns:
+        (K, H, W) float32 probabilities (sigmoid of the logits resized bilinearly to side x
+        side, half-pixel centres as :func:`instance_crops` resamples), 0 outside each box.
+    """
+    if mask_logits.dim() != 3 or boxes.shape != (mask_logits.shape[0], 3):
+        raise ValueError(f"mask_logits (K, S, S) and boxes (K, 3) disagree: {tuple(mask_logits.shape)}, "
+                         f"{tuple(boxes.shape)}")
+    H, W = image_size
+    out = torch.zeros((mask_logits.shape[0], H, W), dtype=torch.float32, device=mask_logits.device)
+    for k, (y0, x0, side) in enumerate(boxes.tolist()):
+        ya, yb, xa, xb = max(y0, 0), min(y0 + side, H), max(x0, 0), min(x0 + side, W)
+        if yb <= ya or xb <= xa:
+            continue
+        up = F.interpolate(mask_logits[k][None, None].float(), size=(side, side), mode="bilinear",
+                           align_corners=False)[0, 0]
+        out[k, ya:yb, xa:xb] = up[ya - y0:yb - y0, xa - x0:xb - x0].sigmoid()
+    return out
