@@ -86,3 +86,4 @@ registration:
 
 evaluate:
   split: val
+  detected_mask_erosion: 3   # as small.yaml

@@ -77,6 +77,8 @@ registration:
 evaluate:
   split: val
   # size_quantile 1, the reference's 2 max |S| (the 0.99 quantile scored lower; docs/status.md)
+  # the segmenter's masks lose 3 px of edge before the pose networks: 10deg5cm 39.4 -> 53.3 (docs/status.md)
+  detected_mask_erosion: 3
 
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]

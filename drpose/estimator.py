@@ -202,6 +202,8 @@ class PoseEstimator:
         size_quantile: 1 = the reference's size rule, 2 max |deformed prior| per axis; q < 1 =
             2 * the q-quantile of |deformed prior| per axis, robust to the few stray points of a
             deformed prior that the max picks up (docs/status.md).
+        detected_mask_erosion: pixels :meth:`pose_masks` erodes off the segmenter's masks before
+            :meth:`estimate_rgbd` (and the evaluate stage, ``predict``) take their points; 0: none.
     """
 
     def __init__(
@@ -227,7 +229,11 @@ class PoseEstimator:
         seed: int = 0,
         keep_correspondences: bool = True,
         size_quantile: float = 1.0,
+        detected_mask_erosion: int = 0,
     ) -> None:
+        if not (isinstance(detected_mask_erosion, (int, np.integer)) and 0 <= detected_mask_erosion <= 16):
+            raise EstimatorInputError(f"detected_mask_erosion must be an integer in [0, 16] pixels, "
+                                      f"got {detected_mask_erosion!r}")
         self.device = resolve_device(device)
         pri = torch.as_tensor(priors).detach()
         if pri.dim() != 3 or pri.shape[-1] != 3 or pri.shape[1] < 3 or not pri.is_floating_point():
@@ -274,6 +280,7 @@ class PoseEstimator:
         if not 0.5 <= float(size_quantile) <= 1.0:
             raise EstimatorInputError(f"size_quantile must be in [0.5, 1], got {size_quantile}")
         self.size_quantile = float(size_quantile)
+        self.detected_mask_erosion = int(detected_mask_erosion)
         self._uses_completion = torch.tensor([c in self.completion_categories for c in self.categories])
         self.last_timings: dict[str, float] = {}
         self.spec: InferenceSpec | None = None  # set by from_run
@@ -329,6 +336,7 @@ class PoseEstimator:
             "use_scaling_factors": spec.scaling_factors,
             "n_points": spec.points,
             "size_quantile": spec.size_quantile,
+            "detected_mask_erosion": spec.detected_mask_erosion,
             **kwargs,
         }
         est = cls(priors, categories, completion, deformation, registration, device=dev, **opts)
@@ -482,6 +490,16 @@ class PoseEstimator:
         d = depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
         return self.segmenter(color, d)
 
+    def pose_masks(self, masks: np.ndarray) -> np.ndarray:
+        """The masks (N, H, W) bool of :meth:`detect` as the pose networks take them: eroded by
+        ``detected_mask_erosion`` pixels (:func:`drpose.segmenter.erode_masks`; a mask that would
+        keep under 16 pixels is kept whole). The networks were trained on exact masks, and a
+        detected mask's edge adds table and background points (docs/status.md, "Detected masks
+        and pose"). Masks from other tools and GT masks do not go through it."""
+        from drpose.segmenter import erode_masks
+
+        return erode_masks(masks, self.detected_mask_erosion)
+
     def estimate_rgbd(
         self,
         color: np.ndarray | None,
@@ -492,13 +510,14 @@ class PoseEstimator:
     ) -> tuple[Detections, list[InstanceResult]]:
         """A frame in, poses out: :meth:`detect`, then :meth:`estimate` on its masks, categories and
         scores (``K`` as there: a matrix or a :class:`drpose.camera.Camera`). Returns the detections
-        and one :class:`InstanceResult` per detection (same order)."""
+        and one :class:`InstanceResult` per detection (same order); the poses are fitted on
+        :meth:`pose_masks` of the detections' masks, the detections keep the segmenter's own."""
         if isinstance(K, Camera) and np.ndim(depth) == 2:  # before the segmenter: an error even with no detection
             _check_camera_size(tuple(np.shape(depth)), K)
         dets = self.detect(color, depth)
         if not len(dets):
             return dets, []
-        return dets, self.estimate(depth, dets.masks, dets.class_ids, dets.scores, K, seed=seed)
+        return dets, self.estimate(depth, self.pose_masks(dets.masks), dets.class_ids, dets.scores, K, seed=seed)
 
     def estimate_from_nocs(
         self,

@@ -73,6 +73,9 @@ class InferenceSpec(StrictModel):
         scaling_factors: whether the registration net was trained with its scaling factors
             (``registration.scaling_factors``; paper Table IV).
         size_quantile: ``evaluate.size_quantile`` (1: the size is 2 max |deformed prior| per axis).
+        detected_mask_erosion: ``evaluate.detected_mask_erosion``: pixels eroded off each of the
+            segmenter's masks before its points go to the pose networks (0: none; runs written
+            before it have none).
         camera: the data config's camera.
         segmenter: present when the run trains the ``segment`` stage.
     """
@@ -84,6 +87,7 @@ class InferenceSpec(StrictModel):
     points: int = Field(ge=1)
     scaling_factors: bool = True
     size_quantile: float = Field(1.0, ge=0.5, le=1.0)
+    detected_mask_erosion: int = Field(0, ge=0, le=16)
     camera: CameraSpec
     segmenter: Optional[SegmenterSpec] = None
 

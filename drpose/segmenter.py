@@ -30,7 +30,7 @@ from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
 from drpose.models.segmentation import (CropClassifier, Detections, SegmentationNet, crop_boxes, detect, frame_height,
                                         instance_crops, paste_masks)
 
-__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "disjoint_masks", "SEGMENTATION_KIND",
+__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "disjoint_masks", "erode_masks", "SEGMENTATION_KIND",
            "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
 
 SEGMENTATION_KIND = "segmentation"
@@ -70,6 +70,29 @@ def disjoint_masks(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     best = prob.argmax(axis=0)
     top = np.take_along_axis(prob, best[None], axis=0)[0]
     return (best[None] == np.arange(prob.shape[0])[:, None, None]) & (top > threshold)[None]
+
+
+def erode_masks(masks: np.ndarray, radius: int, min_pixels: int = 16) -> np.ndarray:
+    """Each of ``masks`` (N, H, W) bool eroded by a disc of ``radius`` pixels (OpenCV's elliptic
+    (2r+1)^2 element; outside the frame counts as inside the mask, so a mask cut by the border
+    keeps its border pixels). A mask that would keep fewer than ``min_pixels`` pixels stays as
+    it is. radius 0 returns ``masks``. Returns (N, H, W) bool."""
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must have shape (N, H, W), got {masks.shape}")
+    if radius < 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    if radius == 0 or masks.shape[0] == 0:
+        return masks
+    import cv2
+
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    out = masks.copy()
+    for i, m in enumerate(masks):
+        e = cv2.erode(m.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
+        if int(e.sum()) >= min_pixels:
+            out[i] = e
+    return out
 
 
 class SegmenterInputError(ValueError):

@@ -294,6 +294,10 @@ class EvaluateStage(StrictModel):
     # size = 2 * this quantile of |deformed prior| per axis; 1 = the reference's 2 max |S|.
     # Also used by `predict` on the run.
     size_quantile: float = Field(1.0, ge=0.5, le=1.0)
+    # pixels eroded off each mask of the run's segmenter before its depth points go to the pose
+    # networks (trained on exact masks: a mask's edge adds background points). Also used by
+    # `predict` on the run; other tools' masks and GT masks are used as given.
+    detected_mask_erosion: int = Field(0, ge=0, le=16)
     vis_worst: int = Field(8, ge=0)  # worst instances drawn per category in evaluate's vis/; 0 disables
 
 

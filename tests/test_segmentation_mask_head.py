@@ -17,7 +17,6 @@ from torch.utils.data import default_collate
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 sys.path.insert(0, str(Path(__file__).parent))
 
-import shardfixture  # noqa: E402
 from drpose.data.crops import InstanceCropDataset  # noqa: E402
 from drpose.inference import SegmenterSpec  # noqa: E402
 from drpose.models import MODEL_REGISTRY, build_from_checkpoint  # noqa: E402
@@ -28,7 +27,8 @@ from pipelines.registry import build_registry  # noqa: E402
 from pipelines.runner import run_stages  # noqa: E402
 from pipelines.stages import segment as segment_stage  # noqa: E402
 from test_pipeline_stages import NOCS_CATS, tiny_config, write_config  # noqa: E402
-from test_segmentation_classifier import A, B, CATS, H, W, FakeNet, fake_frame  # noqa: E402
+# fixture_root: the classifier tests' shard fixture (4 frames of 160x120), shared
+from test_segmentation_classifier import A, B, CATS, H, W, FakeNet, fake_frame, fixture_root  # noqa: E402,F401
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -100,13 +100,6 @@ def test_mask_head_shapes_and_classes_unchanged_by_it():
         plain(x, with_masks=True)
     # without the head the state dict is the classifier's as before (old classifier.pt files load)
     assert not any(k.startswith("mask_") for k in plain.state_dict())
-
-
-@pytest.fixture(scope="module")
-def fixture_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("maskfix") / "train"
-    shardfixture.make_dataset(root, num_frames=4, frames_per_shard=2, width=160, height=120, seed=4)
-    return root
 
 
 def test_dataset_mask_targets_are_the_exact_masks(fixture_root):

@@ -126,8 +126,8 @@ class CropClassifier(nn.Module):
         # index of each stage's last block in the flat ``stages`` (its output is that stage's feature)
         self._stage_ends = [sum(c.depths[:i + 1]) - 1 for i in range(len(c.depths))]
         if c.mask_head:
-            # levels: the stem (stride s), then stages 0 .. n-3 (strides 2s, 4s, ...); the top of the
-            # path is the deepest of those stages (the last two, at 1/16-1/32 of S, are too coarse)
+            # levels: the stem (stride s), then stages 0 .. n-3 (strides 2s, 4s, ...); the last two
+            # stages are left out (for `small` at 64x64 they are 4x4 and 2x2: too coarse for a mask)
             levels = [c.stem_width, *c.widths[:max(len(c.widths) - 2, 1)]]
             w = c.mask_width
             self.mask_laterals = nn.ModuleList(nn.Conv2d(ch, w, 1) for ch in levels)
