@@ -214,6 +214,9 @@ def _ddp_worker(rank: int, init_file: str, out_dir: str, result_file: str) -> No
         train_loop(m, mse, NoisyDataset(n=16), cfg(steps=6, batch_size=4, checkpoint_every=3), out_dir,
                    log=log, progress=False, seed=3)
         torch.save({"params": params(m)}, f"{result_file}.{rank}")
+        # both ranks done before either tears gloo down: a rank that destroys the group while the
+        # other still has gloo work in flight can abort ("terminate called without an active exception")
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
