@@ -347,16 +347,15 @@ class InstanceCropDataset(Dataset):
         i = self._check_index(i)
         rng = self._rng(i)
         kind, row = self._source(i, rng)
-        crop, exact = self._blob(row, rng) if kind == "blob" else self._instance(row, rng)
+        crop, exact = (self._blob(row, rng), None) if kind == "blob" else self._instance(row, rng)
         label = int(self._index["label"][row]) if kind == "object" else len(self.categories)
         out = {"crop": crop.contiguous(), "label": torch.tensor(label, dtype=torch.int64)}
         if self.mask_targets:
             out["mask"] = exact.contiguous() if kind == "object" else torch.zeros_like(crop[4])
         return out
 
-    def _blob(self, f: int, rng: np.random.Generator) -> tuple[Tensor, Tensor]:
-        """The (Cin, S, S) crop of a table blob in frame ``self._frames[f]`` (class docstring) and
-        its mask channel (S, S)."""
+    def _blob(self, f: int, rng: np.random.Generator) -> Tensor:
+        """The (Cin, S, S) crop of a table blob in frame ``self._frames[f]`` (class docstring)."""
         si, fr, objects = self._frames[f]
         info, fh = self.shards[si], self._files.get(si)
         inst = _read(fh, info.path, "mask", fr, fr)
@@ -399,8 +398,7 @@ class InstanceCropDataset(Dataset):
             height = plane_height(depth_t, *self._planes[(si, fr)], origin=(ya, xa))
         crop = instance_crops(color, depth_t, torch.from_numpy(mask)[None], self.crop_size, margin=self.margin,
                               height=height, depth_scale=self.depth_scale, height_scale=self.height_scale)[0]
-        crop = crop.flip(-1) if flip else crop
-        return crop, crop[4].clone()
+        return crop.flip(-1) if flip else crop
 
     def _instance(self, i: int, rng: np.random.Generator) -> tuple[Tensor, Tensor]:
         """The (Cin, S, S) crop of instance row ``i`` (an object or a distractor), augmented, and

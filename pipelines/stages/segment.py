@@ -144,19 +144,17 @@ def classifier_terms(net: nn.Module, batch: dict[str, Tensor], *, mask_weight: f
     ``mask_weight`` x mask loss. (No mask IoU here: un-augmented validation crops carry the exact
     mask as input, so the head's quality shows in the stage's mask AP on the proposals instead.)"""
     cfg = unwrap_model(net).config
-    if not cfg.mask_head:
-        logits = net(batch["crop"])
-        ce = F.cross_entropy(logits, batch["label"])
-        return {"loss": ce, "accuracy": (logits.argmax(dim=1) == batch["label"]).float().mean()}
-    logits, mask_logits = net(batch["crop"], with_masks=True)
+    logits, mask_logits = net(batch["crop"], with_masks=True) if cfg.mask_head else (net(batch["crop"]), None)
     ce = F.cross_entropy(logits, batch["label"])
+    accuracy = (logits.argmax(dim=1) == batch["label"]).float().mean()
+    if mask_logits is None:
+        return {"loss": ce, "accuracy": accuracy}
     obj = batch["label"] < cfg.num_categories
     if bool(obj.any()):
         mask = F.binary_cross_entropy_with_logits(mask_logits[obj], batch["mask"][obj])
     else:
         mask = mask_logits.sum() * 0.0  # keeps the head in the graph (DDP expects every parameter used)
-    return {"loss": ce + mask_weight * mask, "cross_entropy": ce.detach(), "mask": mask.detach(),
-            "accuracy": (logits.argmax(dim=1) == batch["label"]).float().mean()}
+    return {"loss": ce + mask_weight * mask, "cross_entropy": ce.detach(), "mask": mask.detach(), "accuracy": accuracy}
 
 
 def _classifier_loss(net: nn.Module, batch: dict[str, Tensor], *, mask_weight: float = 1.0

@@ -123,8 +123,7 @@ class CropClassifier(nn.Module):
         self.stages = nn.Sequential(*stages)
         self.dropout = nn.Dropout(c.dropout)
         self.fc = nn.Linear(cin, c.num_outputs)
-        # index of each stage's last block in the flat ``stages`` (its output is that stage's feature)
-        self._stage_ends = [sum(c.depths[:i + 1]) - 1 for i in range(len(c.depths))]
+        self._mask_taps: frozenset[int] = frozenset()  # blocks of ``stages`` whose outputs the mask head reads
         if c.mask_head:
             # levels: the stem (stride s), then stages 0 .. n-3 (strides 2s, 4s, ...); the last two
             # stages are left out (for `small` at 64x64 they are 4x4 and 2x2: too coarse for a mask)
@@ -134,6 +133,8 @@ class CropClassifier(nn.Module):
             self.mask_smooth = nn.ModuleList(_conv_norm_act(w, w, 3, c.norm) for _ in levels)
             self.mask_logits = nn.Conv2d(w, 1, 1)
             self.mask_prior = nn.Parameter(torch.tensor(2.0))  # logit per unit of (2 m - 1), learnt
+            # the last block of each tapped stage in the flat ``stages`` (its output is that stage's feature)
+            self._mask_taps = frozenset(sum(c.depths[:i + 1]) - 1 for i in range(len(levels) - 1))
 
     def _check(self, crops: Tensor) -> None:
         c = self.config
@@ -153,7 +154,7 @@ class CropClassifier(nn.Module):
         feats = [x]
         for i, block in enumerate(self.stages):
             x = block(x)
-            if with_masks and i in self._stage_ends[:len(self.mask_laterals) - 1]:
+            if with_masks and i in self._mask_taps:
                 feats.append(x)
         logits = self.fc(self.dropout(x.mean(dim=(2, 3))))
         if not with_masks:
