@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from drpose.geometry import grid_subsample, radius_neighbors
-from drpose.models.kpconv import KPFCN, KPConv, ResnetBottleneckBlock, instance_norm, kernel_points
+from drpose.models.kpconv import (KPFCN, InfluenceCache, KPConv, ResnetBottleneckBlock, instance_norm, kernel_influence,
+                                  kernel_points)
 from drpose.models.neighborhood import (
     build_pyramid,
     carry_to_layer,
@@ -122,6 +123,30 @@ def test_kpconv_matches_formula_and_handles_shadow():
     assert torch.equal(y[-1], torch.zeros(6))
     with pytest.raises(ValueError, match="x must be"):
         conv(q, s, nb, torch.randn(79, 4))
+
+
+def test_influence_cache_shares_one_layer_and_checks_the_kernel():
+    torch.manual_seed(0)
+    s = _cloud(90, 5, 0.3)
+    n = torch.tensor([90])
+    nb = radius_neighbors(s, s, n, n, 0.1, 12)
+    a, b = KPConv(4, 6, 0.1), KPConv(4, 6, 0.1)
+    x = torch.randn(90, 4)
+    cache = InfluenceCache()
+    ya, yb = a(s, s, nb, x, cache), b(s, s, nb, x, cache)
+    assert torch.equal(ya, a(s, s, nb, x)) and torch.equal(yb, b(s, s, nb, x))
+    assert len(cache._entries) == 1  # the second convolution reused the first one's influences
+    with torch.no_grad():
+        b.kernel_points.mul_(0.5)  # a checkpoint whose blocks carry another kernel
+    assert torch.equal(b(s, s, nb, x, cache), b(s, s, nb, x)) and len(cache._entries) == 2
+    infl, count = kernel_influence(s, s, nb, a.kernel_points, a.extent)
+    assert infl.shape == (90, 15, 12) and count.shape == (90, 1) and bool((infl >= 0).all())
+    assert torch.equal(count[:, 0], (nb < 90).sum(1).clamp(min=1))
+
+
+def test_cloud_norm_gradient_closed_form():
+    x = torch.randn(45, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: instance_norm(t, [10, 0, 20, 15], "cloud"), (x,))
 
 
 def test_kpconv_permutation_and_translation():

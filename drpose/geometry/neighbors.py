@@ -206,7 +206,7 @@ def radius_neighbors(
         raise ValueError(f"q_lengths has {ql.numel()} clouds but s_lengths has {sl.numel()}")
     ns = supports.shape[0]
     with torch.no_grad():
-        out = _radius_search_grid(queries.detach(), supports.detach(), ql, sl, radius, max_neighbors)
+        out = _radius_search_shrunk(queries.detach(), supports.detach(), ql, sl, radius, max_neighbors)
     if trim and out.numel():
         width = int((out < ns).sum(1).max())
         out = out[:, : max(1, min(width, max_neighbors))]
@@ -218,6 +218,58 @@ _OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"
 
 # Elements of one (queries x candidates) block of the radius search.
 _RADIUS_BLOCK_ELEMS = 1 << 23
+# (float32 inf bits) << 32: above every in-ball pair's selection key; marks an empty slot
+_INF_KEY = 0x7F800000 << 32
+
+
+# Radius of the first pass of the search, as a fraction of the requested one; clouds whose
+# supports fill the first pass's cells with fewer than k / _DENSE_CELL_DIVISOR points on
+# average skip it (most of their queries would be searched again).
+_FIRST_PASS_RADIUS = 0.7
+_DENSE_CELL_DIVISOR = 3.0
+
+
+def _radius_search_shrunk(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tensor, radius: float, k: int) -> Tensor:
+    """The ``k`` nearest supports within ``radius``, searched first within a smaller radius.
+
+    A query with ``k`` hits closer than r' < r has its ``k`` nearest within r among them (every
+    other support is at least r' away), so only the queries with fewer hits are searched again
+    at the full radius. The first pass runs on the queries of dense clouds only (the raw
+    observed points, where ``k`` is far below the points in a ball); there it looks at about
+    half of the pairs. The result equals one full search, which equals a stable brute force
+    (:func:`_radius_search_grid`): (Nq, k) indices into the stacked supports, shadow Ns.
+    """
+    ns = supports.shape[0]
+    if ns == 0 or queries.shape[0] == 0:
+        return _radius_search_grid(queries, supports, ql, sl, radius, k)
+    first = radius * _FIRST_PASS_RADIUS
+    dense = sl >= _occupied_cells(supports, sl, first) * (k / _DENSE_CELL_DIVISOR)  # (C,)
+    if not bool(dense.any()):
+        return _radius_search_grid(queries, supports, ql, sl, radius, k)
+    qb = torch.repeat_interleave(torch.arange(ql.numel(), device=ql.device), ql)
+    out = torch.full((queries.shape[0], k), ns, dtype=torch.long, device=queries.device)
+    rows = dense[qb].nonzero().flatten()
+    out[rows] = _radius_search_grid(queries.index_select(0, rows), supports, _counts(qb, rows, ql.numel()),
+                                    sl, first, k)
+    redo = (out[:, -1] == ns).nonzero().flatten()  # short of k hits, or a sparse cloud's
+    if redo.numel():
+        out[redo] = _radius_search_grid(queries.index_select(0, redo), supports, _counts(qb, redo, ql.numel()),
+                                        sl, radius, k)
+    return out
+
+
+def _counts(cloud: Tensor, rows: Tensor, num_clouds: int) -> Tensor:
+    """(N,) cloud id per row, (R,) selected rows (in order) -> (C,) selected rows per cloud."""
+    return torch.bincount(cloud.index_select(0, rows), minlength=num_clouds)
+
+
+def _occupied_cells(points: Tensor, lengths: Tensor, cell: float) -> Tensor:
+    """(N, 3) stacked clouds, (C,) lengths -> (C,) long number of occupied cells of edge ``cell``."""
+    cloud = torch.repeat_interleave(torch.arange(lengths.numel(), device=points.device), lengths)
+    ijk = torch.floor((points - points.min(0).values) / cell).long()
+    dims = ijk.max(0).values + 1
+    key = ((cloud * dims[0] + ijk[:, 0]) * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    return torch.bincount(torch.unique(key) // (dims[0] * dims[1] * dims[2]), minlength=lengths.numel())
 
 
 def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tensor, radius: float, k: int) -> Tensor:
@@ -225,9 +277,9 @@ def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tenso
 
     Candidates are the supports in the 27 cells around each query's cell, in the same cloud
     (looked up once per occupied query cell). They are laid out query by query in a padded
-    (queries, most candidates of a query) block of d^2 (inf outside the ball), from which
-    ``topk`` keeps the ``k`` nearest; equal distances are ordered by support index, as a
-    stable brute force orders them. Returns (Nq, k) indices into the stacked supports,
+    (queries, most candidates of a query) block of d^2 (inf outside the ball), from which the
+    ``k`` smallest (distance, support index) pairs are kept: a stable brute force's result,
+    ties at the k-th neighbour included. Returns (Nq, k) indices into the stacked supports,
     shadow index Ns.
     """
     dev = queries.device
@@ -253,7 +305,7 @@ def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tenso
     around = key(qc[rep, None, :] + offsets, qb[rep, None])  # (U, 27)
     lo = torch.searchsorted(sorted_key, around)
     cnt = torch.searchsorted(sorted_key, around, right=True) - lo
-    q_lo, q_cnt = lo[inv], cnt[inv]  # (Nq, 27)
+    q_lo, q_cnt = lo.index_select(0, inv), cnt.index_select(0, inv)  # (Nq, 27)
     # skip the cells the query's ball cannot reach: per axis, the gap from the query to the
     # neighbouring cell is its offset inside its own cell (cell units); about a quarter of the pairs
     frac = (queries - origin) / radius - (qc - 1).to(queries.dtype)  # (Nq, 3) in [0, 1)
@@ -266,7 +318,8 @@ def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tenso
         return out
     r2 = radius * radius
     step = max(1, _RADIUS_BLOCK_ELEMS // width)
-    sorted_supports = supports[order]  # candidates of a cell are contiguous rows here
+    # index_select throughout: faster than advanced indexing for these row gathers on CPU
+    sorted_supports = supports.index_select(0, order)  # candidates of a cell are contiguous rows here
     for a in range(0, nq, step):
         b = min(a + step, nq)
         c = q_cnt[a:b].flatten()  # pairs per (query, cell), query-major
@@ -274,21 +327,31 @@ def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tenso
         # position of every pair in the sorted supports: its cell's range start + its rank in it
         pos = torch.repeat_interleave(q_lo[a:b].flatten() - (torch.cumsum(c, 0) - c), c)
         pos += torch.arange(pos.numel(), device=dev)
-        d2 = (sorted_supports[pos] - torch.repeat_interleave(queries[a:b], n, dim=0)).square().sum(-1)
+        d2 = (sorted_supports.index_select(0, pos) - torch.repeat_interleave(queries[a:b], n, dim=0))
+        d2 = d2.square().sum(-1)
         w = int(n.max())
         if w == 0:
             continue
         filled = torch.arange(w, device=dev) < n[:, None]  # row-major fill = query-major pairs
+        kk = min(k, w)
+        if d2.dtype == torch.float32 and ns < 2**31:
+            # Select on one int64 key per pair: the bits of a non-negative float32 order as the
+            # float does, so (bits << 32) | support index ranks by distance, then index; the k
+            # smallest keys are a stable brute force's k nearest, ties at the k-th included.
+            pair_key = (d2.view(torch.int32).to(torch.int64) << 32) | order.index_select(0, pos)
+            keys = torch.full((b - a, w), _INF_KEY, dtype=torch.int64, device=dev)
+            keys[filled] = torch.where(d2 < r2, pair_key, _INF_KEY)
+            top, _ = torch.topk(keys, kk, dim=1, largest=False, sorted=True)
+            out[a:b, :kk] = torch.where(top == _INF_KEY, ns, top & 0xFFFFFFFF)
+            continue
+        # other dtypes: the rows in support order, then a stable sort by distance
+        cand = torch.full((b - a, w), ns, dtype=torch.long, device=dev)
+        cand[filled] = order.index_select(0, pos)
         dist = torch.full((b - a, w), torch.inf, dtype=d2.dtype, device=dev)
         dist[filled] = torch.where(d2 < r2, d2, torch.inf)
-        kk = min(k, w)
-        best, slot = torch.topk(dist, kk, dim=1, largest=False, sorted=True)
-        row_start = torch.cumsum(n, 0) - n
-        best_idx = order[pos[(row_start[:, None] + slot).clamp_max(max(pos.numel() - 1, 0))]]
-        # topk leaves the order of equal distances open: order them by support index
-        by_idx = torch.argsort(best_idx, dim=1, stable=True)
-        best, best_idx = torch.gather(best, 1, by_idx), torch.gather(best_idx, 1, by_idx)
-        by_dist = torch.argsort(best, dim=1, stable=True)
-        best, best_idx = torch.gather(best, 1, by_dist), torch.gather(best_idx, 1, by_dist)
+        by_idx = torch.argsort(cand, dim=1, stable=True)
+        cand, dist = torch.gather(cand, 1, by_idx), torch.gather(dist, 1, by_idx)
+        by_dist = torch.argsort(dist, dim=1, stable=True)[:, :kk]
+        best, best_idx = torch.gather(dist, 1, by_dist), torch.gather(cand, 1, by_dist)
         out[a:b, :kk] = torch.where(torch.isinf(best), ns, best_idx)
     return out

@@ -23,6 +23,8 @@ __all__ = [
     "kernel_points",
     "instance_norm",
     "KPConv",
+    "kernel_influence",
+    "InfluenceCache",
     "UnaryBlock",
     "SimpleBlock",
     "ResnetBottleneckBlock",
@@ -96,16 +98,46 @@ def instance_norm(x: Tensor, lengths: Tensor | Sequence[int], mode: NormMode = "
     sizes = lengths.tolist() if isinstance(lengths, Tensor) else list(lengths)
     if sum(sizes) != x.shape[0]:
         raise ValueError(f"lengths {sizes} do not sum to the {x.shape[0]} rows of x")
-    # Per-cloud slices: dense reductions, where a scatter over cloud ids (index_add_) ran
-    # single-threaded and was the largest part of a registration step after the neighbour search.
-    parts = []
-    for seg in x.split(sizes):
-        if seg.shape[0] == 0:
-            parts.append(seg)
-            continue
-        var, mean = torch.var_mean(seg, dim=0, unbiased=False, keepdim=True)
-        parts.append((seg - mean) * torch.rsqrt(var + eps))
-    return torch.cat(parts, 0)
+    return _CloudNorm.apply(x, sizes, eps)
+
+
+class _CloudNorm(torch.autograd.Function):
+    """Instance norm per contiguous cloud slice, with its closed-form gradient.
+
+    Per-cloud slices give dense reductions (a scatter over cloud ids, ``index_add_``, ran
+    single-threaded and was the largest part of a registration step after the neighbour
+    search); the closed form dx = r (dy - mean(dy) - y mean(dy y)) replaces autograd's chain
+    of about ten small kernels per cloud and norm.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, sizes: list[int], eps: float) -> Tensor:
+        ys, rs = [], []
+        for seg in x.split(sizes):
+            if seg.shape[0] == 0:
+                ys.append(seg)
+                rs.append(seg.new_zeros(1, seg.shape[1]))
+                continue
+            var, mean = torch.var_mean(seg, dim=0, unbiased=False, keepdim=True)
+            r = torch.rsqrt(var + eps)
+            ys.append((seg - mean) * r)
+            rs.append(r)
+        y = torch.cat(ys, 0)
+        ctx.save_for_backward(y, torch.cat(rs, 0))
+        ctx.sizes = sizes
+        return y
+
+    @staticmethod
+    def backward(ctx, dy: Tensor) -> tuple[Tensor, None, None]:
+        y, r = ctx.saved_tensors
+        dy = dy.to(y.dtype)
+        parts = []
+        for i, (yy, gg) in enumerate(zip(y.split(ctx.sizes), dy.split(ctx.sizes))):
+            if yy.shape[0] == 0:
+                parts.append(gg)
+                continue
+            parts.append((gg - gg.mean(0, keepdim=True) - yy * (gg * yy).mean(0, keepdim=True)) * r[i : i + 1])
+        return torch.cat(parts, 0), None, None
 
 
 class KPConv(nn.Module):
@@ -139,13 +171,17 @@ class KPConv(nn.Module):
         self.weights = nn.Parameter(torch.empty(num_kernel_points, in_dim, out_dim))
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
 
-    def forward(self, q_points: Tensor, s_points: Tensor, neighbors: Tensor, x: Tensor) -> Tensor:
+    def forward(
+        self, q_points: Tensor, s_points: Tensor, neighbors: Tensor, x: Tensor, cache: InfluenceCache | None = None
+    ) -> Tensor:
         """
         Args:
             q_points: (Nq, 3) query points.
             s_points: (Ns, 3) support points.
             neighbors: (Nq, H) long into supports, shadow index Ns for empty slots.
             x: (Ns, in_dim) support features.
+            cache: influences already computed in this forward (:class:`InfluenceCache`);
+                the convolutions of one layer share one.
 
         Returns:
             (Nq, out_dim).
@@ -153,18 +189,70 @@ class KPConv(nn.Module):
         ns = s_points.shape[0]
         if x.shape != (ns, self.in_dim):
             raise ValueError(f"x must be ({ns}, {self.in_dim}), got {tuple(x.shape)}")
+        kp = self.kernel_points.to(s_points.dtype)
+        if cache is None:
+            infl, count = kernel_influence(q_points, s_points, neighbors, kp, self.extent)
+        else:
+            infl, count = cache.get(q_points, s_points, neighbors, kp, self.extent)
         nq, h = neighbors.shape
-        valid = neighbors < ns  # (Nq, H)
-        idx = neighbors.clamp(max=max(ns - 1, 0)).reshape(-1)
-        rel = s_points.index_select(0, idx).view(nq, h, 3) - q_points[:, None, :]  # (Nq, H, 3)
-        dist = (rel[:, :, None, :] - self.kernel_points.to(rel.dtype)).norm(dim=-1)  # (Nq, H, K)
-        infl = (1.0 - dist / self.extent).clamp(min=0.0) * valid[..., None].to(rel.dtype)
         # index_select: its backward (index_add) is much cheaper than advanced indexing's.
+        idx = neighbors.clamp(max=max(ns - 1, 0)).reshape(-1)
         feats = x.index_select(0, idx).view(nq, h, self.in_dim)  # (Nq, H, Cin)
-        weighted = infl.transpose(1, 2) @ feats  # (Nq, K, Cin)
+        weighted = infl.to(feats.dtype) @ feats  # (Nq, K, Cin)
         out = weighted.reshape(weighted.shape[0], -1) @ self.weights.reshape(-1, self.out_dim)
-        count = valid.sum(1, keepdim=True).clamp(min=1).to(out.dtype)
-        return out / count
+        return out / count.to(out.dtype)
+
+
+def kernel_influence(
+    q_points: Tensor, s_points: Tensor, neighbors: Tensor, kernel: Tensor, extent: float
+) -> tuple[Tensor, Tensor]:
+    """Linear kernel-point influences of each query's neighbours and its real-neighbour count.
+
+    Args:
+        q_points: (Nq, 3); s_points: (Ns, 3); neighbors: (Nq, H) long, shadow index Ns.
+        kernel: (K, 3) kernel points (already scaled by the radius); extent: influence radius.
+
+    Returns:
+        infl: (Nq, K, H) max(0, 1 - |(p_n - q) - k| / extent), 0 on shadow slots.
+        count: (Nq, 1) real neighbours per query, at least 1.
+    """
+    ns = s_points.shape[0]
+    nq, h = neighbors.shape
+    valid = neighbors < ns  # (Nq, H)
+    idx = neighbors.clamp(max=max(ns - 1, 0)).reshape(-1)
+    rel = s_points.index_select(0, idx).view(nq, h, 3) - q_points[:, None, :]  # (Nq, H, 3)
+    # cdist's direct (not matrix-product) mode: the same |a - b| as broadcasting, without the
+    # (Nq, H, K, 3) intermediate that made this the largest part of the encoder's forward.
+    dist = torch.cdist(rel.reshape(1, -1, 3), kernel[None].to(rel.dtype),
+                       compute_mode="donot_use_mm_for_euclid_dist").view(nq, h, -1)  # (Nq, H, K)
+    if dist.requires_grad:  # points with a gradient (the pyramid's never have one)
+        infl = (1.0 - dist / extent).clamp(min=0.0) * valid[..., None].to(rel.dtype)
+    else:  # the same values in place, without four (Nq, H, K) temporaries
+        infl = dist.div_(extent).neg_().add_(1.0).clamp_(min=0.0).masked_fill_(~valid[..., None], 0.0)
+    return infl.transpose(1, 2), valid.sum(1, keepdim=True).clamp(min=1)
+
+
+class InfluenceCache:
+    """Kernel influences of one forward pass, keyed by neighbour index and kernel.
+
+    The blocks of a layer convolve over the same neighbours with the same (fixed, untrained)
+    kernel points, so their influences are equal; computing them once per layer removes about
+    half of the encoder's geometry work. Entries are checked against the kernel's values, so a
+    checkpoint whose blocks carry different kernels still gets its own influences.
+    """
+
+    def __init__(self) -> None:
+        self._entries: list[tuple[Tensor, Tensor, Tensor, float, Tensor, Tensor, Tensor]] = []
+
+    def get(self, q_points: Tensor, s_points: Tensor, neighbors: Tensor, kernel: Tensor,
+            extent: float) -> tuple[Tensor, Tensor]:
+        """:func:`kernel_influence`, computed on the first call for these very tensors."""
+        for nb, q, s, ext, k, infl, count in self._entries:
+            if nb is neighbors and q is q_points and s is s_points and ext == extent and torch.equal(k, kernel):
+                return infl, count
+        infl, count = kernel_influence(q_points, s_points, neighbors, kernel, extent)
+        self._entries.append((neighbors, q_points, s_points, float(extent), kernel, infl, count))
+        return infl, count
 
 
 class UnaryBlock(nn.Module):
@@ -196,10 +284,10 @@ class SimpleBlock(nn.Module):
         self.out_dim = out_dim // 2
         self.KPConv = KPConv(in_dim, out_dim // 2, radius, **kp)
 
-    def forward(self, x: Tensor, pyr: Pyramid) -> Tensor:
+    def forward(self, x: Tensor, pyr: Pyramid, cache: InfluenceCache | None = None) -> Tensor:
         L = self.layer
         p = pyr.points[L]
-        x = self.KPConv(p, p, pyr.neighbors[L], x)
+        x = self.KPConv(p, p, pyr.neighbors[L], x, cache)
         return F.leaky_relu(instance_norm(x, pyr.lengths[L], self.norm), self.slope)
 
 
@@ -222,13 +310,13 @@ class ResnetBottleneckBlock(nn.Module):
         self.unary2 = UnaryBlock(mid, out_dim, relu=False, slope=slope, norm=norm)
         self.unary_shortcut = UnaryBlock(in_dim, out_dim, relu=False, slope=slope, norm=norm) if in_dim != out_dim else None
 
-    def forward(self, x: Tensor, pyr: Pyramid) -> Tensor:
+    def forward(self, x: Tensor, pyr: Pyramid, cache: InfluenceCache | None = None) -> Tensor:
         L = self.layer
         out_layer = L + 1 if self.strided else L
         nb = pyr.pools[L] if self.strided else pyr.neighbors[L]
         oc = pyr.lengths[out_layer]
         h = self.unary1(x, pyr.lengths[L]) if self.unary1 is not None else x
-        h = self.KPConv(pyr.points[out_layer], pyr.points[L], nb, h)
+        h = self.KPConv(pyr.points[out_layer], pyr.points[L], nb, h, cache)
         h = F.leaky_relu(instance_norm(h, oc, self.norm), self.slope)
         h = self.unary2(h, oc)
         sc = _max_pool(x, nb) if self.strided else x
@@ -302,10 +390,11 @@ class KPFCN(nn.Module):
         if pyr.num_layers != self.num_layers:
             raise ValueError(f"pyramid has {pyr.num_layers} layers, the encoder {self.num_layers}")
         skips: list[Tensor] = []
+        cache = InfluenceCache()
         for i, block in enumerate(self.encoder_blocks):
             if i in self.skip_before:
                 skips.append(x)
-            x = block(x, pyr)
+            x = block(x, pyr, cache)
         for step, block in enumerate(self.decoder_blocks):
             L = self.num_layers - 2 - step
             up = pyr.upsamples[L]

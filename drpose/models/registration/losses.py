@@ -114,9 +114,8 @@ def assignment_entropy(log_assignment: Tensor, mask: Tensor) -> Tensor:
     Returns:
         Scalar.
     """
-    finite = torch.isfinite(log_assignment)
-    log_a = log_assignment.masked_fill(~finite, 0.0)
-    ent = -(log_a.exp() * log_a * finite).sum(-1)
+    # exp(-inf) = 0 and the masked log is 0 there, so those terms vanish without a mask product
+    ent = -(log_assignment.exp() * log_assignment.masked_fill(~torch.isfinite(log_assignment), 0.0)).sum(-1)
     return _instance_mean(ent, mask)
 
 
