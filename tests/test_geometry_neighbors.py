@@ -160,21 +160,6 @@ def test_radius_neighbors_matches_brute_force(seed, ql, sfac, r, k):
     np.testing.assert_array_equal(got.numpy(), brute_radius(q, s, ql, sl, r, k))
 
 
-def _stable_brute_radius(q, s, ql, sl, r, k):
-    """The same float32 d^2 as the search, neighbours by (distance, index): a stable brute force."""
-    out = torch.full((q.shape[0], k), s.shape[0], dtype=torch.long)
-    qo = so = 0
-    for nq, ns in zip(ql, sl):
-        for j in range(nq):
-            d2 = (s[so : so + ns] - q[qo + j]).square().sum(-1)
-            order = torch.argsort(d2, stable=True)
-            cand = order[d2[order] < r * r][:k]
-            out[qo + j, : cand.numel()] = cand + so
-        qo += nq
-        so += ns
-    return out
-
-
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("jitter", [0.0, 0.01])
 def test_radius_neighbors_dense_ties_match_stable_brute_force(jitter, dtype):
@@ -189,12 +174,12 @@ def test_radius_neighbors_dense_ties_match_stable_brute_force(jitter, dtype):
     pts = torch.cat([dense, sparse, dense[:200] + 0.5]).to(dtype)
     lengths = [dense.shape[0], sparse.shape[0], 200]
     got = radius_neighbors(pts, pts, torch.tensor(lengths), torch.tensor(lengths), 2.5, 8)
-    assert torch.equal(got, _stable_brute_radius(pts, pts, lengths, lengths, 2.5, 8))
+    np.testing.assert_array_equal(got.numpy(), brute_radius(pts.numpy(), pts.numpy(), lengths, lengths, 2.5, 8))
     # supports of another size than the queries (a pooling search)
     sub = torch.cat([dense[::3], sparse[:0], dense[:200][::3] + 0.5]).to(dtype)
     sub_lengths = [dense[::3].shape[0], 0, dense[:200][::3].shape[0]]
     got = radius_neighbors(sub, pts, torch.tensor(sub_lengths), torch.tensor(lengths), 2.0, 12)
-    assert torch.equal(got, _stable_brute_radius(sub, pts, sub_lengths, lengths, 2.0, 12))
+    np.testing.assert_array_equal(got.numpy(), brute_radius(sub.numpy(), pts.numpy(), sub_lengths, lengths, 2.0, 12))
 
 
 def test_radius_neighbors_per_cloud_and_trim():

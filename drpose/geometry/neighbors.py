@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor
 
-from .sampling import _check_lengths, _require_float, gather_points
+from .sampling import _check_lengths, _require_float, gather_points, grid_subsample
 
 __all__ = ["knn", "ball_query", "three_nn_interpolate", "radius_neighbors", "pairwise_dist"]
 
@@ -243,7 +243,8 @@ def _radius_search_shrunk(queries: Tensor, supports: Tensor, ql: Tensor, sl: Ten
     if ns == 0 or queries.shape[0] == 0:
         return _radius_search_grid(queries, supports, ql, sl, radius, k)
     first = radius * _FIRST_PASS_RADIUS
-    dense = sl >= _occupied_cells(supports, sl, first) * (k / _DENSE_CELL_DIVISOR)  # (C,)
+    occupied = grid_subsample(supports, sl, first)[1]  # (C,) occupied cells of edge r' per cloud
+    dense = sl >= occupied * (k / _DENSE_CELL_DIVISOR)
     if not bool(dense.any()):
         return _radius_search_grid(queries, supports, ql, sl, radius, k)
     qb = torch.repeat_interleave(torch.arange(ql.numel(), device=ql.device), ql)
@@ -261,15 +262,6 @@ def _radius_search_shrunk(queries: Tensor, supports: Tensor, ql: Tensor, sl: Ten
 def _counts(cloud: Tensor, rows: Tensor, num_clouds: int) -> Tensor:
     """(N,) cloud id per row, (R,) selected rows (in order) -> (C,) selected rows per cloud."""
     return torch.bincount(cloud.index_select(0, rows), minlength=num_clouds)
-
-
-def _occupied_cells(points: Tensor, lengths: Tensor, cell: float) -> Tensor:
-    """(N, 3) stacked clouds, (C,) lengths -> (C,) long number of occupied cells of edge ``cell``."""
-    cloud = torch.repeat_interleave(torch.arange(lengths.numel(), device=points.device), lengths)
-    ijk = torch.floor((points - points.min(0).values) / cell).long()
-    dims = ijk.max(0).values + 1
-    key = ((cloud * dims[0] + ijk[:, 0]) * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    return torch.bincount(torch.unique(key) // (dims[0] * dims[1] * dims[2]), minlength=lengths.numel())
 
 
 def _radius_search_grid(queries: Tensor, supports: Tensor, ql: Tensor, sl: Tensor, radius: float, k: int) -> Tensor:
