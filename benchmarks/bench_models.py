@@ -7,7 +7,9 @@ Per preset and network (prior, completion, deformation, registration):
 
 * **training**: samples/s of one optimiser step (forward + loss + backward + Adam step) at
   ``--batch`` (the paper preset runs batch 1 on CPU, where its steps take seconds), median
-  of ``--runs`` steps after one warm-up step;
+  of ``--runs`` steps after one warm-up step. The registration step is the stage's with
+  ``registration.cache_targets``: each target's neighbourhood pyramid is built once,
+  outside the step, and stacked beside the sources' inside it;
 * **peak memory per training step**: on CPU the growth of the process's peak resident set
   (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just before the first step to after
   the last, measured in a fresh child process per (preset, network) so that earlier work
@@ -53,6 +55,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks.readme import machine_line, replace_block  # noqa: E402
+from drpose.models.neighborhood import compact_pyramid, concat_pyramids  # noqa: E402
+from drpose.models.registration import target_pyramid  # noqa: E402
 
 NETWORKS = ("prior", "completion", "deformation", "registration")
 TARGETS = {"small": ("cpu", 300.0, "2 CPU cores"), "paper": ("cuda", 25.0, "an H100")}
@@ -128,10 +132,15 @@ def build(network: str, preset: str, device: torch.device, seed: int = 0):
                    enumerate(torch.randint(2000, 6001, (b,), generator=g))]
             nocs, _ = M.pad_clouds([(s - s.mean(0)) / 0.4 for s in src])
             src, lengths = M.pad_clouds(src)
-            return {"src": src, "lengths": lengths, "tgt": _nocs_shape(b, 1024, g), "nocs": nocs}
+            tgt = _nocs_shape(b, 1024, g)
+            # the training stage keeps each cached target's pyramid (registration.cache_targets)
+            pyramids = [compact_pyramid(target_pyramid(tgt[i:i + 1].to(device), net.config))
+                        for i in range(b)]
+            return {"src": src, "lengths": lengths, "tgt": tgt, "nocs": nocs, "pyramids": pyramids}
 
         def loss(m, x):
-            out = m(x["src"].to(device), x["tgt"].to(device), source_lengths=x["lengths"].to(device))
+            out = m(x["src"].to(device), x["tgt"].to(device), source_lengths=x["lengths"].to(device),
+                    target_pyramid=concat_pyramids(x["pyramids"]))
             gt = M.coarse_nocs_targets(out, x["nocs"].to(device), x["lengths"].to(device))
             losses = M.registration_loss(out, gt)
             return losses["loss"] if "loss" in losses else losses["total"]

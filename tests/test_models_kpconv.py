@@ -11,8 +11,11 @@ from drpose.geometry import grid_subsample, radius_neighbors
 from drpose.models.kpconv import (KPFCN, InfluenceCache, KPConv, ResnetBottleneckBlock, instance_norm, kernel_influence,
                                   kernel_points)
 from drpose.models.neighborhood import (
+    Pyramid,
     build_pyramid,
     carry_to_layer,
+    compact_pyramid,
+    concat_pyramids,
     layer_grids,
     layer_radii,
     nearest_raw_index,
@@ -205,6 +208,35 @@ def test_pyramid_layers_and_indices():
     raw = nearest_raw_index(pyr, 2)
     d = (pyr.points[0][raw] - pyr.points[2]).norm(dim=1)
     assert (d < pyr.radii[0] + pyr.radii[1]).all()
+
+
+def _assert_same_pyramid(a: Pyramid, b: Pyramid) -> None:
+    for name in ("points", "lengths", "clouds", "neighbors", "pools", "upsamples"):
+        for L, (x, y) in enumerate(zip(getattr(a, name), getattr(b, name), strict=True)):
+            assert (x is None) == (y is None), (name, L)
+            if x is not None:
+                assert x.dtype == y.dtype and torch.equal(x, y), (name, L)
+
+
+def test_concat_pyramids_equals_the_stacked_build():
+    # clouds of other sizes, scales and offsets: dense ones (the shrunk first search pass) and sparse ones
+    clouds = [_cloud(900, 11, 0.3), _cloud(60, 12), _cloud(400, 13, 0.8) + 5.0, _cloud(700, 14, 0.2) - 3.0]
+    lengths = [c.shape[0] for c in clouds]
+    stacked = _pyramid(torch.cat(clouds), torch.tensor(lengths))
+    alone = [_pyramid(c, torch.tensor([c.shape[0]])) for c in clouds]
+    _assert_same_pyramid(concat_pyramids(alone), stacked)
+    # parts of several clouds, kept compact (int16 indices): the same, indices back to int64
+    parts = [compact_pyramid(_pyramid(torch.cat(clouds[:2]), torch.tensor(lengths[:2]))),
+             compact_pyramid(alone[2]), alone[3]]
+    assert parts[0].neighbors[0].dtype == torch.int16
+    _assert_same_pyramid(concat_pyramids(parts), stacked)
+    _assert_same_pyramid(concat_pyramids([alone[1]]), alone[1])
+    with pytest.raises(ValueError, match="at least one"):
+        concat_pyramids([])
+    with pytest.raises(ValueError, match="pyramid 1 has other"):
+        concat_pyramids([alone[0], _pyramid(clouds[1], torch.tensor([60]), upsample_from=0)])
+    with pytest.raises(ValueError, match="pyramid 1 has other"):
+        concat_pyramids([alone[0], _pyramid(clouds[1], torch.tensor([60]), base_radius=0.06)])
 
 
 def test_pyramid_rejects_bad_input():

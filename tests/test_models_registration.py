@@ -19,6 +19,7 @@ from drpose.models.registration import (
     pad_clouds,
     prepare_registration_batch,
     registration_loss,
+    target_pyramid,
 )
 from drpose.models.transformer import sinusoidal_encoding
 from drpose.utils.config import ConfigError
@@ -146,6 +147,32 @@ def test_forward_mixed_sizes_and_batch_independence(small_net):
     with torch.no_grad():
         out3 = small_net(batch.to("cpu"))
     assert torch.equal(out3.nocs, out.nocs)
+
+
+def test_prebuilt_target_pyramids_give_the_same_output(small_net):
+    from drpose.models.neighborhood import compact_pyramid, concat_pyramids
+
+    sources = [_observe(_shape(n, s), s + 30)[0] for n, s in ((500, 0), (120, 1), (300, 2))]
+    targets = [_shape(m, s + 40) for m, s in ((256, 0), (256, 1), (256, 2))]
+    (src, sl), (tgt, _) = pad_clouds(sources), pad_clouds(targets)
+    per_target = [compact_pyramid(target_pyramid(t[None], small_net.config)) for t in targets]
+    with torch.no_grad():
+        plain = small_net(src, tgt, source_lengths=sl)
+        cached = small_net(src, tgt, source_lengths=sl, target_pyramid=concat_pyramids(per_target))
+    for k in ("nocs", "assignment", "gamma", "source_points", "target_points", "matched_index"):
+        assert torch.equal(getattr(plain, k), getattr(cached, k)), k
+    # a pyramid of other targets (a stale cache) or of another network is an error, not other neighbours
+    swapped = concat_pyramids([per_target[1], per_target[0], per_target[2]])
+    with pytest.raises(ValueError, match="not of these targets"):
+        small_net(src, tgt, source_lengths=sl, target_pyramid=swapped)
+    other = RegistrationConfig.preset("small").model_copy(update={"base_radius": small_net.config.base_radius * 1.5})
+    with pytest.raises(ValueError, match="radii"):
+        small_net(src, tgt, source_lengths=sl, target_pyramid=target_pyramid(tgt, other))
+    with pytest.raises(TypeError, match="Pyramid"):
+        small_net(src, tgt, source_lengths=sl, target_pyramid=per_target)
+    batch = small_net.prepare(src, tgt, source_lengths=sl)
+    with pytest.raises(ValueError, match="either a RegistrationBatch"):
+        small_net(batch, target_pyramid=concat_pyramids(per_target))
 
 
 def _garbage_padded(clouds, extra: int = 0, fill: float = float("nan")):

@@ -406,6 +406,32 @@ def test_cached_targets_are_computed_once_per_sample_from_unaugmented_points(tin
     assert not torch.equal(collate_instances([augmented[0]])["points"][:, :8] * 2.0, first[1:2])
 
 
+def test_cached_targets_keep_each_targets_pyramid(tiny):
+    from drpose.data import InstanceDataset, collate_instances
+    from drpose.models import RegistrationConfig
+    from drpose.models.registration import target_pyramid
+    from pipelines.stages.registration import CachedTargets
+
+    _, _, run = tiny
+    opts = dict(categories=["bottle", "camera", "mug"], n_points=64, n_model_points=16, max_source_points=128)
+    plain = InstanceDataset([run / "data" / "train"], augment=False, **opts)
+
+    class Upstream(torch.nn.Module):
+        def forward(self, batch):
+            return batch["points"][:, :40] / batch["points"][:, :40].abs().amax()
+
+    net = RegistrationConfig.preset("small")
+    cached = CachedTargets(Upstream(), plain, batch_size=2, network=net)
+    batch = collate_instances([plain[i] for i in (2, 0, 3)])
+    targets, pyr = cached.lookup(batch)
+    whole = target_pyramid(targets, net)
+    for name in ("points", "lengths", "clouds", "neighbors", "pools"):
+        for x, y in zip(getattr(pyr, name), getattr(whole, name)):
+            assert x.dtype == y.dtype and torch.equal(x, y), name
+    assert sorted(cached.pyramids) == [0, 2, 3]
+    assert CachedTargets(Upstream(), plain, batch_size=2).lookup(batch)[1] is None  # without a network: none
+
+
 def test_registration_stage_trains_with_cached_targets(tiny, tmp_path):
     path, _, run = tiny
     root = tmp_path / "runs"

@@ -32,6 +32,8 @@ from drpose.geometry import grid_subsample, radius_neighbors
 __all__ = [
     "Pyramid",
     "build_pyramid",
+    "concat_pyramids",
+    "compact_pyramid",
     "layer_radii",
     "layer_grids",
     "carry_to_layer",
@@ -173,6 +175,75 @@ def build_pyramid(
         upsamples=upsamples,
         radii=list(radii),
         grids=list(grids),
+    )
+
+
+def concat_pyramids(parts: Sequence[Pyramid]) -> Pyramid:
+    """The pyramid of the clouds of ``parts`` stacked in that order (within a part, in its order).
+
+    Per layer the rows are concatenated, every index moves by the rows of its support layer
+    in the parts before its own, and each part's shadow index becomes the stacked layer's.
+    Grid subsampling has a per-cloud origin and no search crosses clouds, so this equals
+    :func:`build_pyramid` of the stacked clouds, bit for bit: a cloud's pyramid can be built
+    once and reused in any batch (the registration's cached targets, docs/networks.md).
+
+    Args:
+        parts: pyramids with the same radii, grids and layers with upsampling indices; their
+            indices may have any integer dtype (:func:`compact_pyramid`).
+
+    Returns:
+        The stacked :class:`Pyramid`, indices int64.
+    """
+    if not parts:
+        raise ValueError("concat_pyramids needs at least one pyramid")
+    first = parts[0]
+    layout = [u is None for u in first.upsamples]
+    for i, p in enumerate(parts[1:], 1):
+        if (p.num_layers, p.radii, p.grids, [u is None for u in p.upsamples]) != \
+                (first.num_layers, first.radii, first.grids, layout):
+            raise ValueError(f"pyramid {i} has other layers, radii, grids or upsampling than pyramid 0 "
+                             f"({p.num_layers} layers, radii {p.radii}, grids {p.grids} against "
+                             f"{first.num_layers}, {first.radii}, {first.grids})")
+    sizes = [[p.points[L].shape[0] for p in parts] for L in range(first.num_layers)]
+    totals = [sum(s) for s in sizes]
+    starts = [[sum(s[:i]) for i in range(len(s))] for s in sizes]
+
+    def shifted(indices: list[Tensor], layer: int) -> Tensor:
+        """Indices of each part into its support layer ``layer`` -> into the stacked layer."""
+        return torch.cat([torch.where(idx >= sizes[layer][i], totals[layer], idx.long() + starts[layer][i])
+                          for i, idx in enumerate(indices)])
+
+    lengths = [torch.cat([p.lengths[L] for p in parts]) for L in range(first.num_layers)]
+    return replace(
+        first,
+        points=[torch.cat([p.points[L] for p in parts]) for L in range(first.num_layers)],
+        lengths=lengths,
+        clouds=[segment_ids(n) for n in lengths],
+        neighbors=[shifted([p.neighbors[L] for p in parts], L) for L in range(first.num_layers)],
+        pools=[shifted([p.pools[L] for p in parts], L) for L in range(first.num_layers - 1)],
+        upsamples=[None if none else shifted([p.upsamples[L] for p in parts], L + 1)
+                   for L, none in enumerate(layout)],
+    )
+
+
+def compact_pyramid(pyramid: Pyramid) -> Pyramid:
+    """The pyramid with each index tensor in the smallest of int16 / int32 / int64 that holds
+    its layer's shadow index, for keeping many small pyramids (a cloud of 1024 points: about a
+    quarter of the bytes). Only :func:`concat_pyramids` takes it back (it returns int64)."""
+
+    def small(idx: Tensor | None, support: int) -> Tensor | None:
+        if idx is None:
+            return None
+        dtype = torch.int16 if support <= 2**15 - 1 else torch.int32 if support <= 2**31 - 1 else torch.int64
+        return idx.to(dtype)
+
+    n = [p.shape[0] for p in pyramid.points]
+    return replace(
+        pyramid,
+        clouds=[small(c, pyramid.num_clouds) for c in pyramid.clouds],
+        neighbors=[small(x, n[L]) for L, x in enumerate(pyramid.neighbors)],
+        pools=[small(x, n[L]) for L, x in enumerate(pyramid.pools)],
+        upsamples=[small(x, n[L + 1]) for L, x in enumerate(pyramid.upsamples)],
     )
 
 

@@ -10,7 +10,9 @@ Trained on the frozen deformation net's outputs (the paper's second stage): per 
   through the same subsampling (:func:`~drpose.models.coarse_nocs_targets`).
 
 With ``registration.cache_targets`` the target of each training instance is computed once
-(:class:`CachedTargets`) instead of every step.
+(:class:`CachedTargets`) instead of every step, and so is its neighbourhood pyramid: a step builds
+the sources' pyramid only and stacks the cached ones beside it (the same pyramid bit for bit,
+:func:`~drpose.models.neighborhood.concat_pyramids`).
 
 Loss: :func:`~drpose.models.registration_loss` (0.6 L_corr0 + 0.4 L_corr1 + 1e-4 entropy, plus
 ``registration.loss.match_weight`` times the matching loss when set).
@@ -31,7 +33,8 @@ from torch import Tensor, nn
 from drpose.data import collate_instances
 from drpose.models import (MODEL_REGISTRY, RegistrationConfig, RegistrationNet, build_from_checkpoint,
                            coarse_nocs_targets, registration_loss)
-from drpose.models.registration import RegistrationLossConfig
+from drpose.models.neighborhood import Pyramid, compact_pyramid, concat_pyramids
+from drpose.models.registration import RegistrationLossConfig, target_pyramid
 from pipelines.config import PipelineConfig, RegistrationStage
 from pipelines.runner import StageContext
 from pipelines.stages import MIN_POINTS, category_names, freeze, instance_dataset, load_priors, model_config
@@ -54,16 +57,17 @@ def loss_config(sec: RegistrationStage) -> RegistrationLossConfig:
                                                                             "corr1_weight": 0.0})
 
 
-def registration_terms(net: nn.Module, batch: dict[str, Tensor], deformed: Tensor,
+def registration_terms(net: nn.Module, batch: dict[str, Tensor], deformed: Tensor, pyramid: Pyramid | None,
                        loss_cfg: RegistrationLossConfig) -> dict[str, Tensor]:
     """Loss terms of one batch: sources the batch's padded ``full_points`` (B, L, 3) with
-    ``full_lengths`` (B,) and their GT ``full_nocs`` (B, L, 3); targets ``deformed`` (B, P, 3) NOCS.
+    ``full_lengths`` (B,) and their GT ``full_nocs`` (B, L, 3); targets ``deformed`` (B, P, 3) NOCS,
+    with their pyramid when it was built beforehand (:meth:`CachedTargets.lookup`).
 
     Adds ``nocs_error``: mean Euclidean distance of the predicted to the GT NOCS of the coarse
     source points (NOCS units; no gradient).
     """
     lengths = batch["full_lengths"]
-    out = net(batch["full_points"], deformed, source_lengths=lengths)
+    out = net(batch["full_points"], deformed, source_lengths=lengths, target_pyramid=pyramid)
     gt = coarse_nocs_targets(out, batch["full_nocs"], lengths)
     terms = dict(registration_loss(out, gt, loss_cfg))
     with torch.no_grad():
@@ -95,12 +99,18 @@ class CachedTargets(nn.Module):
     never-advanced (epoch 0) copy of the training set, so it is a function of i alone:
     a resumed run fills the same values as an uninterrupted one. Missing samples of a batch
     are computed together on first use. ``forward(batch) -> (B, P, 3)``.
+
+    With ``network`` (the registration net's config) each target's neighbourhood pyramid is
+    kept too (:func:`~drpose.models.neighborhood.compact_pyramid`: about 90 KB for a
+    1024-point target of the `small` preset), and :meth:`lookup` returns the batch's.
     """
 
-    def __init__(self, upstream: Upstream, dataset: Any, batch_size: int):
+    def __init__(self, upstream: Upstream, dataset: Any, batch_size: int, network: RegistrationConfig | None = None):
         super().__init__()
         self.upstream, self.dataset, self.batch_size = upstream, dataset, max(1, int(batch_size))
+        self.network = network
         self.cache: dict[int, Tensor] = {}
+        self.pyramids: dict[int, Pyramid] = {}
 
     @torch.no_grad()
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
@@ -113,7 +123,16 @@ class CachedTargets(nn.Module):
             out = self.upstream({k: v.to(dev) for k, v in b.items()})
             for i, t in zip(part, out):
                 self.cache[i] = t.clone()
+                if self.network is not None:
+                    self.pyramids[i] = compact_pyramid(target_pyramid(self.cache[i][None], self.network))
         return torch.stack([self.cache[i] for i in samples])
+
+    def lookup(self, batch: dict[str, Tensor]) -> tuple[Tensor, Pyramid | None]:
+        """The batch's targets (B, P, 3) and, with ``network``, their stacked pyramid (else None)."""
+        targets = self(batch)
+        if self.network is None:
+            return targets, None
+        return targets, concat_pyramids([self.pyramids[int(i)] for i in batch["sample"].tolist()])
 
 
 def frozen_upstream(inputs: dict[str, Path], names: list[str], dev: torch.device) -> Upstream:
@@ -147,11 +166,15 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     opts = dict(n_points=cfg.deformation.points, n_model_points=16, max_source_points=net_cfg.max_source_points,
                 min_points=min_points)
     train_ds = instance_dataset(ctx, sec.split, augment=sec.augment, **opts)
-    target: nn.Module = upstream
+
+    def targets(b: dict[str, Tensor]) -> tuple[Tensor, Pyramid | None]:
+        return upstream(b), None
+
     if sec.cache_targets:
-        target = CachedTargets(upstream, instance_dataset(ctx, sec.split, augment=False, **opts),
-                               sec.train.batch_size)
-    val = split_validation(ctx, sec, lambda net, b: registration_terms(net, b, upstream(b), loss_cfg), **opts)
+        targets = CachedTargets(upstream, instance_dataset(ctx, sec.split, augment=False, **opts),
+                                sec.train.batch_size, net_cfg).lookup
+    val = split_validation(ctx, sec, lambda net, b: registration_terms(net, b, upstream(b), None, loss_cfg),
+                           **opts)
 
     def report(t: Trained) -> tuple[dict, dict]:
         v = validate(t.model, val) if val else None  # of the final weights (best.pt may predate the last validation)
@@ -161,6 +184,6 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
 
     return run_training(ctx, TrainingStage(
         build=lambda: RegistrationNet(net_cfg), train_set=train_ds, val=val, report=report,
-        losses=lambda net, b: registration_terms(net, b, target(b), loss_cfg),
+        losses=lambda net, b: registration_terms(net, b, *targets(b), loss_cfg),
         checkpoints=[Checkpoint("model.pt", "registration", net_cfg, checkpoint_extra(cfg))]),
         progress=progress)

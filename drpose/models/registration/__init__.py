@@ -28,7 +28,7 @@ Choices that differ from the reference (all documented in docs/networks.md):
 - KPConv divides by the number of real neighbours.
 """
 
-from .batch import RegistrationBatch, pad_clouds, prepare_registration_batch
+from .batch import RegistrationBatch, pad_clouds, prepare_registration_batch, target_pyramid
 from .config import REGISTRATION_PRESETS, RegistrationConfig, RegistrationLossConfig
 from .losses import (
     assignment_entropy,
@@ -47,6 +47,7 @@ __all__ = [
     "RegistrationNet",
     "pad_clouds",
     "prepare_registration_batch",
+    "target_pyramid",
     "coarse_nocs_targets",
     "correspondence_loss",
     "matching_loss",

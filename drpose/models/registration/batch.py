@@ -16,11 +16,11 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from ..neighborhood import Pyramid, build_pyramid, segment_ids
+from ..neighborhood import Pyramid, build_pyramid, concat_pyramids, segment_ids
 from .config import RegistrationConfig
 
 __all__ = ["RegistrationBatch", "pad_clouds", "check_lengths", "unpad_clouds", "pad_stacked", "normalise_source",
-           "prepare_registration_batch"]
+           "prepare_registration_batch", "target_pyramid"]
 
 
 @dataclass(frozen=True)
@@ -195,6 +195,7 @@ def prepare_registration_batch(
     *,
     source_lengths: Tensor | None = None,
     target_lengths: Tensor | None = None,
+    target_pyramid: Pyramid | None = None,
 ) -> RegistrationBatch:
     """Stack, normalise and build the neighbourhood pyramid (runs on the points' device).
 
@@ -206,6 +207,10 @@ def prepare_registration_batch(
         config: network config (radii, grids, neighbours, normalisation).
         source_lengths, target_lengths: (B,) int64 points per cloud, on the clouds' device;
             None: all N (M) points are real. Lists of (Ni, 3): :func:`pad_clouds`.
+        target_pyramid: the targets' own pyramid (:func:`target_pyramid` of these very
+            targets, e.g. built once per cached training target): only the sources' is built,
+            and the two are stacked (:func:`~drpose.models.neighborhood.concat_pyramids`,
+            the same pyramid bit for bit). Its points must equal the target rows.
 
     Returns:
         :class:`RegistrationBatch`.
@@ -227,12 +232,34 @@ def prepare_registration_batch(
     center, scale = normalise_source(src, sl, config.source_normalization)
     seg = segment_ids(sl)
     src_n = (src - center[seg]) / scale[seg, None]
-    pyr = build_pyramid(
-        torch.cat([src_n, tgt], 0),
-        torch.cat([sl, tl]),
-        radii=config.radii,
-        grids=config.grids,
-        max_neighbors=config.max_neighbors,
-        upsample_from=config.coarse_layer,
-    )
+    opts = dict(radii=config.radii, grids=config.grids, max_neighbors=config.max_neighbors,
+                upsample_from=config.coarse_layer)
+    if target_pyramid is None:
+        pyr = build_pyramid(torch.cat([src_n, tgt], 0), torch.cat([sl, tl]), **opts)
+    else:
+        _check_target_pyramid(target_pyramid, tgt, tl, config)
+        pyr = concat_pyramids([build_pyramid(src_n, sl, **opts), target_pyramid])
     return RegistrationBatch(pyr, src, sl, tl, center, scale, config.coarse_layer, target_raw)
+
+
+def target_pyramid(target: Tensor, config: RegistrationConfig, *, target_lengths: Tensor | None = None) -> Pyramid:
+    """The neighbourhood pyramid of target clouds alone, as :func:`prepare_registration_batch`
+    builds it for them: (B, M, 3) deformed priors (NOCS, padded past ``target_lengths``) ->
+    a :class:`~drpose.models.neighborhood.Pyramid` of B clouds, to pass as its ``target_pyramid``."""
+    tgt, tl = unpad_clouds(target, target_lengths, "target", "target_lengths")
+    return build_pyramid(tgt.detach(), tl, radii=config.radii, grids=config.grids,
+                         max_neighbors=config.max_neighbors, upsample_from=config.coarse_layer)
+
+
+def _check_target_pyramid(pyr: Pyramid, tgt: Tensor, tl: Tensor, config: RegistrationConfig) -> None:
+    """A given target pyramid must be of these targets (a stale cache is an error, not wrong neighbours)."""
+    if not isinstance(pyr, Pyramid):
+        raise TypeError(f"target_pyramid must be a Pyramid (target_pyramid()), got {type(pyr).__name__}")
+    if (pyr.num_layers, pyr.radii, pyr.grids) != (len(config.radii), list(config.radii), list(config.grids)) or \
+            [u is not None for u in pyr.upsamples] != [L >= config.coarse_layer for L in range(len(config.grids))]:
+        raise ValueError(f"target_pyramid was built with radii {pyr.radii} and grids {pyr.grids}, the network's are "
+                         f"{list(config.radii)} and {list(config.grids)} (coarse layer {config.coarse_layer})")
+    if pyr.points[0].device != tgt.device or not torch.equal(pyr.lengths[0], tl) or \
+            not torch.equal(pyr.points[0], tgt):
+        raise ValueError(f"target_pyramid is not of these targets (clouds {pyr.lengths[0].tolist()} against "
+                         f"{tl.tolist()}, or other points or device)")

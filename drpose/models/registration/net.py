@@ -152,10 +152,12 @@ class RegistrationNet(nn.Module):
         *,
         source_lengths: Tensor | None = None,
         target_lengths: Tensor | None = None,
+        target_pyramid: Pyramid | None = None,
     ) -> RegistrationBatch:
         """:func:`~drpose.models.registration.prepare_registration_batch` with this network's config."""
         return prepare_registration_batch(
-            source, target, self.config, source_lengths=source_lengths, target_lengths=target_lengths
+            source, target, self.config, source_lengths=source_lengths, target_lengths=target_lengths,
+            target_pyramid=target_pyramid,
         )
 
     def forward(
@@ -165,6 +167,7 @@ class RegistrationNet(nn.Module):
         *,
         source_lengths: Tensor | None = None,
         target_lengths: Tensor | None = None,
+        target_pyramid: Pyramid | None = None,
     ) -> RegistrationOutput:
         """Run on padded clouds or a prepared batch.
 
@@ -175,15 +178,19 @@ class RegistrationNet(nn.Module):
             source_lengths, target_lengths: (B,) int64, or None (all points real). See
                 :func:`~drpose.models.registration.prepare_registration_batch`; lists of
                 (Ni, 3): :func:`~drpose.models.registration.pad_clouds`.
+            target_pyramid: the targets' pyramid built beforehand
+                (:func:`~drpose.models.registration.target_pyramid`), e.g. once per cached target.
         """
         if isinstance(source, RegistrationBatch):
-            if target is not None or source_lengths is not None or target_lengths is not None:
+            if target is not None or source_lengths is not None or target_lengths is not None or \
+                    target_pyramid is not None:
                 raise ValueError("pass either a RegistrationBatch or source and target clouds")
             batch = source
         else:
             if target is None:
                 raise ValueError("target clouds are required")
-            batch = self.prepare(source, target, source_lengths=source_lengths, target_lengths=target_lengths)
+            batch = self.prepare(source, target, source_lengths=source_lengths, target_lengths=target_lengths,
+                                 target_pyramid=target_pyramid)
         return self.forward_batch(batch)
 
     def _checked_pyramid(self, batch: RegistrationBatch) -> Pyramid:
