@@ -13,6 +13,12 @@ A variant whose stage hashes all equal the base's (e.g. ``completion_all`` on a 
 already completes every category) is reported as identical and not run. Results go to
 ``runs/<name>-ablate/ablation.{md,json}``: the Chamfer table of the deformed priors per
 category and the 5°2cm / 5°5cm / 10°2cm / 10°5cm (and 3D50) pose accuracies of each variant.
+
+``ablate.seeds`` repeats the study with other training seeds (the run's own seed is always the
+first): seed s trains every row again with ``seed: s`` under ``runs/<name>-ablate/seed<s>/``,
+on the same data. The tables then show each row's mean over the seeds and its spread (largest
+minus smallest), and a line per paper claim says whether the difference of two rows' means
+exceeds the larger of their spreads (:func:`paper_claims`).
 """
 from __future__ import annotations
 
@@ -28,14 +34,15 @@ import numpy as np
 
 from drpose.utils.io import write_json_atomic, write_text_atomic
 from pipelines.config import ABLATION_VARIANTS, ABLATIONS, PipelineConfig
-from pipelines.runner import STAGES, read_marker, run_stages, stage_hashes, stage_status
+from pipelines.runner import STAGES, read_marker, run_stages, stage_hashes, stage_status, upstream_of
 from pipelines.stages import category_names
 from pipelines.stages import deformation as deformation_stage
 from pipelines.stages.joint import joint_deformation_stage, joint_registration_stage
 from pipelines.training import barrier, dist_info
 
-__all__ = ["BASE_LABEL", "POSE_KEYS", "variant_config", "scaled_config", "ablation_dir", "StudyRow", "study_rows",
-           "link_shared_stages", "collect_results", "render_ablation", "run_ablation"]
+__all__ = ["BASE_LABEL", "POSE_KEYS", "CLAIMS", "variant_config", "scaled_config", "seeded_config", "study_seeds",
+           "ablation_dir", "StudyRow", "study_rows", "study_stages", "link_shared_stages", "collect_results",
+           "aggregate_runs", "paper_claims", "render_ablation", "run_ablation"]
 
 BASE_LABEL = "two-stage (configured)"
 POSE_KEYS = ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "3D50")
@@ -44,6 +51,27 @@ _VARIANTS = {v.name: v for v in ABLATIONS}
 
 def ablation_dir(cfg: PipelineConfig, runs_root: str | Path = "runs") -> Path:
     return Path(runs_root) / f"{cfg.name}-ablate"
+
+
+def study_seeds(cfg: PipelineConfig) -> list[int]:
+    """The study's training seeds: the run's own first, then the other ``ablate.seeds``."""
+    return [cfg.seed] + [s for s in cfg.ablate.seeds if s != cfg.seed]
+
+
+def seeded_config(cfg: PipelineConfig, seed: int) -> PipelineConfig:
+    """``cfg`` trained with another seed (named ``<name>-seed<s>``); ``cfg`` itself for its own
+    seed. The data section has its own seed, so the data stage stays shared."""
+    if seed == cfg.seed:
+        return cfg
+    c = cfg.model_copy(deep=True)
+    c.name, c.seed = f"{cfg.name}-seed{seed}", seed
+    return c
+
+
+def study_stages(cfg: PipelineConfig) -> list[str]:
+    """What a row of the study runs: the evaluate stage and every stage it needs under ``cfg``
+    (the segmenter only with ``evaluate.masks: predicted``)."""
+    return [*upstream_of("evaluate", cfg), "evaluate"]
 
 
 def variant_config(cfg: PipelineConfig, variant: str) -> PipelineConfig:
@@ -108,18 +136,26 @@ class StudyRow:
 
 
 def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
-               variants: Optional[Sequence[str]] = None) -> list[StudyRow]:
-    """The rows of ``cfg``'s ablation, base row first, as :func:`run_ablation` runs them.
+               variants: Optional[Sequence[str]] = None, seed: Optional[int] = None) -> list[StudyRow]:
+    """The rows of ``cfg``'s ablation for one training seed, base row first, as
+    :func:`run_ablation` runs them.
 
-    The base row is ``runs_root/<name>`` itself, or ``<name>-ablate/base`` on the shortened
-    schedules when ``ablate.train_scale`` < 1; the variants are derived from the base row's
-    config and live in ``<name>-ablate/<variant>``.
+    For the run's own seed (``seed`` None or ``cfg.seed``) the base row is ``runs_root/<name>``
+    itself, or ``<name>-ablate/base`` on the shortened schedules when ``ablate.train_scale`` < 1,
+    and the variants live in ``<name>-ablate/<variant>``. For another seed every row lives in
+    ``<name>-ablate/seed<s>/`` (``base``, ``<variant>``) with that seed. Variants are derived from
+    their base row's config.
     """
     variants = list(cfg.ablate.variants if variants is None else variants)
     root = Path(runs_root)
     out_dir = ablation_dir(cfg, root)
-    if cfg.ablate.train_scale < 1:
-        base = StudyRow("base", scaled_config(cfg), out_dir / "base")
+    own = seed is None or seed == cfg.seed
+    ref = scaled_config(cfg) if cfg.ablate.train_scale < 1 else cfg
+    if not own:
+        out_dir = out_dir / f"seed{seed}"
+        base = StudyRow("base", seeded_config(ref, seed), out_dir / "base")
+    elif cfg.ablate.train_scale < 1:
+        base = StudyRow("base", ref, out_dir / "base")
     else:
         base = StudyRow("base", cfg, root / cfg.name)
     hb = stage_hashes(base.cfg)
@@ -191,6 +227,83 @@ def collect_results(run_dir: Path) -> dict[str, Any]:
             "pose": pose, "oracle": (ev.get("oracle") or {}).get("mean"), "seconds": seconds}
 
 
+def _spread(values: list[Any]) -> Optional[float]:
+    """max - min of the values, None when any is missing."""
+    return None if any(v is None for v in values) else float(max(values) - min(values))
+
+
+def _mean(values: list[Any]) -> Optional[float]:
+    return None if not values or any(v is None for v in values) else float(np.mean(values))
+
+
+def aggregate_runs(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One row's :func:`collect_results` over its seeds -> the row's ``chamfer`` and ``pose``
+    (means; per IoU convention and key), ``chamfer_spread`` / ``pose_spread`` (max - min, with
+    two or more seeds) and ``oracle``/``seconds`` of the first seed. ``runs``: in seed order."""
+    first = dict(runs[0])
+    if len(runs) == 1:
+        return first
+    chamfer = None
+    if all(r.get("chamfer") for r in runs):
+        cats = list((runs[0]["chamfer"].get("per_class") or {}))
+        chamfer = {**runs[0]["chamfer"], "mean": _mean([r["chamfer"].get("mean") for r in runs]),
+                   "per_class": {c: _mean([(r["chamfer"].get("per_class") or {}).get(c) for r in runs]) for c in cats}}
+    convs = [c for c in (runs[0].get("pose") or {}) if all(c in (r.get("pose") or {}) for r in runs)]
+    pose = {c: {k: _mean([r["pose"][c].get(k) for r in runs]) for k in POSE_KEYS} for c in convs}
+    spread = {c: {k: _spread([r["pose"][c].get(k) for r in runs]) for k in POSE_KEYS} for c in convs}
+    cd_spread = _spread([r["chamfer"].get("mean") for r in runs]) if chamfer else None
+    return {**first, "chamfer": chamfer, "pose": pose, "pose_spread": spread, "chamfer_spread": cd_spread}
+
+
+# (variant, claim, paper) per paper claim the study can test: the base row is the paper's method
+CLAIMS = (
+    ("no_completion", "completion helps", "Tables II–III"),
+    ("completion_all", "completing four categories beats completing all", "§4.4"),
+    ("no_scaling", "scaling factors help", "Table IV"),
+    ("joint", "two stages beat one joint stage", "Table I"),
+)
+
+
+def paper_claims(rows: dict[str, Any], conv: str = "legacy", key: str = "10deg5cm") -> list[dict[str, Any]]:
+    """One entry per paper claim whose variant row the study has: the base row's and the
+    variant's mean ``key`` (legacy IoU 10°5cm by default), their difference (base - variant, so
+    > 0 agrees with the paper), the spread (the larger of the two rows' max - min over the
+    seeds; None with one seed) and whether the difference exceeds it."""
+    out = []
+    base = rows.get("base") or {}
+    for variant, claim, paper in CLAIMS:
+        r = rows.get(variant)
+        if r is None:
+            continue
+        a = ((base.get("pose") or {}).get(conv) or {}).get(key)
+        b = ((r.get("pose") or {}).get(conv) or {}).get(key)
+        sa = ((base.get("pose_spread") or {}).get(conv) or {}).get(key)
+        sb = ((r.get("pose_spread") or {}).get(conv) or {}).get(key)
+        diff = None if a is None or b is None else a - b
+        spread = None if sa is None or sb is None else max(sa, sb)
+        label = key.replace("deg", "°")
+        out.append({"variant": variant, "claim": claim, "paper": paper, "metric": f"{label}, {conv} IoU", "base": a,
+                    "variant_value": b, "difference": diff, "spread": spread,
+                    "identical": bool(r.get("identical_to_base")),
+                    "exceeds_spread": None if diff is None or spread is None else abs(diff) > spread})
+    return out
+
+
+def _claim_line(c: dict[str, Any], seeds: int) -> str:
+    head = f"* **{c['claim']}** ({c['paper']}; {c['metric']}): "
+    if c["identical"]:
+        return head + "the variant is the configured run itself (nothing to compare)."
+    if c["difference"] is None:
+        return head + "n/a (a row has no result)."
+    d = c["difference"]
+    agree = "as the paper" if d > 0 else "against the paper" if d < 0 else "no difference"
+    text = head + f"base {c['base']:.2f} against {c['variant_value']:.2f}, difference {d:+.2f} ({agree}); "
+    if c["spread"] is None:
+        return text + f"{seeds} seed: no spread measured, so nothing can be said about it."
+    verdict = "exceeds" if c["exceeds_spread"] else "does not exceed"
+    return text + f"it {verdict} the spread over {seeds} seeds ({c['spread']:.2f})."
+
+
 def _fmt(v: Any) -> str:
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.2f}" if isinstance(
         v, float) else str(v)
@@ -207,6 +320,11 @@ def render_ablation(results: dict[str, Any]) -> str:
         lines += [f"Every row trained completion, deformation and registration for {results['train_scale']:g} "
                   "of the configured steps (`ablate.train_scale`), the base row included; compare rows with "
                   "each other, not with the full run.", ""]
+    seeds = results.get("seeds") or []
+    many = len(seeds) > 1
+    if many:
+        lines += [f"Every row trained with each of the seeds {', '.join(map(str, seeds))} (`ablate.seeds`, same data): "
+                  "a cell is the mean over the seeds and, in brackets, its spread (largest minus smallest).", ""]
     lines += ["| variant | change |", "|---|---|"]
     for v, r in rows.items():
         note = r.get("changes") or ("—" if v == "base" else "")
@@ -218,7 +336,8 @@ def render_ablation(results: dict[str, Any]) -> str:
     for v, r in rows.items():
         t = r.get("chamfer") or {}
         per = t.get("per_class") or {}
-        lines.append(f"| {r['label']} | " + " | ".join(_fmt(per.get(n)) for n in names) + f" | {_fmt(t.get('mean'))} |")
+        mean = _fmt(t.get("mean")) + (f" ({_fmt(r.get('chamfer_spread'))})" if many else "")
+        lines.append(f"| {r['label']} | " + " | ".join(_fmt(per.get(n)) for n in names) + f" | {mean} |")
     convs = sorted({c for r in rows.values() for c in (r.get("pose") or {})}, key=lambda c: (c != "legacy", c))
     heads = {"5deg2cm": "5°2cm", "5deg5cm": "5°5cm", "10deg2cm": "10°2cm", "10deg5cm": "10°5cm", "3D50": "3D50"}
     for conv in convs:
@@ -226,7 +345,12 @@ def render_ablation(results: dict[str, Any]) -> str:
                   "| variant | " + " | ".join(heads[k] for k in POSE_KEYS) + " |", "|---|" + "---:|" * len(POSE_KEYS)]
         for v, r in rows.items():
             p = (r.get("pose") or {}).get(conv) or {}
-            lines.append(f"| {r['label']} | " + " | ".join(_fmt(p.get(k)) for k in POSE_KEYS) + " |")
+            sp = (r.get("pose_spread") or {}).get(conv) or {}
+            cells = [_fmt(p.get(k)) + (f" ({_fmt(sp.get(k))})" if many else "") for k in POSE_KEYS]
+            lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+    claims = results.get("claims") or []
+    if claims:
+        lines += ["", "## The paper's claims", ""] + [_claim_line(c, max(len(seeds), 1)) for c in claims]
     lines += ["", "Chamfer: SPD's squared-L2 CD between each deformed prior and its instance's complete model "
               "points (NOCS units), mean per category. Pose: NOCS-protocol AP at the thresholds; the IoU "
               "conventions differ only in the 3D IoU (and the IoU > 0.1 match gate), see docs/evaluation.md.", ""]
@@ -254,8 +378,6 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
         return build_registry(workers=workers, progress=progress, overrides=overrides)
 
     root = Path(runs_root)
-    study = study_rows(cfg, root, variants)
-    base = study[0]
     out_dir = ablation_dir(cfg, root)
     main = dist_info().is_main
     say = echo or (lambda m: None)
@@ -263,35 +385,50 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
     run_dir = root / cfg.name
     say(f"== base run {run_dir}" + (f" (data, prior and segment; training steps x {scale:g} below)" if scale < 1 else ""))
     run_stages(cfg, run_dir, STAGES if scale == 1.0 else ("data", "prior", "segment"), registry=make(), echo=echo)
-    if scale < 1:  # every row, the base included, trains on the shortened schedules
-        if main:
-            linked = link_shared_stages(run_dir, base.run_dir, cfg, base.cfg)
-            say(f"== base x {scale:g} in {base.run_dir} (shared with the base: {', '.join(linked) or 'nothing'})")
-        barrier()
-        run_stages(base.cfg, base.run_dir, STAGES, registry=make(), echo=echo)
-    ref = base.cfg
-    names = category_names(ref)
-    label = BASE_LABEL + (f", steps x {scale:g}" if scale < 1 else "")
-    rows: dict[str, Any] = {"base": {"label": label, "changes": "", **collect_results(base.run_dir)}}
     joint_bodies = {"deformation": partial(joint_deformation_stage, progress=progress),
                     "registration": joint_registration_stage}
-    for r in study[1:]:
-        v = _VARIANTS[r.name]
-        row: dict[str, Any] = {"label": v.label, "changes": v.change.format(categories=names)}
-        if r.identical:
-            rows[r.name] = {**row, "identical_to_base": True, **collect_results(base.run_dir)}
-            say(f"== {r.name}: identical to the base run, not run")
-            continue
-        joint = r.name == "joint"
-        if main:
-            own = ("deformation", "registration", "evaluate") if joint else ()
-            linked = link_shared_stages(base.run_dir, r.run_dir, ref, r.cfg, own=own)
-            say(f"== variant {r.name} in {r.run_dir} (shared with the base: {', '.join(linked) or 'nothing'})")
-        barrier()
-        run_stages(r.cfg, r.run_dir, STAGES, registry=make(joint_bodies if joint else None), echo=echo)
-        rows[r.name] = {**row, **collect_results(r.run_dir)}
+    seeds = study_seeds(cfg)
+    runs: dict[str, list[dict[str, Any]]] = {}
+    identical: set[str] = set()
+    for seed in seeds:
+        study = study_rows(cfg, root, variants, seed)
+        base = study[0]
+        if base.run_dir != run_dir:  # the shortened base, or another seed's: what it shares comes from the run
+            if main:
+                linked = link_shared_stages(run_dir, base.run_dir, cfg, base.cfg)
+                say(f"== base (seed {seed}" + (f", steps x {scale:g}" if scale < 1 else "") + f") in {base.run_dir} "
+                    f"(shared with the run: {', '.join(linked) or 'nothing'})")
+            barrier()
+            run_stages(base.cfg, base.run_dir, study_stages(base.cfg), registry=make(), echo=echo)
+        runs.setdefault("base", []).append({"seed": seed, **collect_results(base.run_dir)})
+        for r in study[1:]:
+            if r.identical:
+                identical.add(r.name)
+                runs.setdefault(r.name, []).append({"seed": seed, **collect_results(base.run_dir)})
+                say(f"== {r.name} (seed {seed}): identical to the base run, not run")
+                continue
+            joint = r.name == "joint"
+            if main:
+                own = ("deformation", "registration", "evaluate") if joint else ()
+                linked = link_shared_stages(base.run_dir, r.run_dir, base.cfg, r.cfg, own=own)
+                say(f"== variant {r.name} (seed {seed}) in {r.run_dir} "
+                    f"(shared with the base: {', '.join(linked) or 'nothing'})")
+            barrier()
+            run_stages(r.cfg, r.run_dir, study_stages(r.cfg), registry=make(joint_bodies if joint else None),
+                       echo=echo)
+            runs.setdefault(r.name, []).append({"seed": seed, **collect_results(r.run_dir)})
+    ref = study_rows(cfg, root, variants)[0].cfg
+    names = category_names(ref)
+    rows: dict[str, Any] = {"base": {"label": BASE_LABEL + (f", steps x {scale:g}" if scale < 1 else ""),
+                                     "changes": "", **aggregate_runs(runs["base"]), "runs": runs["base"]}}
+    for name in [n for n in runs if n != "base"]:
+        v = _VARIANTS[name]
+        rows[name] = {"label": v.label, "changes": v.change.format(categories=names),
+                      **({"identical_to_base": True} if name in identical else {}),
+                      **aggregate_runs(runs[name]), "runs": runs[name]}
     result = {"base": ref.name, "split": ref.evaluate.split, "categories": names, "train_scale": scale,
-              "variants": rows}
+              "seeds": seeds, "variants": rows}
+    result["claims"] = paper_claims(rows)
     if main:
         write_json_atomic(out_dir / "ablation.json", result)
         write_text_atomic(out_dir / "ablation.md", render_ablation(result))

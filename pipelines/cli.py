@@ -352,7 +352,8 @@ def ablate(
     workers: int = _WORKERS,
     progress: bool = _PROGRESS,
 ) -> None:
-    """Train ablation variants on the base run's data; write <runs-root>/<name>-ablate/ablation.{md,json}."""
+    """Train ablation variants on the base run's data (once per ablate.seeds); write
+    <runs-root>/<name>-ablate/ablation.{md,json}."""
     from pipelines.ablate import ablation_dir, run_ablation
     try:
         cfg, _, _ = _load_run(config, None, runs_root, overrides)

@@ -313,6 +313,17 @@ class AblateConfig(StrictModel):
     # multiplied by this for every row, the base included (retrained as runs/<name>-ablate/base);
     # only data and prior come from the base run.
     train_scale: float = Field(1.0, gt=0.0, le=1.0)
+    # training seeds of the study; empty: the run's seed alone. Each seed but the run's trains
+    # every row again with that `seed` (same data) under runs/<name>-ablate/seed<s>/, and the
+    # tables show the mean and spread over the seeds (docs/pipeline.md, "Ablations").
+    seeds: list[int] = Field(default_factory=list)
+
+    @field_validator("seeds")
+    @classmethod
+    def _unique_seeds(cls, v: list[int]) -> list[int]:
+        if any(s < 0 for s in v) or len(set(v)) != len(v):
+            raise ValueError(f"seeds must be distinct integers >= 0, got {v}")
+        return v
 
     def joint_train_config(self, deformation_train: TrainConfig, source: str = "<config>") -> TrainConfig:
         """The joint baseline's recipe: ``joint_train`` over the deformation stage's ``train``."""

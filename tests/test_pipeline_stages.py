@@ -328,6 +328,64 @@ def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path)
     assert "steps x 0.5" in table and "0.5 of the configured steps" in table
 
 
+def test_study_seeds_rows_and_claims(tmp_path):
+    cfg = PipelineConfig.model_validate({"name": "x", "seed": 3, "ablate": {"seeds": [1, 3], "variants": ["joint"]}})
+    assert ablate.study_seeds(cfg) == [3, 1]  # the run's own seed first
+    rows = ablate.study_rows(cfg, tmp_path, seed=1)
+    assert [r.run_dir for r in rows] == [tmp_path / "x-ablate" / "seed1" / "base", tmp_path / "x-ablate" / "seed1" / "joint"]
+    assert rows[0].cfg.seed == 1 and rows[1].cfg.seed == 1 and rows[0].cfg.name == "x-seed1"
+    hb, h1 = stage_hashes(cfg), stage_hashes(rows[0].cfg)
+    assert hb["data"] == h1["data"] and hb["prior"] != h1["prior"]  # same data, retrained networks
+    assert ablate.study_rows(cfg, tmp_path, seed=3)[0].run_dir == tmp_path / "x"
+    assert "segment" in ablate.study_stages(cfg)  # detected masks (the default): rows train their segmenter
+    cfg.evaluate.masks = "gt"
+    assert "segment" not in ablate.study_stages(cfg)
+    with pytest.raises(ConfigError, match="seeds"):
+        validate_config(PipelineConfig, {"name": "x", "ablate": {"seeds": [1, 1]}}, "x.yaml")
+
+    def run(cd, ten):
+        return {"chamfer": {"mean": cd, "per_class": {"mug": cd}},
+                "pose": {"legacy": {k: ten for k in ablate.POSE_KEYS}}, "seconds": {}}
+
+    base = ablate.aggregate_runs([run(1.0, 40.0), run(1.2, 44.0)])
+    assert base["pose"]["legacy"]["10deg5cm"] == 42.0 and base["pose_spread"]["legacy"]["10deg5cm"] == 4.0
+    assert base["chamfer"]["per_class"]["mug"] == pytest.approx(1.1) and base["chamfer_spread"] == pytest.approx(0.2)
+    near = ablate.aggregate_runs([run(1.0, 38.0), run(1.0, 39.0)])
+    far = ablate.aggregate_runs([run(1.0, 30.0), run(1.0, 31.0)])
+    claims = {c["variant"]: c for c in ablate.paper_claims({"base": base, "no_scaling": near, "joint": far})}
+    assert set(claims) == {"no_scaling", "joint"}
+    assert claims["no_scaling"]["difference"] == 3.5 and claims["no_scaling"]["spread"] == 4.0
+    assert claims["no_scaling"]["exceeds_spread"] is False and claims["joint"]["exceeds_spread"] is True
+    one = ablate.paper_claims({"base": ablate.aggregate_runs([run(1.0, 40.0)]),
+                               "joint": ablate.aggregate_runs([run(1.0, 30.0)])})
+    assert one[0]["difference"] == 10.0 and one[0]["spread"] is None and one[0]["exceeds_spread"] is None
+
+
+@pytest.mark.slow
+def test_ablation_with_two_seeds_reports_mean_spread_and_claims(tiny, tmp_path):
+    path, _, run = tiny
+    root = tmp_path / "runs"
+    shutil.copytree(run, root / "tiny")
+    cfg = load_pipeline_config(path)
+    cfg.ablate.seeds = [0, 1]
+    res = ablate.run_ablation(cfg, root, ["no_scaling"], progress=False)
+    out = root / "tiny-ablate"
+    assert res["seeds"] == [0, 1]
+    seeded = ablate.seeded_config(cfg, 1)
+    assert (out / "seed1" / "base" / "data").is_symlink() and not (out / "seed1" / "base" / "prior").is_symlink()
+    assert (out / "seed1" / "no_scaling" / "deformation").resolve() == (out / "seed1" / "base" / "deformation").resolve()
+    assert stage_status(out / "seed1" / "base", seeded)["evaluate"] == "done"
+    base = res["variants"]["base"]
+    assert [r["seed"] for r in base["runs"]] == [0, 1]
+    vals = [r["pose"]["legacy"]["3D50"] for r in base["runs"]]
+    assert base["pose"]["legacy"]["3D50"] == pytest.approx(np.mean(vals))
+    assert base["pose_spread"]["legacy"]["3D50"] == pytest.approx(max(vals) - min(vals))
+    assert [c["variant"] for c in res["claims"]] == ["no_scaling"] and res["claims"][0]["spread"] is not None
+    table = (out / "ablation.md").read_text()
+    assert "seeds 0, 1" in table and "## The paper's claims" in table and "**scaling factors help**" in table
+    assert json.loads((out / "ablation.json").read_text())["claims"] == res["claims"]
+
+
 # ----------------------------------------------------------------------------- helpers
 def test_category_selection_and_model_config_rules():
     cfg = PipelineConfig.model_validate({"name": "x", "data": {"categories": [{"name": "mug"}, {"name": "bowl"}]}})
