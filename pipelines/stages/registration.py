@@ -101,7 +101,7 @@ class CachedTargets(nn.Module):
     are computed together on first use. ``forward(batch) -> (B, P, 3)``.
 
     With ``network`` (the registration net's config) each target's neighbourhood pyramid is
-    kept too (:func:`~drpose.models.neighborhood.compact_pyramid`: about 90 KB for a
+    kept too (:func:`~drpose.models.neighborhood.compact_pyramid`: about 110 KB for a
     1024-point target of the `small` preset), and :meth:`lookup` returns the batch's.
     """
 

@@ -262,4 +262,5 @@ def _check_target_pyramid(pyr: Pyramid, tgt: Tensor, tl: Tensor, config: Registr
     if pyr.points[0].device != tgt.device or not torch.equal(pyr.lengths[0], tl) or \
             not torch.equal(pyr.points[0], tgt):
         raise ValueError(f"target_pyramid is not of these targets (clouds {pyr.lengths[0].tolist()} against "
-                         f"{tl.tolist()}, or other points or device)")
+                         f"{tl.tolist()}, or other points, dtype or device: {pyr.points[0].dtype} "
+                         f"{pyr.points[0].device} against {tgt.dtype} {tgt.device})")
