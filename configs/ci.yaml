@@ -86,4 +86,5 @@ registration:
 
 evaluate:
   split: val
-  detected_mask_erosion: 3   # as small.yaml
+  detected_mask_min_height: 0.004   # as small.yaml
+  detected_mask_erosion: 1

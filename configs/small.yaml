@@ -77,8 +77,9 @@ registration:
 evaluate:
   split: val
   # size_quantile 1, the reference's 2 max |S| (the 0.99 quantile scored lower; docs/status.md)
-  # the segmenter's masks lose 3 px of edge before the pose networks: 10deg5cm 39.4 -> 53.3 (docs/status.md)
-  detected_mask_erosion: 3
+  # the segmenter's masks lose their table pixels, then 1 px of edge, before the pose networks (docs/status.md)
+  detected_mask_min_height: 0.004
+  detected_mask_erosion: 1
 
 ablate:
   variants: [no_completion, completion_all, no_scaling, joint]

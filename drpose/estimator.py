@@ -52,7 +52,7 @@ from torch import Tensor, nn
 from drpose.camera import Camera, backproject_pixels
 from drpose.data.observed import ObservedPoints, observed_points
 from drpose.geometry import ransac_umeyama, similarity_matrix
-from drpose.inference import INFERENCE_SPEC, InferenceSpec, read_inference_spec
+from drpose.inference import INFERENCE_SPEC, MAX_TABLE_HEIGHT, InferenceSpec, read_inference_spec
 from drpose.models import (
     MODEL_REGISTRY,
     CompletionNet,
@@ -204,6 +204,8 @@ class PoseEstimator:
             deformed prior that the max picks up (docs/status.md).
         detected_mask_erosion: pixels :meth:`pose_masks` erodes off the segmenter's masks before
             :meth:`estimate_rgbd` (and the evaluate stage, ``predict``) take their points; 0: none.
+        detected_mask_min_height: metres above the frame's table plane below which
+            :meth:`pose_masks` drops a segmenter mask's pixels (before the erosion); 0: none.
     """
 
     def __init__(
@@ -230,10 +232,14 @@ class PoseEstimator:
         keep_correspondences: bool = True,
         size_quantile: float = 1.0,
         detected_mask_erosion: int = 0,
+        detected_mask_min_height: float = 0.0,
     ) -> None:
         if not (isinstance(detected_mask_erosion, (int, np.integer)) and 0 <= detected_mask_erosion <= 16):
             raise EstimatorInputError(f"detected_mask_erosion must be an integer in [0, 16] pixels, "
                                       f"got {detected_mask_erosion!r}")
+        if not 0.0 <= float(detected_mask_min_height) <= MAX_TABLE_HEIGHT:
+            raise EstimatorInputError(f"detected_mask_min_height must be in [0, {MAX_TABLE_HEIGHT}] metres, "
+                                      f"got {detected_mask_min_height!r}")
         self.device = resolve_device(device)
         pri = torch.as_tensor(priors).detach()
         if pri.dim() != 3 or pri.shape[-1] != 3 or pri.shape[1] < 3 or not pri.is_floating_point():
@@ -281,6 +287,7 @@ class PoseEstimator:
             raise EstimatorInputError(f"size_quantile must be in [0.5, 1], got {size_quantile}")
         self.size_quantile = float(size_quantile)
         self.detected_mask_erosion = int(detected_mask_erosion)
+        self.detected_mask_min_height = float(detected_mask_min_height)
         self._uses_completion = torch.tensor([c in self.completion_categories for c in self.categories])
         self.last_timings: dict[str, float] = {}
         self.spec: InferenceSpec | None = None  # set by from_run
@@ -337,6 +344,7 @@ class PoseEstimator:
             "n_points": spec.points,
             "size_quantile": spec.size_quantile,
             "detected_mask_erosion": spec.detected_mask_erosion,
+            "detected_mask_min_height": spec.detected_mask_min_height,
             **kwargs,
         }
         est = cls(priors, categories, completion, deformation, registration, device=dev, **opts)
@@ -490,14 +498,21 @@ class PoseEstimator:
         d = depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
         return self.segmenter(color, d)
 
-    def pose_masks(self, masks: np.ndarray) -> np.ndarray:
-        """The masks (N, H, W) bool of :meth:`detect` as the pose networks take them: eroded by
+    def pose_masks(self, masks: np.ndarray, depth: Tensor | np.ndarray | None = None) -> np.ndarray:
+        """The masks (N, H, W) bool of :meth:`detect` as the pose networks take them: without
+        their pixels lower than ``detected_mask_min_height`` above the table plane of ``depth``
+        (H, W) metres (:func:`drpose.segmenter.drop_table_pixels`), then eroded by
         ``detected_mask_erosion`` pixels (:func:`drpose.segmenter.erode_masks`; a mask that would
         keep under 16 pixels is kept whole). The networks were trained on exact masks, and a
         detected mask's edge adds table and background points (docs/status.md, "Detected masks
         and pose"). Masks from other tools and GT masks do not go through it."""
-        from drpose.segmenter import erode_masks
+        from drpose.segmenter import drop_table_pixels, erode_masks
 
+        if self.detected_mask_min_height > 0:
+            if depth is None:
+                raise EstimatorInputError("pose_masks needs the frame's depth: detected_mask_min_height is set")
+            d = depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
+            masks = drop_table_pixels(masks, d, self.detected_mask_min_height)
         return erode_masks(masks, self.detected_mask_erosion)
 
     def estimate_rgbd(
@@ -517,7 +532,8 @@ class PoseEstimator:
         dets = self.detect(color, depth)
         if not len(dets):
             return dets, []
-        return dets, self.estimate(depth, self.pose_masks(dets.masks), dets.class_ids, dets.scores, K, seed=seed)
+        return dets, self.estimate(depth, self.pose_masks(dets.masks, depth), dets.class_ids, dets.scores, K,
+                                   seed=seed)
 
     def estimate_from_nocs(
         self,

@@ -21,7 +21,7 @@ from drpose.utils.config import StrictModel, format_validation_error
 from drpose.utils.errors import not_text_reason, oserror_words
 from drpose.utils.io import write_text_if_changed
 
-__all__ = ["INFERENCE_SPEC", "InferenceSpec", "CameraSpec", "SegmenterSpec", "InferenceSpecError",
+__all__ = ["INFERENCE_SPEC", "MAX_TABLE_HEIGHT", "InferenceSpec", "CameraSpec", "SegmenterSpec", "InferenceSpecError",
            "read_inference_spec", "write_inference_spec"]
 
 INFERENCE_SPEC = "inference.json"
@@ -60,6 +60,10 @@ class SegmenterSpec(StrictModel):
     score_threshold: float = Field(ge=0, le=1)
 
 
+# the largest detected_mask_min_height (metres): above it the filter would cut objects, not the table
+MAX_TABLE_HEIGHT = 0.05
+
+
 class InferenceSpec(StrictModel):
     """Settings of a trained run's inference (version 1).
 
@@ -76,6 +80,9 @@ class InferenceSpec(StrictModel):
         detected_mask_erosion: ``evaluate.detected_mask_erosion``: pixels eroded off each of the
             segmenter's masks before its points go to the pose networks (0: none; runs written
             before it have none).
+        detected_mask_min_height: ``evaluate.detected_mask_min_height``: a segmenter mask's
+            pixels lower than this (metres) above the frame's table plane are dropped before the
+            erosion (0: none; runs written before it have none).
         camera: the data config's camera.
         segmenter: present when the run trains the ``segment`` stage.
     """
@@ -88,6 +95,7 @@ class InferenceSpec(StrictModel):
     scaling_factors: bool = True
     size_quantile: float = Field(1.0, ge=0.5, le=1.0)
     detected_mask_erosion: int = Field(0, ge=0, le=16)
+    detected_mask_min_height: float = Field(0.0, ge=0.0, le=MAX_TABLE_HEIGHT)
     camera: CameraSpec
     segmenter: Optional[SegmenterSpec] = None
 

@@ -28,10 +28,10 @@ from drpose.inference import SegmenterSpec
 from drpose.models import MODEL_REGISTRY
 from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
 from drpose.models.segmentation import (CropClassifier, Detections, SegmentationNet, crop_boxes, detect, frame_height,
-                                        instance_crops, paste_masks)
+                                        frame_plane, instance_crops, paste_masks, plane_height)
 
-__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "disjoint_masks", "erode_masks", "SEGMENTATION_KIND",
-           "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
+__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "disjoint_masks", "erode_masks",
+           "drop_table_pixels", "SEGMENTATION_KIND", "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
 
 SEGMENTATION_KIND = "segmentation"
 CLASSIFIER_KIND = "crop_classifier"
@@ -92,6 +92,35 @@ def erode_masks(masks: np.ndarray, radius: int, min_pixels: int = 16) -> np.ndar
         e = cv2.erode(m.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
         if int(e.sum()) >= min_pixels:
             out[i] = e
+    return out
+
+
+def drop_table_pixels(masks: np.ndarray, depth: np.ndarray, min_height: float, min_pixels: int = 16) -> np.ndarray:
+    """Each of ``masks`` (N, H, W) bool without its pixels lower than ``min_height`` metres above
+    the frame's dominant plane (the table, :func:`~drpose.models.segmentation.frame_plane` of
+    ``depth`` (H, W) float metres) and without its depth holes. A detected mask's edge lies on
+    the table around the object; those points are not the object's. Without a plane, or with
+    ``min_height`` 0, only the holes go; a mask that would keep fewer than ``min_pixels`` pixels
+    stays as it is. Returns (N, H, W) bool."""
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must have shape (N, H, W), got {masks.shape}")
+    d = np.asarray(depth, dtype=np.float32)
+    if d.shape != masks.shape[1:]:
+        raise ValueError(f"depth {d.shape} and masks {masks.shape[1:]} differ in size")
+    if not min_height >= 0:
+        raise ValueError(f"min_height must be >= 0, got {min_height}")
+    if masks.shape[0] == 0:
+        return masks
+    keep = d > 0
+    if min_height > 0:
+        t = torch.from_numpy(d)
+        coeffs, found = frame_plane(t)
+        if found:
+            keep &= plane_height(t, coeffs, found).numpy() >= min_height
+    out = masks & keep[None]
+    small = out.sum(axis=(1, 2)) < min_pixels
+    out[small] = masks[small]
     return out
 
 

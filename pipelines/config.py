@@ -298,6 +298,9 @@ class EvaluateStage(StrictModel):
     # networks (trained on exact masks: a mask's edge adds background points). Also used by
     # `predict` on the run; other tools' masks and GT masks are used as given.
     detected_mask_erosion: int = Field(0, ge=0, le=16)
+    # metres: a segmenter mask's pixels lower than this above the frame's table plane are dropped
+    # before the erosion (a detected mask's edge lies on the table); `predict` on the run too
+    detected_mask_min_height: float = Field(0.0, ge=0.0, le=0.05)
     vis_worst: int = Field(8, ge=0)  # worst instances drawn per category in evaluate's vis/; 0 disables
 
 

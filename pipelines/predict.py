@@ -316,7 +316,7 @@ def _estimate(est: PoseEstimator, depth: np.ndarray, color: Optional[np.ndarray]
         given = _Instances(dets.masks, dets.class_ids, dets.scores, "segmenter")
     results: list[InstanceResult] = []
     if len(given.class_ids):
-        masks = est.pose_masks(given.masks) if given.source == "segmenter" else given.masks
+        masks = est.pose_masks(given.masks, depth) if given.source == "segmenter" else given.masks
         results = est.estimate(depth, masks, given.class_ids, given.scores, cam, seed=seed)
         lt = est.last_timings  # the estimator's own stage clock
         timer["points"] = timer.get("points", 0.0) + lt.get("points", 0.0)

@@ -24,6 +24,7 @@ def inference_spec(cfg: PipelineConfig, source: str = "<config>") -> InferenceSp
         scaling_factors=cfg.registration.scaling_factors,
         size_quantile=cfg.evaluate.size_quantile,
         detected_mask_erosion=cfg.evaluate.detected_mask_erosion,
+        detected_mask_min_height=cfg.evaluate.detected_mask_min_height,
         camera=CameraSpec(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height),
         segmenter=segment.segmenter_spec(cfg),
     )

@@ -273,7 +273,7 @@ def evaluate_split(
             else:
                 dm, did, dsc = load_detections(det_dir / f"{int(fr['frame_index']):06d}.npz",
                                                tuple(fr["depth"].shape), len(cats))
-            pose_masks = estimator.pose_masks(dm) if predicted else dm  # the segmenter's masks: eroded
+            pose_masks = estimator.pose_masks(dm, fr["depth"]) if predicted else dm  # the segmenter's: cleaned
             res = estimator.estimate(fr["depth"], pose_masks, did, dsc, fr["K"], seed=i) if len(did) else []
             if len(did):
                 for k, v in estimator.last_timings.items():
