@@ -169,6 +169,11 @@ def _nan_pose() -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
     return np.full((4, 4), np.nan), math.nan, np.full((3, 3), np.nan), np.full(3, np.nan)
 
 
+def _numpy_depth(depth: Tensor | np.ndarray) -> np.ndarray:
+    """(H, W) depth as numpy (a tensor leaves autograd and the device), for the segmenter's code."""
+    return depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
+
+
 def _check_camera_size(shape: tuple[int, ...], cam: Camera) -> None:
     """Raise :class:`EstimatorInputError` unless a depth of ``shape`` (H, W) is the camera's size."""
     if (cam.height, cam.width) != tuple(shape):
@@ -495,8 +500,7 @@ class PoseEstimator:
         if self.segmenter is None:
             raise EstimatorInputError("no segmenter: the run has no segment/model.pt (train its segment stage) "
                                       "or pass masks and categories")
-        d = depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
-        return self.segmenter(color, d)
+        return self.segmenter(color, _numpy_depth(depth))
 
     def pose_masks(self, masks: np.ndarray, depth: Tensor | np.ndarray | None = None) -> np.ndarray:
         """The masks (N, H, W) bool of :meth:`detect` as the pose networks take them: without
@@ -511,8 +515,7 @@ class PoseEstimator:
         if self.detected_mask_min_height > 0:
             if depth is None:
                 raise EstimatorInputError("pose_masks needs the frame's depth: detected_mask_min_height is set")
-            d = depth.detach().cpu().numpy() if isinstance(depth, Tensor) else np.asarray(depth)
-            masks = drop_table_pixels(masks, d, self.detected_mask_min_height)
+            masks = drop_table_pixels(masks, _numpy_depth(depth), self.detected_mask_min_height)
         return erode_masks(masks, self.detected_mask_erosion)
 
     def estimate_rgbd(

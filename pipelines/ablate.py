@@ -240,7 +240,7 @@ def aggregate_runs(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """One row's :func:`collect_results` over its seeds -> the row's ``chamfer`` and ``pose``
     (means; per IoU convention and key), ``chamfer_spread`` / ``pose_spread`` (max - min, with
     two or more seeds) and ``oracle``/``seconds`` of the first seed. ``runs``: in seed order."""
-    first = dict(runs[0])
+    first = {k: v for k, v in runs[0].items() if k != "seed"}  # the row's seeds are in its ``runs``
     if len(runs) == 1:
         return first
     chamfer = None
@@ -390,9 +390,11 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
     seeds = study_seeds(cfg)
     runs: dict[str, list[dict[str, Any]]] = {}
     identical: set[str] = set()
+    ref: Optional[PipelineConfig] = None  # the run's own seed's base row config (the study's name)
     for seed in seeds:
         study = study_rows(cfg, root, variants, seed)
         base = study[0]
+        ref = ref or base.cfg
         if base.run_dir != run_dir:  # the shortened base, or another seed's: what it shares comes from the run
             if main:
                 linked = link_shared_stages(run_dir, base.run_dir, cfg, base.cfg)
@@ -417,7 +419,6 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
             run_stages(r.cfg, r.run_dir, study_stages(r.cfg), registry=make(joint_bodies if joint else None),
                        echo=echo)
             runs.setdefault(r.name, []).append({"seed": seed, **collect_results(r.run_dir)})
-    ref = study_rows(cfg, root, variants)[0].cfg
     names = category_names(ref)
     rows: dict[str, Any] = {"base": {"label": BASE_LABEL + (f", steps x {scale:g}" if scale < 1 else ""),
                                      "changes": "", **aggregate_runs(runs["base"]), "runs": runs["base"]}}

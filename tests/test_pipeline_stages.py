@@ -309,15 +309,20 @@ def test_study_rows_place_each_row_where_the_study_runs_it(tmp_path):
         ablate.study_rows(full, tmp_path, ["no_prior"])
 
 
-@pytest.mark.slow
-def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path):
+def _ablate_tiny(tiny, tmp_path, variants, **ablate_keys):
+    """The ablation of the tiny run (a copy of it) with ``ablate_keys`` set: (config, result, study folder)."""
     path, _, run = tiny
     root = tmp_path / "runs"
     shutil.copytree(run, root / "tiny")
     cfg = load_pipeline_config(path)
-    cfg.ablate.train_scale = 0.5
-    res = ablate.run_ablation(cfg, root, ["no_scaling"], progress=False)
-    out = root / "tiny-ablate"
+    for k, v in ablate_keys.items():
+        setattr(cfg.ablate, k, v)
+    return cfg, ablate.run_ablation(cfg, root, variants, progress=False), root / "tiny-ablate"
+
+
+@pytest.mark.slow
+def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path):
+    cfg, res, out = _ablate_tiny(tiny, tmp_path, ["no_scaling"], train_scale=0.5)
     assert res["train_scale"] == 0.5 and set(res["variants"]) == {"base", "no_scaling"}
     assert (out / "base" / "data").is_symlink() and (out / "base" / "prior").is_symlink()
     assert not (out / "base" / "registration").is_symlink()
@@ -363,13 +368,7 @@ def test_study_seeds_rows_and_claims(tmp_path):
 
 @pytest.mark.slow
 def test_ablation_with_two_seeds_reports_mean_spread_and_claims(tiny, tmp_path):
-    path, _, run = tiny
-    root = tmp_path / "runs"
-    shutil.copytree(run, root / "tiny")
-    cfg = load_pipeline_config(path)
-    cfg.ablate.seeds = [0, 1]
-    res = ablate.run_ablation(cfg, root, ["no_scaling"], progress=False)
-    out = root / "tiny-ablate"
+    cfg, res, out = _ablate_tiny(tiny, tmp_path, ["no_scaling"], seeds=[0, 1])
     assert res["seeds"] == [0, 1]
     seeded = ablate.seeded_config(cfg, 1)
     assert (out / "seed1" / "base" / "data").is_symlink() and not (out / "seed1" / "base" / "prior").is_symlink()
