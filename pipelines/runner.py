@@ -166,7 +166,8 @@ class StageContext:
 
     ``inputs`` maps every upstream stage (direct and transitive) to its folder; ``resume`` is
     True when the folder holds partial output of an earlier run with the same inputs (a
-    training body then resumes from its ``last.pt``).
+    training body then resumes from its ``last.pt``); ``forced`` when the user asked for a
+    re-run from scratch (``--force``), so a body reuses nothing of ``<stage>.prev``.
     """
 
     stage: str
@@ -178,6 +179,7 @@ class StageContext:
     inputs: dict[str, Path] = field(default_factory=dict)
     resume: bool = False
     rank: int = 0
+    forced: bool = False
 
     @property
     def section(self) -> Any:
@@ -490,7 +492,8 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
     log = JsonlLogger(stage_dir / LOG, stage=s, enabled=main, echo=echo if main else None,
                       mirrors=_mirrors(s, stage_dir, tensorboard))
     ctx = StageContext(stage=s, run_dir=run_dir, stage_dir=stage_dir, cfg=cfg, device=device, log=log,
-                       inputs={u: run_dir / u for u in upstream_of(s, cfg)}, resume=resume, rank=rank)
+                       inputs={u: run_dir / u for u in upstream_of(s, cfg)}, resume=resume, rank=rank,
+                       forced=s in force)
     torch.set_num_threads(threads)  # after the previous stage: rendering and bodies may change it
     log("start", hash=hashes[s], resume=resume, fresh=fresh, threads=threads)
     t0 = time.perf_counter()

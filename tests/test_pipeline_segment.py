@@ -172,3 +172,55 @@ def test_segment_stage_outputs_resume_and_staleness(seg_run, monkeypatch, tmp_pa
     edited = load_pipeline_config(write_config(tmp_path / "tiny.yaml", raw))
     st = stage_status(run, edited)
     assert st["segment"] == "stale" and st["data"] == "done" and st["prior"] == "missing"
+
+
+def _state(path: Path) -> dict:
+    return torch.load(path, weights_only=True)["state_dict"]
+
+
+def _write(path: Path, cfg: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_config(path, cfg)
+
+
+def _log_events(run: Path) -> list[str]:
+    return [yaml.safe_load(line)["event"] for line in (run / "segment" / "log.jsonl").read_text().splitlines()]
+
+
+def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path):
+    cfg = tiny_config(NOCS_CATS, steps=4)
+    run = tmp_path / "runs" / "tiny"
+    reg = build_registry(progress=False)
+    run_stages(load_pipeline_config(_write(tmp_path / "a" / "tiny.yaml", cfg)), run, ["data", "segment"],
+               registry=reg)
+    net0, clf0 = _state(run / "segment" / "model.pt"), _state(run / "segment" / "classifier.pt")
+    val0 = yaml.safe_load((run / "segment" / "metrics.json").read_text())["val"]
+    assert val0 is not None
+
+    # the classifier's learning rate and the score threshold: the net is taken from segment.prev
+    cfg["segment"]["classifier"]["train"]["lr"] = 3e-3
+    cfg["segment"]["score_threshold"] = 0.2
+    edited = load_pipeline_config(_write(tmp_path / "b" / "tiny.yaml", cfg))
+    assert stage_status(run, edited)["segment"] == "stale"
+    assert run_stages(edited, run, ["segment"], registry=reg) == {"segment": "ran"}
+    events = _log_events(run)
+    assert "reuse_network" in events and events.count("train") == 2  # the net's copied records (steps 2, 4)
+    assert events.index("start") < events.index("train") < events.index("classifier_train")
+    net1, clf1 = _state(run / "segment" / "model.pt"), _state(run / "segment" / "classifier.pt")
+    assert all(torch.equal(net0[k], net1[k]) for k in net0)
+    assert any(not torch.equal(clf0[k], clf1[k]) for k in clf0)  # retrained with the new rate
+    metrics = yaml.safe_load((run / "segment" / "metrics.json").read_text())
+    assert metrics["val"] == val0 and metrics["mask_ap"] is not None
+    done = yaml.safe_load((run / "segment" / "DONE.json").read_text())
+    assert done["summary"]["network_reused"] is True and stage_status(run, edited)["segment"] == "done"
+
+    # --force retrains the net, even where it could be reused
+    run_stages(edited, run, ["segment"], force=["segment"], registry=reg)
+    assert "reuse_network" not in _log_events(run)
+
+    # a key the net depends on: trained again, other weights
+    cfg["segment"]["train"]["lr"] = 5e-3
+    relr = load_pipeline_config(_write(tmp_path / "c" / "tiny.yaml", cfg))
+    run_stages(relr, run, ["segment"], registry=reg)
+    assert "reuse_network" not in _log_events(run)
+    assert any(not torch.equal(net0[k], v) for k, v in _state(run / "segment" / "model.pt").items())

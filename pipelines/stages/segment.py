@@ -27,13 +27,22 @@ mask-AP report runs after it, so the segmenter it scores names instances with th
 ``metrics.json`` gains ``classifier`` (val accuracy, overall and per category, and the
 confusion matrix).
 
+A re-run made stale by keys the segmentation net does not depend on (``segment.classifier``,
+``segment.score_threshold``) takes the finished net of ``segment.prev`` instead of training it
+again (:func:`reusable_network`; ``network.json`` records :func:`network_hash`): its
+``last.pt`` / ``best.pt`` and its training records are copied, and the classifier and the
+report run anew. ``--force segment`` retrains both.
+
 Writes ``model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``) and
 ``classifier.pt`` (kind ``crop_classifier``, extra ``categories``).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import shutil
+from dataclasses import dataclass, replace
 from functools import partial
+from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
@@ -53,21 +62,28 @@ from drpose.models.checkpoint import unwrap_model
 from drpose.models.segmentation import (CropClassifier, CropClassifierConfig, SegmentationConfig, SegmentationNet,
                                         panoptic_targets, segmentation_loss)
 from drpose.segmenter import CLASSIFIER_FILE, CLASSIFIER_KIND, SEGMENTATION_KIND, Segmenter
+from drpose.utils.config import config_hash
+from drpose.utils.io import write_json_atomic
 from pipelines.config import PipelineConfig
-from pipelines.runner import StageContext
+from pipelines.curves import LOG_FILE, read_log, split_event
+from pipelines.runner import DONE, StageContext, read_marker
 from pipelines.scoring import category_lut, frame_ground_truth, score_masks
 from pipelines.stages import StageError, category_names, data_dir, evenly_spaced, iterate_batches, model_config, \
     write_stage_json
 from pipelines.stages.skeleton import (Checkpoint, Trained, TrainingStage, Validation, finalize_weights, run_training,
                                        validate)
-from pipelines.training import TrainResult, train_loop
+from pipelines.training import TrainResult, barrier, train_loop
 
 __all__ = ["run", "network_config", "classifier_config", "segmenter_spec", "segmentation_terms", "classifier_terms",
-           "classifier_report", "train_classifier", "mask_report", "render_preview", "PREVIEW_FRAMES",
-           "CLASSIFIER_DIR"]
+           "classifier_report", "train_classifier", "mask_report", "render_preview", "network_hash", "reusable_network",
+           "reuse_network", "PREVIEW_FRAMES", "CLASSIFIER_DIR", "NETWORK_RECORD"]
 
 PREVIEW_FRAMES = 4
 CLASSIFIER_DIR = "classifier"  # the classifier's last.pt / best.pt / tb, apart from the net's
+NETWORK_RECORD = "network.json"  # {"hash": network_hash, "val": the net's last val}, once the net is trained
+# segment keys the segmentation net's weights do not depend on
+_NOT_NETWORK = ("classifier", "score_threshold")
+_NETWORK_STATE = ("last.pt", "best.pt")
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> SegmentationConfig:
@@ -250,6 +266,48 @@ def train_classifier(ctx: StageContext, data: ClassifierData, *, progress: bool 
     return TrainedClassifier(model.eval(), result, which)
 
 
+def network_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
+    """Hash of what the segmentation net's weights depend on: the ``segment`` section less
+    :data:`_NOT_NETWORK`, the run seed and ``data_run`` (the data stage's DONE ``run_id``)."""
+    sec = {k: v for k, v in cfg.segment.model_dump(mode="json").items() if k not in _NOT_NETWORK}
+    return config_hash({"segment": sec, "seed": cfg.seed, "data": data_run})
+
+
+def _data_run(ctx: StageContext) -> Optional[str]:
+    return (read_marker(ctx.inputs["data"] / DONE) or {}).get("run_id")
+
+
+def reusable_network(ctx: StageContext) -> Optional[Path]:
+    """``<run>/segment.prev`` when its segmentation net finished under the same
+    :func:`network_hash` and this is a fresh (stale, not forced, not resumed) run; else None.
+    Every rank decides alike: it reads only ``segment.prev`` and the data marker."""
+    if ctx.forced or ctx.resume:
+        return None
+    prev = ctx.stage_dir.with_name(ctx.stage_dir.name + ".prev")
+    record = read_marker(prev / NETWORK_RECORD)
+    if record is None or record.get("hash") != network_hash(ctx.cfg, _data_run(ctx)):
+        return None
+    return prev if (prev / "last.pt").is_file() else None
+
+
+def reuse_network(ctx: StageContext, prev: Path) -> Optional[dict]:
+    """Copy the finished net's training state (:data:`_NETWORK_STATE`) and its train / val log
+    records from ``prev`` into the stage folder (rank 0; every rank waits). Returns the net's
+    last val record of ``prev`` (None without one)."""
+    record = read_marker(prev / NETWORK_RECORD) or {}
+    if ctx.is_main:
+        for f in _NETWORK_STATE:
+            if (prev / f).is_file():
+                shutil.copy2(prev / f, ctx.stage_dir / f)
+        records, _ = read_log(prev / LOG_FILE)
+        lines = [json.dumps(r) for r in records if split_event(r["event"]) in (("", "train"), ("", "val"))]
+        with open(ctx.stage_dir / LOG_FILE, "a") as fh:  # before the classifier's, as in a straight run
+            fh.write("".join(line + "\n" for line in lines))
+        ctx.log("reuse_network", source=str(prev), hash=record.get("hash"), records=len(lines))
+    barrier()
+    return record.get("val")
+
+
 def render_preview(frames: list[tuple[np.ndarray, GtFrame, DetFrame]], names: list[str]) -> np.ndarray:
     """Ground truth (left) beside detections (right) for each (colour, gt, detections) frame."""
     from drpose.viz import draw_masks, instance_colors, montage
@@ -314,15 +372,24 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     clf_data = classifier_data(ctx) if sec.classifier.enabled else None
     seg: dict[str, Any] = {}
 
+    prev = reusable_network(ctx)
+    reused_val = reuse_network(ctx, prev) if prev is not None else None
+
     def report(t: Trained) -> tuple[dict, dict]:
         # the mask AP needs the classifier, which trains next (on every rank): reported below
-        seg["trained"] = t
+        last_val = t.result.last_val or reused_val
+        seg["trained"], seg["val"] = t, last_val
+        write_json_atomic(ctx.stage_dir / NETWORK_RECORD, {"hash": network_hash(cfg, _data_run(ctx)),
+                                                           "val": last_val})
         return ({"categories": names, "samples": train_ds.category_counts(), "frames": len(train_ds),
-                 "val": t.result.last_val},
-                {"steps": t.result.step, "weights": t.weights, "frames": len(train_ds)})
+                 "val": last_val},
+                {"steps": t.result.step, "weights": t.weights, "frames": len(train_ds),
+                 "network_reused": prev is not None})
 
     extra = {"categories": names, "scale": sec.scale, "image_size": list(spec.image_size)}
-    summary = run_training(ctx, TrainingStage(
+    # a reused net's last.pt is at its final step: the loop restores it and trains nothing
+    net_ctx = replace(ctx, resume=True) if prev is not None else ctx
+    summary = run_training(net_ctx, TrainingStage(
         build=lambda: SegmentationNet(net_cfg), train_set=train_ds, losses=terms, val=val,
         report=report, collate=None,
         checkpoints=[Checkpoint("model.pt", SEGMENTATION_KIND, net_cfg, extra)]), progress=progress)
@@ -347,5 +414,5 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     # run_training wrote metrics.json without these; the stage is DONE only after this rewrite
     write_stage_json(ctx, "metrics.json", {
         "train": t.result.summary(), "weights": t.weights, "categories": names, "samples": train_ds.category_counts(),
-        "frames": len(train_ds), "val": t.result.last_val, "mask_ap": ap, "classifier": clf_metrics})
+        "frames": len(train_ds), "val": seg["val"], "mask_ap": ap, "classifier": clf_metrics})
     return summary
