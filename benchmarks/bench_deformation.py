@@ -1,0 +1,92 @@
+"""Does the deformation net learn an instance's shape with more training shapes and steps?
+(issue 15, item 2; docs/status.md, "Known gaps", the deformation bullet).
+
+    .venv/bin/python benchmarks/bench_deformation.py --config CFG --runs-root ROOT \
+        --inputs-from runs/s24/small --out DIR [--threads 2] [KEY=VALUE ...]
+
+Trains the ``deformation`` stage's body (pipelines/stages/deformation.py, unchanged) on the data
+of ``ROOT/<name>/data`` (render it first with ``drpose-pipeline data -c CFG --runs-root ROOT``),
+with the frozen prior and completion folders of another, finished run (``--inputs-from``), so
+that the training shapes can be varied (``data.categories[*].models``) without training a prior
+and a completion net for each. The stage's ``chamfer.md`` and ``metrics.json`` (deformed vs
+undeformed prior, training subset and val, per category) land in ``DIR``, with its
+``curves.png`` and ``log.jsonl``; this script prints their mean rows and the machine line.
+
+The priors are the other run's, so the "prior" column is that run's category prior scored on
+this data's instances: the comparison deformed vs undeformed is over the same instances.
+``KEY=VALUE`` overrides the config (e.g. ``deformation.train.steps=1200``,
+``deformation.completion_categories=[]`` to train without the completion feed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from benchmarks.readme import machine_line  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", required=True, type=Path)
+    ap.add_argument("--runs-root", required=True, type=Path, help="its <name>/data holds the rendered splits")
+    ap.add_argument("--inputs-from", required=True, type=Path, help="a run with done prior and completion stages")
+    ap.add_argument("--out", required=True, type=Path, help="the deformation stage folder to write (resumes)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("overrides", nargs="*", help="KEY=VALUE config overrides")
+    args = ap.parse_args(argv)
+
+    from pipelines.config import load_pipeline_config
+    from pipelines.runner import JsonlLogger, StageContext, read_marker
+    from pipelines.stages import deformation
+
+    cfg = load_pipeline_config(args.config, args.overrides)
+    run_dir = args.runs_root / cfg.name
+    if not (run_dir / "data" / "train" / "dataset.json").is_file():
+        sys.exit(f"{run_dir / 'data' / 'train'}: not rendered; run: drpose-pipeline data -c {args.config} "
+                 f"--runs-root {args.runs_root}")
+    inputs = {"data": run_dir / "data"}
+    for s in ("prior", "completion"):
+        d = args.inputs_from / s
+        if read_marker(d / "DONE.json") is None:
+            sys.exit(f"{d}: the {s} stage is not done (no DONE.json)")
+        inputs[s] = d
+    out = args.out
+    resume = (out / "last.pt").is_file() and not (out / "metrics.json").is_file()
+    if (out / "metrics.json").is_file():
+        sys.exit(f"{out}: already finished (metrics.json); remove the folder to train again")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"config": str(args.config), "overrides": args.overrides,
+                                                  "inputs_from": str(args.inputs_from),
+                                                  "deformation": cfg.deformation.model_dump(mode="json")}, indent=1))
+    torch.set_num_threads(args.threads)
+    print(machine_line())
+    from pipelines.curves import LiveCurves
+
+    log = JsonlLogger(out / "log.jsonl", stage="deformation", echo=print,
+                      mirrors=[LiveCurves(out)])
+    ctx = StageContext(stage="deformation", run_dir=run_dir, stage_dir=out, cfg=cfg, device=torch.device("cpu"),
+                       log=log, inputs=inputs, resume=resume)
+    t0 = time.perf_counter()
+    summary = deformation.run(ctx, progress=False)
+    log.close()
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("chamfer_train", "chamfer_val"):
+        e = metrics[key]
+        print(f"{e['split']}: {e['instances']} of {e['available']} instances: CD deformed "
+              f"{e['deformed']['mean']:.3f} prior {e['prior']['mean']:.3f} x1e-3, reduction "
+              f"{e['reduction_pct']['mean']:+.1f} %")
+    print(f"steps {summary.get('steps')}, {time.perf_counter() - t0:.0f} s; tables: {out / 'chamfer.md'}")
+    shutil.copy(args.config, out / "source_config.yaml")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
