@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--split", default="val")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda[:N]")
     ap.add_argument("overrides", nargs="*", help="KEY=VALUE overrides of --nets's config.yaml")
     args = ap.parse_args(argv)
 
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (stage_dir / "metrics.json").is_file():
         log = JsonlLogger(stage_dir / "log.jsonl", stage="evaluate")
         ctx = StageContext(stage="evaluate", run_dir=args.out, stage_dir=stage_dir, cfg=cfg,
-                           device=torch.device("cpu"), log=log, inputs={})
+                           device=torch.device(args.device), log=log, inputs={})
         evaluate.run(ctx, progress=False)
     report(stage_dir)
     return 0

@@ -2,7 +2,7 @@
 (issue 15, item 2; docs/status.md, "Known gaps", the deformation bullet).
 
     .venv/bin/python benchmarks/bench_deformation.py --config CFG --runs-root ROOT \
-        --inputs-from runs/s24/small --out DIR [--threads 2] [KEY=VALUE ...]
+        --inputs-from runs/s24/small --out DIR [--threads 2] [--device cpu] [KEY=VALUE ...]
 
 Trains the ``deformation`` stage's body (pipelines/stages/deformation.py, unchanged) on the data
 of ``ROOT/<name>/data`` (render it first with ``drpose-pipeline data -c CFG --runs-root ROOT``),
@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--inputs-from", required=True, type=Path, help="a run with done prior and completion stages")
     ap.add_argument("--out", required=True, type=Path, help="the deformation stage folder to write (resumes)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda[:N]")
     ap.add_argument("overrides", nargs="*", help="KEY=VALUE config overrides")
     args = ap.parse_args(argv)
 
@@ -59,10 +60,11 @@ def main(argv: list[str] | None = None) -> int:
             sys.exit(f"{d}: the {s} stage is not done (no DONE.json)")
         inputs[s] = d
     out = args.out
-    resume = (out / "last.pt").is_file() and not (out / "metrics.json").is_file()
     if (out / "metrics.json").is_file():
         sys.exit(f"{out}: already finished (metrics.json); remove the folder to train again")
+    resume = (out / "last.pt").is_file()
     out.mkdir(parents=True, exist_ok=True)
+    shutil.copy(args.config, out / "source_config.yaml")
     (out / "config.json").write_text(json.dumps({"config": str(args.config), "overrides": args.overrides,
                                                   "inputs_from": str(args.inputs_from),
                                                   "deformation": cfg.deformation.model_dump(mode="json")}, indent=1))
@@ -72,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
 
     log = JsonlLogger(out / "log.jsonl", stage="deformation", echo=print,
                       mirrors=[LiveCurves(out)])
-    ctx = StageContext(stage="deformation", run_dir=run_dir, stage_dir=out, cfg=cfg, device=torch.device("cpu"),
+    ctx = StageContext(stage="deformation", run_dir=run_dir, stage_dir=out, cfg=cfg, device=torch.device(args.device),
                        log=log, inputs=inputs, resume=resume)
     t0 = time.perf_counter()
     summary = deformation.run(ctx, progress=False)
@@ -84,7 +86,6 @@ def main(argv: list[str] | None = None) -> int:
               f"{e['deformed']['mean']:.3f} prior {e['prior']['mean']:.3f} x1e-3, reduction "
               f"{e['reduction_pct']['mean']:+.1f} %")
     print(f"steps {summary.get('steps')}, {time.perf_counter() - t0:.0f} s; tables: {out / 'chamfer.md'}")
-    shutil.copy(args.config, out / "source_config.yaml")
     return 0
 
 
