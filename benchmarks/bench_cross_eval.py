@@ -14,8 +14,8 @@ This builds ``OUT`` as a run folder of links (``data`` to ``--data``'s; ``prior`
 (``predictions.jsonl``, ``metrics.json``, ``report.md``); the headline rows, the legacy
 10°5cm per category, the camera rotation errors split by lens visibility
 (benchmarks/bench_targets.py) and the machine line are printed. An ``OUT/evaluate`` that has
-its ``metrics.json`` is not evaluated again, only reported. Both runs must have the same
-categories and camera (checked by the stage: the data's categories are looked up by name).
+its ``metrics.json`` is not evaluated again, only reported. The two runs are meant to share
+their categories and camera; the figures are only comparable when they do.
 """
 from __future__ import annotations
 
