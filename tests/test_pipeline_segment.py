@@ -24,6 +24,7 @@ from drpose.models import CheckpointError, save_checkpoint  # noqa: E402
 from drpose.models.segmentation import SegmentationConfig, SegmentationNet  # noqa: E402
 from drpose.segmenter import SEGMENTATION_KIND, Segmenter, SegmenterInputError  # noqa: E402
 from pipelines.config import load_pipeline_config  # noqa: E402
+from pipelines.curves import loop_curves, read_log  # noqa: E402
 from pipelines.registry import build_registry  # noqa: E402
 from pipelines.runner import run_stages, stage_status  # noqa: E402
 from pipelines.stages import segment as segment_stage  # noqa: E402
@@ -206,6 +207,8 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
     events = _log_events(run)
     assert "reuse_network" in events and events.count("train") == 2  # the net's copied records (steps 2, 4)
     assert events.index("start") < events.index("train") < events.index("classifier_train")
+    net_curves = loop_curves(read_log(run / "segment" / "log.jsonl")[0], "")
+    assert [r["step"] for r in net_curves.train] == [2, 4] and net_curves.val  # its curves as before
     net1, clf1 = _state(run / "segment" / "model.pt"), _state(run / "segment" / "classifier.pt")
     assert all(torch.equal(net0[k], net1[k]) for k in net0)
     assert any(not torch.equal(clf0[k], clf1[k]) for k in clf0)  # retrained with the new rate

@@ -63,7 +63,7 @@ from drpose.models.segmentation import (CropClassifier, CropClassifierConfig, Se
                                         panoptic_targets, segmentation_loss)
 from drpose.segmenter import CLASSIFIER_FILE, CLASSIFIER_KIND, SEGMENTATION_KIND, Segmenter
 from drpose.utils.config import config_hash
-from drpose.utils.io import write_json_atomic
+from drpose.utils.io import atomic_path, write_json_atomic
 from pipelines.config import PipelineConfig
 from pipelines.curves import LOG_FILE, read_log, split_event
 from pipelines.runner import DONE, StageContext, read_marker
@@ -84,6 +84,8 @@ NETWORK_RECORD = "network.json"  # {"hash": network_hash, "val": the net's last 
 # segment keys the segmentation net's weights do not depend on
 _NOT_NETWORK = ("classifier", "score_threshold")
 _NETWORK_STATE = ("last.pt", "best.pt")
+# the net's log records a reuse copies (its resumes too, so its curves read as they did)
+_NETWORK_EVENTS = {("", k) for k in ("train", "val", "resume", "nonfinite")}
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> SegmentationConfig:
@@ -298,9 +300,10 @@ def reuse_network(ctx: StageContext, prev: Path) -> Optional[dict]:
     if ctx.is_main:
         for f in _NETWORK_STATE:
             if (prev / f).is_file():
-                shutil.copy2(prev / f, ctx.stage_dir / f)
+                with atomic_path(ctx.stage_dir / f) as tmp:  # a kill mid-copy leaves no torn last.pt
+                    shutil.copy2(prev / f, tmp)
         records, _ = read_log(prev / LOG_FILE)
-        lines = [json.dumps(r) for r in records if split_event(r["event"]) in (("", "train"), ("", "val"))]
+        lines = [json.dumps(r) for r in records if split_event(r["event"]) in _NETWORK_EVENTS]
         with open(ctx.stage_dir / LOG_FILE, "a") as fh:  # before the classifier's, as in a straight run
             fh.write("".join(line + "\n" for line in lines))
         ctx.log("reuse_network", source=str(prev), hash=record.get("hash"), records=len(lines))
