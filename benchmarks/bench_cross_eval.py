@@ -20,6 +20,7 @@ their categories and camera; the figures are only comparable when they do.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -85,8 +86,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def report(eval_dir: Path) -> None:
     """Print an evaluate folder's mean rows, legacy 10°5cm per category and camera lens split."""
-    import json
-
     from benchmarks.bench_targets import camera_errors, category_scores
 
     metrics = json.loads((eval_dir / "metrics.json").read_text())
@@ -99,7 +98,6 @@ def report(eval_dir: Path) -> None:
         f"n {v['n']}, median {v['median_deg']:.1f} deg, within 10 deg {v['within_10deg']:.1f} %"
         for k, v in lens.items() if k in ("lens_facing", "lens_away")))
     print(f"files: {eval_dir}")
-    return 0
 
 
 if __name__ == "__main__":

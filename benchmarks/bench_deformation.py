@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from pipelines.config import load_pipeline_config
-    from pipelines.runner import JsonlLogger, StageContext, read_marker
+    from pipelines.runner import DONE, JsonlLogger, StageContext, read_marker
     from pipelines.stages import deformation
 
     cfg = load_pipeline_config(args.config, args.overrides)
@@ -56,8 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     inputs = {"data": run_dir / "data"}
     for s in ("prior", "completion"):
         d = args.inputs_from / s
-        if read_marker(d / "DONE.json") is None:
-            sys.exit(f"{d}: the {s} stage is not done (no DONE.json)")
+        if read_marker(d / DONE) is None:
+            sys.exit(f"{d}: the {s} stage is not done (no {DONE})")
         inputs[s] = d
     out = args.out
     if (out / "metrics.json").is_file():

@@ -34,7 +34,7 @@ import numpy as np
 
 from drpose.utils.io import write_json_atomic, write_text_atomic
 from pipelines.config import ABLATION_VARIANTS, ABLATIONS, PipelineConfig
-from pipelines.runner import STAGES, read_marker, run_stages, stage_hashes, stage_status, upstream_of
+from pipelines.runner import STAGES, prev_dir, read_marker, run_stages, stage_hashes, stage_status, upstream_of
 from pipelines.stages import category_names
 from pipelines.stages import deformation as deformation_stage
 from pipelines.stages.joint import joint_deformation_stage, joint_registration_stage
@@ -187,7 +187,7 @@ def link_shared_stages(base_dir: Path, var_dir: Path, base_cfg: PipelineConfig, 
                 continue
             link.unlink()
         elif link.exists():
-            prev = var_dir / f"{s}.prev"
+            prev = prev_dir(link)
             if prev.is_symlink() or prev.is_file():
                 prev.unlink()
             elif prev.exists():

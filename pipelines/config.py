@@ -14,6 +14,7 @@ from pydantic import Field, field_validator, model_validator
 
 from datagen.config import DataConfig
 from pipelines.ablations import ABLATION_VARIANTS, ABLATIONS, AblationVariant  # noqa: F401 (re-exported)
+from drpose.inference import MAX_TABLE_HEIGHT
 from drpose.models.registration import RegistrationLossConfig
 from drpose.utils.config import ConfigError, StrictModel, read_yaml, validate_config
 from drpose.utils.overrides import apply_overrides, override_source, parse_override
@@ -300,7 +301,7 @@ class EvaluateStage(StrictModel):
     detected_mask_erosion: int = Field(0, ge=0, le=16)
     # metres: a segmenter mask's pixels lower than this above the frame's table plane are dropped
     # before the erosion (a detected mask's edge lies on the table); `predict` on the run too
-    detected_mask_min_height: float = Field(0.0, ge=0.0, le=0.05)
+    detected_mask_min_height: float = Field(0.0, ge=0.0, le=MAX_TABLE_HEIGHT)
     vis_worst: int = Field(8, ge=0)  # worst instances drawn per category in evaluate's vis/; 0 disables
 
 

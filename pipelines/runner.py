@@ -340,11 +340,16 @@ def write_run_config(cfg: PipelineConfig, run_dir: str | Path) -> Path:
     return path
 
 
+def prev_dir(stage_dir: Path) -> Path:
+    """Where a re-run stage's previous output is kept: ``<stage>.prev`` beside ``stage_dir``."""
+    return stage_dir.with_name(stage_dir.name + ".prev")
+
+
 def _move_aside(stage_dir: Path) -> Optional[Path]:
     """Keep the previous output of a stage being re-run as ``<stage>.prev`` (one generation)."""
     if not stage_dir.exists():
         return None
-    prev = stage_dir.with_name(stage_dir.name + ".prev")
+    prev = prev_dir(stage_dir)
     if prev.exists():
         shutil.rmtree(prev)
     stage_dir.rename(prev)

@@ -179,11 +179,6 @@ def _state(path: Path) -> dict:
     return torch.load(path, weights_only=True)["state_dict"]
 
 
-def _write(path: Path, cfg: dict) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return write_config(path, cfg)
-
-
 def _log_events(run: Path) -> list[str]:
     return [yaml.safe_load(line)["event"] for line in (run / "segment" / "log.jsonl").read_text().splitlines()]
 
@@ -192,7 +187,7 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
     cfg = tiny_config(NOCS_CATS, steps=4)
     run = tmp_path / "runs" / "tiny"
     reg = build_registry(progress=False)
-    run_stages(load_pipeline_config(_write(tmp_path / "a" / "tiny.yaml", cfg)), run, ["data", "segment"],
+    run_stages(load_pipeline_config(write_config(tmp_path / "a" / "tiny.yaml", cfg)), run, ["data", "segment"],
                registry=reg)
     net0, clf0 = _state(run / "segment" / "model.pt"), _state(run / "segment" / "classifier.pt")
     val0 = yaml.safe_load((run / "segment" / "metrics.json").read_text())["val"]
@@ -201,7 +196,7 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
     # the classifier's learning rate and the score threshold: the net is taken from segment.prev
     cfg["segment"]["classifier"]["train"]["lr"] = 3e-3
     cfg["segment"]["score_threshold"] = 0.2
-    edited = load_pipeline_config(_write(tmp_path / "b" / "tiny.yaml", cfg))
+    edited = load_pipeline_config(write_config(tmp_path / "b" / "tiny.yaml", cfg))
     assert stage_status(run, edited)["segment"] == "stale"
     assert run_stages(edited, run, ["segment"], registry=reg) == {"segment": "ran"}
     events = _log_events(run)
@@ -223,7 +218,7 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
 
     # a key the net depends on: trained again, other weights
     cfg["segment"]["train"]["lr"] = 5e-3
-    relr = load_pipeline_config(_write(tmp_path / "c" / "tiny.yaml", cfg))
+    relr = load_pipeline_config(write_config(tmp_path / "c" / "tiny.yaml", cfg))
     run_stages(relr, run, ["segment"], registry=reg)
     assert "reuse_network" not in _log_events(run)
     assert any(not torch.equal(net0[k], v) for k, v in _state(run / "segment" / "model.pt").items())

@@ -50,6 +50,7 @@ NOCS_CATS = [{"name": "bottle", "symmetry": "y", "models": 3}, {"name": "camera"
 
 
 def write_config(path: Path, cfg: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return path
 

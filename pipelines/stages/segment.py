@@ -66,7 +66,7 @@ from drpose.utils.config import config_hash
 from drpose.utils.io import atomic_path, write_json_atomic
 from pipelines.config import PipelineConfig
 from pipelines.curves import LOG_FILE, read_log, split_event
-from pipelines.runner import DONE, StageContext, read_marker
+from pipelines.runner import DONE, StageContext, prev_dir, read_marker
 from pipelines.scoring import category_lut, frame_ground_truth, score_masks
 from pipelines.stages import StageError, category_names, data_dir, evenly_spaced, iterate_batches, model_config, \
     write_stage_json
@@ -285,7 +285,7 @@ def reusable_network(ctx: StageContext) -> Optional[Path]:
     Every rank decides alike: it reads only ``segment.prev`` and the data marker."""
     if ctx.forced or ctx.resume:
         return None
-    prev = ctx.stage_dir.with_name(ctx.stage_dir.name + ".prev")
+    prev = prev_dir(ctx.stage_dir)
     record = read_marker(prev / NETWORK_RECORD)
     if record is None or record.get("hash") != network_hash(ctx.cfg, _data_run(ctx)):
         return None
