@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal, Optional, Sequence, Union
+from typing import Any, ClassVar, Literal, Optional, Sequence, Union
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from datagen.config import DataConfig
 from pipelines.ablations import ABLATION_VARIANTS, ABLATIONS, AblationVariant  # noqa: F401 (re-exported)
@@ -41,6 +41,7 @@ __all__ = [
     "resolve_config_paths",
     "resolve_threads",
     "lr_factor",
+    "result_record",
 ]
 
 
@@ -76,6 +77,26 @@ class ScheduleConfig(StrictModel):
         return self
 
 
+def result_record(section: BaseModel) -> dict[str, Any]:
+    """``section.model_dump(mode="json")`` without the keys its classes list in ``OPERATIONAL``
+    (at any depth): what a stage's result depends on. The runner's result hash covers this, so
+    that editing ``train.log_every`` leaves a trained stage done (docs/pipeline.md, "Staleness")."""
+
+    def strip(model: Any, dump: Any) -> Any:
+        if isinstance(model, BaseModel) and isinstance(dump, dict):
+            for key in getattr(type(model), "OPERATIONAL", ()):
+                dump.pop(key, None)
+            for name in type(model).model_fields:
+                if name in dump:
+                    strip(getattr(model, name), dump[name])
+        elif isinstance(model, (list, tuple)) and isinstance(dump, list):
+            for m, d in zip(model, dump):
+                strip(m, d)
+        return dump
+
+    return strip(section, section.model_dump(mode="json"))
+
+
 def lr_factor(step: int, schedule: ScheduleConfig, total_steps: int) -> float:
     """Learning-rate multiplier at ``step`` (0-based) of a run of ``total_steps``."""
     if schedule.kind == "none":
@@ -95,6 +116,11 @@ def lr_factor(step: int, schedule: ScheduleConfig, total_steps: int) -> float:
 
 class TrainConfig(StrictModel):
     """Knobs shared by every training stage (consumed by :func:`pipelines.training.train_loop`)."""
+
+    # how often it writes and logs, and who loads the samples (each sample draws from its own
+    # seeded generator): no weight depends on them, so editing one leaves the stage done
+    # (:func:`result_record`). Not ``val_every``: it chooses ``best.pt``.
+    OPERATIONAL: ClassVar[tuple[str, ...]] = ("checkpoint_every", "log_every", "num_workers")
 
     steps: int = Field(1000, ge=1)  # optimiser steps (batches) in total, over all ranks' epochs
     batch_size: int = Field(24, ge=1)  # per process
@@ -170,6 +196,8 @@ class SegmentClassifier(StrictModel):
         if isinstance(v, dict):
             return {**cls.model_fields["train"].default_factory().model_dump(), **v}
         return v
+
+    OPERATIONAL: ClassVar[tuple[str, ...]] = ("cache_mb",)  # changes no value (below)
 
     enabled: bool = True  # false: no classifier.pt; the segmenter's own semantic head names the instances
     model: ModelSpec = Field(default_factory=ModelSpec)

@@ -3,12 +3,14 @@
 ``runs/<name>/`` holds ``config.yaml`` (the resolved config), ``inference.json`` (the settings inference reads) and one folder per stage. A stage's
 *input hash* is the hash of its own config section (plus the run seed for training stages) and
 of the input hashes of the stages it depends on, so any upstream config change makes every
-downstream stage stale. Markers inside a stage folder:
+downstream stage stale; its *result hash* leaves out the operational keys (how often a stage
+logs and checkpoints, its loader workers: :func:`pipelines.config.result_record`), and a marker
+with either counts as current. Markers inside a stage folder:
 
-* ``STARTED.json`` — written when the stage starts: input hash, the upstream run ids, the
+* ``STARTED.json`` — written when the stage starts: input and result hash, the upstream run ids, the
   torch thread count, and ``invocations`` (start time and seconds of each earlier invocation
   of a resumed stage).
-* ``DONE.json`` — written only after the stage body returned: ``{stage, hash, run_id,
+* ``DONE.json`` — written only after the stage body returned: ``{stage, hash, result_hash, run_id,
   started_at, finished_at, seconds, seconds_total, invocations, threads, summary, upstream}``.
   ``seconds`` is the last invocation's, ``seconds_total`` the sum over all invocations (a
   killed one counts up to its last write in the stage folder). ``upstream`` maps each
@@ -47,7 +49,7 @@ from datagen.config import data_record, without_machine_keys
 from drpose.utils.config import config_hash
 from drpose.utils.io import write_json_atomic, write_text_if_changed
 from drpose.utils.device import resolve_device
-from pipelines.config import PipelineConfig, resolve_threads
+from pipelines.config import PipelineConfig, resolve_threads, result_record
 
 __all__ = [
     "STAGES",
@@ -224,22 +226,42 @@ def upstream_of(stage: str, cfg: Optional[PipelineConfig] = None) -> list[str]:
     return [s for s in STAGES if s in seen]
 
 
-def _hashed_section(cfg: PipelineConfig, stage: str) -> dict[str, Any]:
+def _hashed_section(cfg: PipelineConfig, stage: str, result: bool = False) -> dict[str, Any]:
     """The part of a stage's section its hash covers: all of it, but the data section's machine
-    settings (:data:`datagen.config.MACHINE_KEYS`, e.g. ``render.egl_devices``)."""
-    return data_record(cfg.data) if stage == "data" else getattr(cfg, stage).model_dump(mode="json")
+    settings (:data:`datagen.config.MACHINE_KEYS`, e.g. ``render.egl_devices``); with ``result``
+    also without the operational keys (:func:`pipelines.config.result_record`)."""
+    if stage == "data":
+        return data_record(cfg.data)
+    section = getattr(cfg, stage)
+    return result_record(section) if result else section.model_dump(mode="json")
 
 
-def stage_hashes(cfg: PipelineConfig) -> dict[str, str]:
-    """Input hash of every stage: own section (+ run seed for training stages) + dependencies'."""
+def stage_hashes(cfg: PipelineConfig, result: bool = False) -> dict[str, str]:
+    """Input hash of every stage: own section (+ run seed for training stages) + dependencies'.
+    ``result``: the result hashes instead, which leave out the operational keys (how often a
+    stage logs and checkpoints, its loader workers): a done stage whose marker holds the
+    current result hash stays done when only those were edited (:func:`stage_status`)."""
     out: dict[str, str] = {}
     for s in STAGES:  # STAGES is topologically ordered
-        payload: dict[str, Any] = {"stage": s, "section": _hashed_section(cfg, s),
+        payload: dict[str, Any] = {"stage": s, "section": _hashed_section(cfg, s, result),
                                    "deps": {d: out[d] for d in stage_dependencies(s, cfg)}}
         if s != "data":  # the data section has its own seed
             payload["seed"] = cfg.seed
         out[s] = config_hash(payload)
     return out
+
+
+def marker_hashes(cfg: PipelineConfig) -> dict[str, dict[str, str]]:
+    """``{"hash": stage_hashes(cfg), "result_hash": stage_hashes(cfg, result=True)}``: what a
+    stage's markers record."""
+    return {"hash": stage_hashes(cfg), "result_hash": stage_hashes(cfg, result=True)}
+
+
+def _current(marker: dict, stage: str, hashes: dict[str, dict[str, str]]) -> bool:
+    """Whether ``marker`` was written for the current inputs of ``stage``: its input hash, or
+    its result hash (an edit of operational keys only). Markers written before result hashes
+    existed have only ``hash``."""
+    return any(k in marker and marker[k] == h[stage] for k, h in hashes.items())
 
 
 def _check_stage(stage: str) -> None:
@@ -297,7 +319,7 @@ def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
     * missing: nothing usable.
     """
     run_dir = Path(run_dir)
-    hashes = stage_hashes(cfg)
+    hashes = marker_hashes(cfg)
     status: dict[str, str] = {}
     markers: dict[str, Optional[dict]] = {}
     for s in STAGES:
@@ -311,12 +333,12 @@ def stage_status(run_dir: str | Path, cfg: PipelineConfig) -> dict[str, str]:
                        and ups.get(dep) == markers[dep].get("run_id") for dep in stage_dependencies(s, cfg))
 
         if done is not None:
-            status[s] = "done" if done.get("hash") == hashes[s] and upstream_ok(done) else "stale"
+            status[s] = "done" if _current(done, s, hashes) and upstream_ok(done) else "stale"
             continue
         started = read_marker(d / STARTED)
         if not _has_output(d):
             status[s] = "missing"
-        elif started is not None and started.get("hash") == hashes[s] and upstream_ok(started):
+        elif started is not None and _current(started, s, hashes) and upstream_ok(started):
             status[s] = "partial"
         elif started is None and s == "data" and prerendered_data(d, cfg):
             status[s] = "partial"
@@ -445,7 +467,7 @@ def run_stages(
             tb_ok = problem is None
     _barrier()
 
-    hashes = stage_hashes(cfg)
+    hashes = marker_hashes(cfg)
     result: dict[str, str] = {}
     threads, caller_threads = resolve_threads(cfg.threads), torch.get_num_threads()
     try:
@@ -459,7 +481,7 @@ def run_stages(
 
 
 def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, StageFn], force: set[str],
-             hashes: dict[str, str], threads: int, rank: int, main: bool, device: torch.device,
+             hashes: dict[str, dict[str, str]], threads: int, rank: int, main: bool, device: torch.device,
              echo: Optional[Callable[[str], None]], tensorboard: bool = False) -> bool:
     """Run stage ``s`` unless it is done (then False); see :func:`run_stages`."""
     _barrier()  # every rank decides on the same state of the markers
@@ -479,13 +501,14 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
     fresh = s in force or status[s] == "stale"
     if status[s] == "missing":
         started = read_marker(stage_dir / STARTED)
-        fresh = started is not None and started.get("hash") != hashes[s]
+        fresh = started is not None and not _current(started, s, hashes)
     resume = status[s] == "partial" and not fresh
     markers = {d: read_marker(run_dir / d / DONE) or {} for d in deps}
     upstream = {d: m.get("run_id") for d, m in markers.items()}
     earlier = _earlier_invocations(read_marker(stage_dir / STARTED), stage_dir) if resume else []
     started_at, started_unix = _now(), time.time()
-    started = {"stage": s, "hash": hashes[s], "started_at": started_at, "started_unix": started_unix,
+    marked = {k: h[s] for k, h in hashes.items()}  # hash and result_hash
+    started = {"stage": s, **marked, "started_at": started_at, "started_unix": started_unix,
                "threads": threads, "invocations": earlier, "upstream": upstream,
                "section": getattr(cfg, s).model_dump(mode="json")}
     if main:
@@ -500,7 +523,7 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
                        inputs={u: run_dir / u for u in upstream_of(s, cfg)}, resume=resume, rank=rank,
                        forced=s in force)
     torch.set_num_threads(threads)  # after the previous stage: rendering and bodies may change it
-    log("start", hash=hashes[s], resume=resume, fresh=fresh, threads=threads)
+    log("start", hash=marked["hash"], resume=resume, fresh=fresh, threads=threads)
     t0 = time.perf_counter()
     try:
         summary = registry[s](ctx)
@@ -526,7 +549,7 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
     invocations = earlier + [{"started_at": started_at, "seconds": round(seconds, 3)}]
     if main:
         write_json_atomic(stage_dir / DONE, {
-            "stage": s, "hash": hashes[s], "run_id": uuid.uuid4().hex, "started_at": started_at,
+            "stage": s, **marked, "run_id": uuid.uuid4().hex, "started_at": started_at,
             "finished_at": _now(), "seconds": round(seconds, 3),
             "seconds_total": round(sum(float(r["seconds"]) for r in invocations), 3),
             "invocations": invocations, "threads": threads, "summary": summary, "upstream": upstream,

@@ -99,6 +99,51 @@ def test_upstream_change_makes_downstream_stale(tmp_path):
     assert st["data"] == "done" and all(st[s] == "stale" for s in STAGES[1:])
 
 
+def test_operational_edits_leave_stages_done(tmp_path):
+    """log_every / checkpoint_every / num_workers / segment.classifier.cache_mb change no weight:
+    the result hash keeps the stages done; val_every does change one (best.pt)."""
+    cfg, rec = config(), Recorder()
+    run_stages(cfg, tmp_path, STAGES, registry=rec.registry())
+    ops = config(prior={"train": {"log_every": 7, "checkpoint_every": 3, "num_workers": 0}},
+                 registration={"train": {"log_every": 9}}, segment={"classifier": {"cache_mb": 64}})
+    assert stage_hashes(ops) != stage_hashes(cfg)  # the input hash still records them
+    assert stage_hashes(ops, result=True) == stage_hashes(cfg, result=True)
+    assert stage_status(tmp_path, ops) == {s: "done" for s in STAGES}
+    rec2 = Recorder()
+    assert run_stages(ops, tmp_path, STAGES, registry=rec2.registry()) == {s: "skipped" for s in STAGES}
+    assert rec2.calls == []
+    m = read_marker(tmp_path / "prior" / "DONE.json")
+    assert m["result_hash"] == stage_hashes(cfg, result=True)["prior"] and m["hash"] == stage_hashes(cfg)["prior"]
+    st = stage_status(tmp_path, config(prior={"train": {"val_every": 5}}))
+    assert st["prior"] == st["deformation"] == "stale" and st["segment"] == "done"
+
+
+def test_markers_without_result_hash_match_on_the_input_hash_only(tmp_path):
+    """A run written before result hashes: done as it is, stale after an operational edit."""
+    cfg = config()
+    run_stages(cfg, tmp_path, STAGES, registry=Recorder().registry())
+    for s in STAGES:
+        for name in ("DONE.json", "STARTED.json"):
+            m = read_marker(tmp_path / s / name)
+            del m["result_hash"]
+            (tmp_path / s / name).write_text(json.dumps(m))
+    assert stage_status(tmp_path, cfg) == {s: "done" for s in STAGES}
+    st = stage_status(tmp_path, config(prior={"train": {"log_every": 7}}))
+    assert st["prior"] == "stale" and st["segment"] == "done"
+
+
+def test_partial_stage_resumes_after_an_operational_edit(tmp_path):
+    cfg = config()
+    with pytest.raises(RuntimeError):
+        run_stages(cfg, tmp_path, ["data", "prior"], registry=Recorder(fail={"prior"}, checkpoint={"prior"}).registry())
+    ops = config(prior={"train": {"checkpoint_every": 10}})
+    assert stage_status(tmp_path, ops)["prior"] == "partial"
+    rec = Recorder()
+    run_stages(ops, tmp_path, ["data", "prior"], registry=rec.registry())
+    assert rec.calls == ["prior"] and rec.ctx["prior"].resume
+    assert read_marker(tmp_path / "prior" / "DONE.json")["hash"] == stage_hashes(ops)["prior"]
+
+
 def test_force_reruns_stage_and_its_dependants(tmp_path):
     cfg = config()
     run_stages(cfg, tmp_path, STAGES, registry=Recorder().registry())
