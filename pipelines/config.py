@@ -41,7 +41,7 @@ __all__ = [
     "resolve_config_paths",
     "resolve_threads",
     "lr_factor",
-    "result_record",
+    "hash_record",
 ]
 
 
@@ -77,14 +77,19 @@ class ScheduleConfig(StrictModel):
         return self
 
 
-def result_record(section: BaseModel) -> dict[str, Any]:
-    """``section.model_dump(mode="json")`` without the keys its classes list in ``OPERATIONAL``
-    (at any depth): what a stage's result depends on. The runner's result hash covers this, so
-    that editing ``train.log_every`` leaves a trained stage done (docs/pipeline.md, "Staleness")."""
+def hash_record(section: BaseModel, result: bool = False) -> dict[str, Any]:
+    """What the runner hashes of a config section: ``section.model_dump(mode="json")`` without,
+    at any depth, the keys a class lists in ``LATER`` while they hold the value given there
+    (options added after runs existed, at the value that behaves as before: adding one leaves
+    those runs done), and with ``result`` also without the keys listed in ``OPERATIONAL``
+    (the result hash: no weight depends on them; docs/pipeline.md, "Input hashes")."""
 
     def strip(model: Any, dump: Any) -> Any:
         if isinstance(model, BaseModel) and isinstance(dump, dict):
-            for key in getattr(type(model), "OPERATIONAL", ()):
+            for key, earlier in getattr(type(model), "LATER", {}).items():
+                if key in dump and dump[key] == earlier:
+                    del dump[key]
+            for key in getattr(type(model), "OPERATIONAL", ()) if result else ():
                 dump.pop(key, None)
             for name in type(model).model_fields:
                 if name in dump:
@@ -119,7 +124,7 @@ class TrainConfig(StrictModel):
 
     # how often it writes and logs, and who loads the samples (each sample draws from its own
     # seeded generator): no weight depends on them, so editing one leaves the stage done
-    # (:func:`result_record`). Not ``val_every``: it chooses ``best.pt``.
+    # (:func:`hash_record`). Not ``val_every``: it chooses ``best.pt``.
     OPERATIONAL: ClassVar[tuple[str, ...]] = ("checkpoint_every", "log_every", "num_workers")
 
     steps: int = Field(1000, ge=1)  # optimiser steps (batches) in total, over all ranks' epochs
@@ -243,7 +248,22 @@ class SegmentStage(_TrainStage):
     # cross-entropy over the hardest fraction of pixels (Panoptic-DeepLab: 0.2); 1 = every pixel
     hard_pixel_fraction: float = Field(0.2, gt=0.0, le=1.0)
     val_max: int = Field(64, ge=1)  # validation frames
+    # objects of no run category (distractors): background for the net, or "other", a class of
+    # their own that the net proposes and the classifier's background class rejects at full
+    # resolution (docs/networks.md, "Other objects"; needs classifier.background when enabled)
+    distractors: Literal["background", "other"] = "background"
     classifier: SegmentClassifier = Field(default_factory=SegmentClassifier)
+
+    LATER: ClassVar[dict[str, Any]] = {"distractors": "background"}  # added 2026-12-18 (hash_record)
+
+    @model_validator(mode="after")
+    def _other_needs_a_background_class(self) -> "SegmentStage":
+        c = self.classifier
+        if self.distractors == "other" and c.enabled and not c.background:
+            raise ValueError("distractors: other makes the net propose objects of no run category, and only a "
+                             "classifier with a background class can reject them: set classifier.background: "
+                             "true (or distractors: background)")
+        return self
 
     @field_validator("crop")
     @classmethod

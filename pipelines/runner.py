@@ -4,7 +4,7 @@
 *input hash* is the hash of its own config section (plus the run seed for training stages) and
 of the input hashes of the stages it depends on, so any upstream config change makes every
 downstream stage stale; its *result hash* leaves out the operational keys (how often a stage
-logs and checkpoints, its loader workers: :func:`pipelines.config.result_record`), and a marker
+logs and checkpoints, its loader workers: :func:`pipelines.config.hash_record`), and a marker
 with either counts as current. Markers inside a stage folder:
 
 * ``STARTED.json`` — written when the stage starts: input and result hash, the upstream run ids, the
@@ -49,7 +49,7 @@ from datagen.config import data_record, without_machine_keys
 from drpose.utils.config import config_hash
 from drpose.utils.io import write_json_atomic, write_text_if_changed
 from drpose.utils.device import resolve_device
-from pipelines.config import PipelineConfig, resolve_threads, result_record
+from pipelines.config import PipelineConfig, hash_record, resolve_threads
 
 __all__ = [
     "STAGES",
@@ -228,12 +228,12 @@ def upstream_of(stage: str, cfg: Optional[PipelineConfig] = None) -> list[str]:
 
 def _hashed_section(cfg: PipelineConfig, stage: str, result: bool = False) -> dict[str, Any]:
     """The part of a stage's section its hash covers: all of it, but the data section's machine
-    settings (:data:`datagen.config.MACHINE_KEYS`, e.g. ``render.egl_devices``); with ``result``
-    also without the operational keys (:func:`pipelines.config.result_record`)."""
+    settings (:data:`datagen.config.MACHINE_KEYS`, e.g. ``render.egl_devices``) and the options
+    added later while at their earlier value; with ``result`` also without the operational keys
+    (:func:`pipelines.config.hash_record`)."""
     if stage == "data":
         return data_record(cfg.data)
-    section = getattr(cfg, stage)
-    return result_record(section) if result else section.model_dump(mode="json")
+    return hash_record(getattr(cfg, stage), result)
 
 
 def stage_hashes(cfg: PipelineConfig, result: bool = False) -> dict[str, str]:

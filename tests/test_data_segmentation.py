@@ -106,6 +106,32 @@ def test_full_frame_labels_equal_the_shard(fixture_ds):
         r["index"] for r in info.instances if r["frame"] == 1)
 
 
+def test_other_objects_label_distractors_as_things(fixture_ds):
+    """other_objects: distractors and other categories' instances get label C + 1 and an instance
+    id each; the categories' labels stay as they are."""
+    root, _ = fixture_ds
+    cats = CATS[:2]  # mug becomes an "other object" too
+    plain = SegmentationDataset([root], categories=cats, size=(H, W), scale=1.0)
+    other = SegmentationDataset([root], categories=cats, size=(H, W), scale=1.0, other_objects=True)
+    saw = False
+    for i in range(len(plain)):
+        p, o, e = plain[i], other[i], expected_frame(root, i, cats)
+        mask = e["mask"]
+        rest = (mask > 0) & (e["semantic"] == 0)  # objects of no run category
+        saw |= bool(rest.any())
+        sem = o["semantic"].numpy()
+        assert np.array_equal(sem[~rest], p["semantic"].numpy()[~rest])
+        assert np.all(sem[rest] == len(cats) + 1)
+        ids = o["instance"].numpy()
+        assert np.all(ids[rest] > 0) and np.all(ids[mask == 0] == 0)
+        for k in np.unique(mask[mask > 0]):  # one id per object, distinct between objects
+            assert len(np.unique(ids[mask == k])) == 1
+        assert len(np.unique(ids[mask > 0])) == len(np.unique(mask[mask > 0]))
+    assert saw
+    plain.close()
+    other.close()
+
+
 def halve(img: np.ndarray) -> np.ndarray:
     """(H,W,C) -> (H/2,W/2,C) by the separable [1,3,3,1]/8 filter at stride 2, renormalised at borders."""
     for axis in (0, 1):

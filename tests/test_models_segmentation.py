@@ -284,6 +284,36 @@ def test_postprocess_empty_small_and_threshold():
         instances_from_output(out._replace(stride=4), (H, W))
 
 
+def test_other_objects_are_dropped_or_proposed():
+    """With other_class the last semantic class (here 3 = "other") is a thing: its instance is
+    dropped by the plain grouping and kept, named by a category, by the agnostic one; its pixels
+    never join the categories' instances."""
+    sem, inst = label_maps()
+    sem[0, 20:23, 1:4] = 3  # the distractor of label_maps, now labelled "other objects"
+    out = ideal_output(sem, panoptic_targets(sem, inst, stride=1, sigma=2.0), num_categories=3)
+    (plain,) = instances_from_output(out, (H, W), min_area=1, score_threshold=0.0, other=True)
+    assert sorted(plain.class_ids.tolist()) == [1, 2]
+    found = {int(c): m for c, m in zip(plain.class_ids, plain.masks)}
+    for k, (_, _, cat, _) in BOXES.items():
+        assert np.array_equal(found[cat], box_mask(k))
+    (agn,) = instances_from_output(out, (H, W), min_area=1, score_threshold=0.0, other=True, agnostic=True)
+    assert len(agn) == 3 and set(agn.class_ids.tolist()) <= {1, 2}
+    distractor = np.zeros((H, W), bool)
+    distractor[20:23, 1:4] = True
+    assert any(np.array_equal(m, distractor) for m in agn.masks)
+    # without `other` the same logits read as a third category
+    (three,) = instances_from_output(out, (H, W), min_area=1, score_threshold=0.0)
+    assert sorted(three.class_ids.tolist()) == [1, 2, 3]
+
+
+def test_other_class_adds_a_semantic_logit():
+    net = tiny_net(other_class=True)
+    assert net.config.semantic_classes == 4
+    out = net.eval()(torch.rand(1, 3, 32, 48), torch.rand(1, 32, 48) + 0.5)
+    assert out.semantic.shape[1] == 4
+    assert tiny_net().config.semantic_classes == 3
+
+
 def test_postprocess_at_another_resolution():
     """Ideal outputs of a half-size input grouped at full size: same instances, scaled masks."""
     sem, inst = label_maps()

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from drpose.utils.config import ConfigError
-from pipelines.config import PipelineConfig, ScheduleConfig, load_pipeline_config, lr_factor
+from pipelines.config import PipelineConfig, ScheduleConfig, hash_record, load_pipeline_config, lr_factor
 from pipelines.runner import (
     DEPENDENCIES,
     STAGES,
@@ -116,6 +116,17 @@ def test_operational_edits_leave_stages_done(tmp_path):
     assert m["result_hash"] == stage_hashes(cfg, result=True)["prior"] and m["hash"] == stage_hashes(cfg)["prior"]
     st = stage_status(tmp_path, config(prior={"train": {"val_every": 5}}))
     assert st["prior"] == st["deformation"] == "stale" and st["segment"] == "done"
+
+
+def test_an_option_added_later_leaves_old_runs_done_at_its_earlier_value():
+    """segment.distractors came after runs existed: at 'background' it is not hashed, so those
+    runs' hashes are unchanged; 'other' is a new input."""
+    cfg = config()
+    assert "distractors" not in hash_record(cfg.segment)
+    assert "distractors" not in hash_record(cfg.segment, result=True)
+    other = config(segment={"distractors": "other", "classifier": {"background": True}})
+    assert hash_record(other.segment)["distractors"] == "other"
+    assert stage_hashes(other)["segment"] != stage_hashes(config(segment={"classifier": {"background": True}}))["segment"]
 
 
 def test_markers_without_result_hash_match_on_the_input_hash_only(tmp_path):
@@ -264,6 +275,15 @@ def test_config_file_errors_and_defaults(tmp_path):
     assert cfg.registration.train.optimizer == "sgd" and cfg.registration.train.momentum == 0.93
     assert cfg.deformation.completion_categories == ["bottle", "bowl", "camera", "can"]
     assert cfg.evaluate.masks == "predicted"
+    assert cfg.segment.distractors == "background"
+    # distractors as proposals need a classifier that can call them background
+    p.write_text("seed: 3\nsegment: {distractors: other}\n")
+    with pytest.raises(ConfigError, match=r"exp1.yaml: segment.*classifier.background: true"):
+        load_pipeline_config(p)
+    p.write_text("seed: 3\nsegment: {distractors: other, classifier: {background: true}}\n")
+    assert load_pipeline_config(p).segment.distractors == "other"
+    p.write_text("seed: 3\nsegment: {distractors: other, classifier: {enabled: false}}\n")
+    assert load_pipeline_config(p).segment.classifier.enabled is False
 
 
 def test_lr_factor_kinds():

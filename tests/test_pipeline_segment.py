@@ -52,11 +52,14 @@ def fixture_root(tmp_path_factory):
 
 
 # ----------------------------------------------------------------------------- overfit
-def test_overfit_a_few_frames_to_mask_ap50_100(fixture_root, tmp_path):
-    """Two frames, the stage's loss and its report path (Segmenter -> COCO files -> pycocotools)."""
-    ds = SegmentationDataset([fixture_root], categories=CATS, size=(H, W), scale=1.0)
+@pytest.mark.parametrize("other", [False, True])
+def test_overfit_a_few_frames_to_mask_ap50_100(fixture_root, tmp_path, other):
+    """Two frames, the stage's loss and its report path (Segmenter -> COCO files -> pycocotools);
+    with ``other`` the fixture's distractor is a class of its own, learned and then dropped."""
+    ds = SegmentationDataset([fixture_root], categories=CATS, size=(H, W), scale=1.0, other_objects=other)
     batch = default_collate([ds[i] for i in range(len(ds))])
-    net = tiny_net()
+    assert bool((batch["semantic"] == len(CATS) + 1).any()) == other  # the fixture has a distractor
+    net = tiny_net(other_class=other)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     for _ in range(250):
         loss = segment_stage.segmentation_terms(net, batch)["loss"]

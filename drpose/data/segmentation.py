@@ -171,7 +171,9 @@ class SegmentationDataset(Dataset):
     Args:
         roots: dataset directories (each with dataset.json); frames are concatenated in order.
         categories: the run's category names; name j gets semantic label j + 1 (0 = background).
-            Instances of other categories and distractors (category 0) are background.
+            Instances of other categories and distractors (category 0) are background, or with
+            ``other_objects`` label C + 1 ("an object of no run category"), things with their
+            own instance ids like the categories' instances.
         size: (h, w) of every sample.
         scale: resize factor of the frames (0.5: 480x640 -> 240x320, the whole frame).
         augment: scale jitter, random crop/pad position, horizontal flip (p 0.5), colour jitter,
@@ -188,6 +190,7 @@ class SegmentationDataset(Dataset):
             too small to learn from, but not background either.
         scale_jitter: (lo, hi) range of the log-uniform factor on ``scale`` when augmenting.
         color_jitter: :class:`ColorJitter` ranges; None: no colour jitter.
+        other_objects: see ``categories`` (the segment stage's ``segment.distractors: other``).
 
     Sample (torch tensors; (h,w) = ``size``):
         color (3,h,w) float32 in [0,1] (0 outside the frame); depth (h,w) float32 metres, 0 = no
@@ -212,6 +215,7 @@ class SegmentationDataset(Dataset):
         min_pixels: int = 1,
         scale_jitter: tuple[float, float] = (0.8, 1.25),
         color_jitter: ColorJitter | None = ColorJitter(),
+        other_objects: bool = False,
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -239,6 +243,7 @@ class SegmentationDataset(Dataset):
         self.augment, self.seed, self.epoch = bool(augment), int(seed), 0
         self.noise, self.noise_prob = noise, float(noise_prob)
         self.min_pixels, self.color_jitter = int(min_pixels), color_jitter
+        self.other_objects = bool(other_objects)
 
         self.roots = [Path(r) for r in roots]
         indices = [read_dataset(r) for r in self.roots]
@@ -250,6 +255,8 @@ class SegmentationDataset(Dataset):
         cols: dict[str, list[np.ndarray]] = {k: [] for k in ("shard", "frame", "count", "k", "label")}
         for ri, (idx, tables) in enumerate(indices):
             lut = category_labels(idx, self.categories) + 1  # semantic label: 0 = background, distractors
+            if other_objects:
+                lut[lut == 0] = len(self.categories) + 1
             for info, tab in zip(idx.shards, tables):
                 if first is None:
                     first = (idx.root, info.height, info.width)

@@ -95,7 +95,8 @@ def network_config(cfg: PipelineConfig, source: str = "<config>") -> Segmentatio
     if cfg.segment.classifier.enabled:
         classifier_config(cfg, source)
     return model_config(SegmentationConfig, cfg.segment.model, "segment.model",
-                        {"num_categories": len(category_names(cfg))}, source)
+                        {"num_categories": len(category_names(cfg)),
+                         "other_class": cfg.segment.distractors == "other"}, source)
 
 
 def classifier_config(cfg: PipelineConfig, source: str = "<config>") -> CropClassifierConfig:
@@ -136,7 +137,7 @@ def _dataset(ctx: StageContext, split: str, train: bool) -> SegmentationDataset:
     size = tuple(sec.crop) if train else (round(cam.height * sec.scale), round(cam.width * sec.scale))
     return SegmentationDataset([data_dir(ctx, split)], categories=category_names(cfg), size=size, scale=sec.scale,
                                augment=train and sec.augment, seed=cfg.seed, noise=_noise(cfg), noise_prob=sec.noise_prob,
-                               scale_jitter=tuple(sec.scale_jitter))
+                               scale_jitter=tuple(sec.scale_jitter), other_objects=sec.distractors == "other")
 
 
 def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClassifierConfig) -> InstanceCropDataset:

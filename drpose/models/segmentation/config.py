@@ -48,6 +48,11 @@ class SegmentationConfig(PresetConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = SEGMENTATION_PRESETS
 
     num_categories: int = Field(6, ge=1, description="C object categories; semantic logits have C + 1")
+    # objects of no run category (distractors) as a semantic class of their own, C + 1: trained as
+    # things, so they become proposals for a classifier with a background class to reject
+    # (docs/networks.md, "Other objects"); semantic logits then have C + 2. Off by default, so
+    # that checkpoints saved before it existed load unchanged.
+    other_class: bool = False
     inputs: Literal["rgbd", "rgb", "depth"] = "rgbd"
     depth_scale: float = Field(0.25, gt=0.0, description="metres per unit of (depth - median depth)")
     # off by default so that checkpoints saved before the channel existed load unchanged
@@ -109,6 +114,11 @@ class SegmentationConfig(PresetConfig):
     def input_multiple(self) -> int:
         """The encoder's deepest stride; inputs are padded to a multiple of it inside forward."""
         return 2 ** (len(self.encoder_widths) + 1)
+
+    @property
+    def semantic_classes(self) -> int:
+        """Semantic logits: background, the C categories and, with ``other_class``, other objects."""
+        return self.num_categories + 1 + int(self.other_class)
 
     @property
     def in_channels(self) -> int:

@@ -38,7 +38,7 @@ RGB_STD = (0.229, 0.224, 0.225)
 class SegmentationOutput(NamedTuple):
     """Raw head outputs at stride ``stride`` of the network input.
 
-    semantic: (B, C+1, h, w) logits, class 0 = background.
+    semantic: (B, C+1, h, w) logits, class 0 = background (C+2 with ``other_class``: C+1 = other objects).
     center: (B, 1, h, w) centre heatmap, raw regression of a Gaussian peaking at 1 (no sigmoid).
     offset: (B, 2, h, w) (dy, dx) in input pixels from each pixel to its instance centre.
     stride: input pixels per output cell; cell (i, j) is centred on input pixel
@@ -299,7 +299,7 @@ class SegmentationNet(nn.Module):
         else:
             self.instance_decoder = None
             inst_in = c.decoder_width
-        self.semantic_head = _head(c.decoder_width, c.head_width, c.num_categories + 1, c.norm)
+        self.semantic_head = _head(c.decoder_width, c.head_width, c.semantic_classes, c.norm)
         self.center_head = _head(inst_in, c.instance_head_width, 1, c.norm)
         self.offset_head = _head(inst_in, c.instance_head_width, 2, c.norm)
 

@@ -122,9 +122,11 @@ def semantic_argmax(logits: Tensor) -> Tensor:
 
 def _instances_one(semantic: Tensor, center: Tensor, offset: Tensor, *, center_threshold: float,
                    nms_kernel: int, top_k: int, min_area: int, score_threshold: float,
-                   agnostic: bool = False) -> Detections:
-    """semantic (C+1, H, W) logits, center (H, W), offset (2, H, W) at image resolution -> Detections."""
+                   agnostic: bool = False, other: bool = False) -> Detections:
+    """semantic (C+1, H, W) logits (C+2 with ``other``), center (H, W), offset (2, H, W) at
+    image resolution -> Detections."""
     k1, H, W = semantic.shape
+    n_cat = k1 - 1 - int(other)  # class n_cat + 1 is "other objects" when ``other``
     prob = semantic.float().softmax(dim=0)
     if agnostic:  # foreground = background less likely than not; label = the likeliest category
         label = torch.where(prob[0] < 0.5, semantic_argmax(prob[1:]) + 1, 0).flatten()
@@ -142,7 +144,8 @@ def _instances_one(semantic: Tensor, center: Tensor, offset: Tensor, *, center_t
     # class = majority semantic label of the instance's pixels
     counts = torch.bincount(owner * k1 + label[things], minlength=k * k1).view(k, k1)
     area = counts.sum(dim=1)
-    class_ids = counts[:, 1:].argmax(dim=1) + 1
+    # agnostic: the likeliest category even where "other" is the majority (the classifier names it)
+    class_ids = counts[:, 1:n_cat + 1 if agnostic else k1].argmax(dim=1) + 1
     # score = centre value x mean probability of that class over the mask (Panoptic-DeepLab);
     # agnostic: of any category (1 - background), the class being someone else's business
     if agnostic:
@@ -151,7 +154,7 @@ def _instances_one(semantic: Tensor, center: Tensor, offset: Tensor, *, center_t
         pixel_prob = prob.flatten(1)[class_ids[owner], things].double()
     mean_prob = torch.bincount(owner, weights=pixel_prob, minlength=k) / area.clamp(min=1).double()
     scores = (peak_values.double().clamp(0, 1) * mean_prob).clamp(0, 1)
-    keep = (area > 0) & (area >= min_area) & (scores >= score_threshold)
+    keep = (area > 0) & (area >= min_area) & (scores >= score_threshold) & (class_ids <= n_cat)
     kept = keep.nonzero().squeeze(1)
     kept = kept[torch.argsort(scores[kept], descending=True, stable=True)]
     owner_map = torch.full((H * W,), -1, dtype=torch.long, device=semantic.device)
@@ -175,6 +178,7 @@ def instances_from_output(
     min_area: int = _DEFAULTS["min_area"],
     score_threshold: float = _DEFAULTS["score_threshold"],
     agnostic: bool = False,
+    other: bool = False,
 ) -> list[Detections]:
     """Panoptic-DeepLab's grouping, one :class:`Detections` per batch item at ``image_size`` (H, W).
 
@@ -195,6 +199,11 @@ def instances_from_output(
     whose pixels split their votes between categories keeps its score; class_ids are still
     the majority of the per-pixel likeliest categories.
 
+    ``other``: the last semantic class is "other objects" (``SegmentationConfig.other_class``).
+    Its pixels are things in step 3, so they form instances of their own; those whose
+    majority label is "other" are dropped, unless ``agnostic``: then they are proposals like
+    the rest (for a classifier with a background class), named by their likeliest category.
+
     No centre (or no foreground pixel) gives N = 0 with arrays of the right shapes and dtypes.
     """
     _check_postprocess(center_threshold, nms_kernel, top_k, min_area, score_threshold)
@@ -209,7 +218,7 @@ def instances_from_output(
         )
     up = upsample_output(out, image_size)
     kw = dict(center_threshold=center_threshold, nms_kernel=nms_kernel, top_k=top_k,
-              min_area=min_area, score_threshold=score_threshold, agnostic=bool(agnostic))
+              min_area=min_area, score_threshold=score_threshold, agnostic=bool(agnostic), other=bool(other))
     return [_instances_one(up.semantic[i], up.center[i, 0], up.offset[i], **kw) for i in range(b)]
 
 
@@ -285,6 +294,6 @@ def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, agnost
     try:
         with torch.inference_mode():
             out = model(c, d)
-            return instances_from_output(out, (H, W), agnostic=agnostic, **kw)[0]
+            return instances_from_output(out, (H, W), agnostic=agnostic, other=cfg.other_class, **kw)[0]
     finally:
         model.train(was_training)
