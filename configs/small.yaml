@@ -38,7 +38,7 @@ segment:
           num_workers: 0}
   val_max: 60
   # the instance classifier on 64x64 full-resolution crops (docs/networks.md, "Instance classifier");
-  # 800 steps of 64 are 42 epochs of the training instances, about 5 min (docs/status.md)
+  # 800 steps of 64 are 42 epochs of the training instances, 9-12 min with the mask head (docs/status.md)
   classifier:
     model: {preset: small}
     crop_size: 64

@@ -151,7 +151,7 @@ def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClass
                                min_pixels=sec.classifier.min_pixels, use_height=net_cfg.use_height,
                                depth_scale=net_cfg.depth_scale, height_scale=net_cfg.height_scale,
                                noise=_noise(cfg), noise_prob=sec.noise_prob,
-                               cache_mb=csec.cache_mb if train else 0, background=net_cfg.background,
+                               cache_mb=csec.cache_mb, background=net_cfg.background,
                                background_fraction=csec.background_fraction, blob_share=csec.blob_share,
                                mask_targets=net_cfg.mask_head)
 
