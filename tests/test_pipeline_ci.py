@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -189,3 +190,24 @@ def test_ci_predict_and_evaluate_stage_commands(ci_run, tmp_path):
     assert r.exit_code == 0 and "[evaluate] done (inputs unchanged), skipped" in r.output, r.output
     r = cli.invoke(app, ["evaluate", "--run", str(run), "--predictions", str(run / "evaluate" / "predictions.jsonl")])
     assert r.exit_code == 2 and "not both" in r.output
+
+
+@pytest.mark.slow
+def test_ci_mask_misses_benchmark(ci_run):
+    """benchmarks/bench_mask_misses.py on the ci run: counts add up, shares are shares."""
+    from benchmarks.bench_mask_misses import BANDS, HEIGHT_EDGES, measure, report
+
+    run, _ = ci_run
+    res = measure(run, "val", frames=3)
+    assert res["frames"] == 3
+    table = res["semantic"]["(no object)"]
+    assert table.shape == (2, len(HEIGHT_EDGES) + 1) and table[1].sum() > 0
+    for c, a in res["semantic"].items():
+        assert c == "(no object)" or c in CATS
+        assert np.all(a[0] <= a[1]) and np.all(a >= 0)
+    for kind in ("proposal", "output"):
+        for c, m in res["miss"][kind].items():
+            f = res["found"][kind][c]
+            assert m.shape == (2, BANDS) and np.all(m[0] <= m[1]) and 0 < f[0] <= f[1]
+    text = report(res, run, "val")
+    assert "| (no object) |" in text and "matched |" in text

@@ -64,7 +64,7 @@ from drpose.models.segmentation import (CropClassifier, CropClassifierConfig, Se
 from drpose.segmenter import CLASSIFIER_FILE, CLASSIFIER_KIND, SEGMENTATION_KIND, Segmenter
 from drpose.utils.config import config_hash
 from drpose.utils.io import atomic_path, write_json_atomic
-from pipelines.config import PipelineConfig
+from pipelines.config import PipelineConfig, hash_record
 from pipelines.curves import LOG_FILE, read_log, split_event
 from pipelines.runner import DONE, StageContext, prev_dir, read_marker
 from pipelines.scoring import category_lut, frame_ground_truth, score_masks
@@ -271,8 +271,10 @@ def train_classifier(ctx: StageContext, data: ClassifierData, *, progress: bool 
 
 def network_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
     """Hash of what the segmentation net's weights depend on: the ``segment`` section less
-    :data:`_NOT_NETWORK`, the run seed and ``data_run`` (the data stage's DONE ``run_id``)."""
-    sec = {k: v for k, v in cfg.segment.model_dump(mode="json").items() if k not in _NOT_NETWORK}
+    :data:`_NOT_NETWORK` (its options added later left out at their earlier value, as in the
+    stage hash: :func:`~pipelines.config.hash_record`), the run seed and ``data_run`` (the data
+    stage's DONE ``run_id``)."""
+    sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in _NOT_NETWORK}
     return config_hash({"segment": sec, "seed": cfg.seed, "data": data_run})
 
 
