@@ -140,7 +140,8 @@ def render(speed: dict[str, Any], figs: dict[str, Any] | None, threads: int) -> 
         s = figs["segment"]
         ap = s["mask_ap"] or {}
         lines += [f"Run `{Path(figs['run']).name}`: the segment stage trained {s['steps']} steps in "
-                  f"{s['minutes']:.1f} min ({s['threads']} threads; target ≤ 25 min). COCO mask AP on the val "
+                  f"{s['minutes']:.1f} min ({s['threads']} torch thread{'' if s['threads'] == 1 else 's'}; target ≤ 25 min). "
+                  f"COCO mask AP on the val "
                   f"split (held-out instances, pycocotools; files `segment/val_gt_instances.json`, "
                   f"`segment/val_detections.json`): AP {_fmt(ap.get('AP'))}, AP50 {_fmt(ap.get('AP50'))}, "
                   f"AP75 {_fmt(ap.get('AP75'))} (targets AP50 ≥ 90, AP ≥ 70).", "",

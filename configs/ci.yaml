@@ -35,12 +35,14 @@ segment:
                 head_width: 16, instance_head_width: 8, center_sigma: 2.0, min_area: 8}
   train: {steps: 40, batch_size: 4, checkpoint_every: 20, log_every: 10, num_workers: 0}
   val_max: 8
+  distractors: other   # as small.yaml: distractors are proposed, the classifier's background class rejects them
   classifier:   # the instance classifier, tiny: 32x32 crops, two 8/16-wide stages
     model: {preset: small, overrides: {stem_width: 8, widths: [8, 16], depths: [1, 1], dropout: 0.0}}
     crop_size: 32
     train: {steps: 20, batch_size: 16, checkpoint_every: 10, log_every: 10, num_workers: 0}
     val_max: 32
     cache_mb: 64
+    background: true     # as small.yaml: the background class
     refine_masks: true   # as small.yaml: the mask head
 
 completion:

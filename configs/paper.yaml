@@ -45,12 +45,14 @@ segment:
   crop: [480, 640]
   train: {steps: 30000, batch_size: 16, checkpoint_every: 2000, val_every: 5000, num_workers: 6}
   val_max: 200
+  distractors: other   # as small.yaml: distractors are proposed, the classifier's background class rejects them
   # the instance classifier: the `paper` preset (ResNet-18 layout) on 96x96 crops
   classifier:
     model: {preset: paper}
     crop_size: 96
     train: {steps: 20000, batch_size: 128, lr: 1.0e-3, checkpoint_every: 2000, val_every: 5000, num_workers: 6}
     val_max: 2048
+    background: true     # the background class, as small.yaml (docs/networks.md, "Instance classifier")
     refine_masks: true   # the mask head, as small.yaml (docs/networks.md, "Instance classifier")
 
 completion:

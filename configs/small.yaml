@@ -37,6 +37,8 @@ segment:
   train: {steps: 2500, batch_size: 8, lr: 3.0e-3, checkpoint_every: 250, val_every: 500, log_every: 50,
           num_workers: 0}
   val_max: 60
+  # objects of no run category are a class of their own that the classifier rejects (docs/status.md)
+  distractors: other
   # the instance classifier on 64x64 full-resolution crops (docs/networks.md, "Instance classifier");
   # 800 steps of 64 are 42 epochs of the training instances, 9-12 min with the mask head (docs/status.md)
   classifier:
