@@ -65,6 +65,10 @@ def evaluate_setting(run: Path, split: str, out: Path, min_height: float, erosio
                           oracle=False, plots=False)
 
 
+def _fmt(v: float | None) -> str:
+    return "–" if v is None else f"{v:.1f}"  # None: a category without instances in the split
+
+
 def report(rows: list[tuple[float, int, dict]]) -> str:
     cats = list(rows[0][2]["per_class"]) if rows else []
     lines = [f"Detected-mask pose, legacy IoU; {machine_line()}.", "",
@@ -72,8 +76,8 @@ def report(rows: list[tuple[float, int, dict]]) -> str:
              "|---:|---:|" + "---:|" * (len(HEADLINE) + len(cats))]
     for h, e, m in rows:
         mean, pc = m["mean"]["legacy"], m["per_class"]
-        lines.append(f"| {h:g} | {e} | " + " | ".join(f"{mean[k]:.1f}" for k in HEADLINE) + " | "
-                     + " | ".join(f"{pc[c]['legacy']['10deg5cm']:.1f}" for c in cats) + " |")
+        lines.append(f"| {h:g} | {e} | " + " | ".join(_fmt(mean[k]) for k in HEADLINE) + " | "
+                     + " | ".join(_fmt(pc[c]["legacy"]["10deg5cm"]) for c in cats) + " |")
     return "\n".join(lines) + "\n\n(per category: 10deg5cm)"
 
 

@@ -211,3 +211,29 @@ def test_ci_mask_misses_benchmark(ci_run):
             assert m.shape == (2, BANDS) and np.all(m[0] <= m[1]) and 0 < f[0] <= f[1]
     text = report(res, run, "val")
     assert "| (no object) |" in text and "matched |" in text
+
+
+@pytest.mark.slow
+def test_ci_mask_cleanup_benchmark(ci_run, tmp_path):
+    """benchmarks/bench_mask_cleanup.py on the ci run: the stage's own setting reproduces the
+    stage's detected-mask figures; a setting's folder is reused; bad settings are named."""
+    from benchmarks.bench_mask_cleanup import evaluate_setting, parse_settings, report, setting_dir
+
+    run, _ = ci_run
+    spec = read_inference_spec(run)
+    h, e = spec.detected_mask_min_height, spec.detected_mask_erosion
+    out = setting_dir(tmp_path, h, e)
+    before = torch.get_num_threads()
+    torch.set_num_threads(read_marker(run / "evaluate" / "DONE.json")["threads"])  # the stage's floats
+    try:
+        m = evaluate_setting(run, "val", out, h, e)
+    finally:
+        torch.set_num_threads(before)
+    stage = json.loads((run / "evaluate" / "metrics.json").read_text())
+    assert m["mean"]["legacy"] == pytest.approx(stage["mean"]["legacy"])
+    assert evaluate_setting(run, "val", out, h, e)["mean"] == m["mean"]  # read back, not re-run
+    text = report([(h, e, m)])
+    assert "| min height (m) | erosion (px) | 10deg5cm |" in text and f"| {h:g} | {e} |" in text
+    assert parse_settings("0.004:1,0:2") == [(0.004, 1), (0.0, 2)]
+    with pytest.raises(SystemExit, match="'0.004' is not MIN_HEIGHT:EROSION"):
+        parse_settings("0.004")
