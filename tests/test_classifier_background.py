@@ -171,13 +171,18 @@ def test_pipeline_config_sets_the_background_class(tmp_path):
     c = segment_stage.classifier_config(cfg)
     assert c.background is True and c.num_outputs == c.num_categories + 1
     assert cfg.segment.classifier.background_fraction == 0.3
-    plain = load_pipeline_config(write_config(tmp_path / "b.yaml", tiny_config(NOCS_CATS)))
+    raw = tiny_config(NOCS_CATS)  # ci.yaml's classifier has the class; without it distractors are background
+    raw["segment"]["distractors"] = "background"
+    raw["segment"]["classifier"]["background"] = False
+    plain = load_pipeline_config(write_config(tmp_path / "b.yaml", raw))
     assert segment_stage.classifier_config(plain).background is False
     raw = tiny_config(NOCS_CATS)
     raw["segment"]["classifier"]["background_fraction"] = 1.0
     with pytest.raises(ConfigError, match=r"segment\.classifier\.background_fraction"):
         load_pipeline_config(write_config(tmp_path / "c.yaml", raw))
     raw = tiny_config(NOCS_CATS)
+    raw["segment"]["distractors"] = "background"
+    raw["segment"]["classifier"]["background"] = False
     raw["segment"]["classifier"]["model"]["overrides"]["background"] = True
     with pytest.raises(ConfigError, match=r"overrides\.background: set to True, but the stage needs False"):
         segment_stage.classifier_config(load_pipeline_config(write_config(tmp_path / "d.yaml", raw)))

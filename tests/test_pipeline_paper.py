@@ -134,7 +134,8 @@ def test_paper_config_runs_every_stage_on_cpu(tmp_path):
     ck = {s: load_checkpoint(run / s / "model.pt") for s in TRAINING}
     assert ck["prior"]["config"] == _expected_config(ShapePriorConfig, models["prior"],
                                                      num_points=cfg["prior"]["points"])
-    assert ck["segment"]["config"] == _expected_config(SegmentationConfig, models["segment"], num_categories=n_cats)
+    assert ck["segment"]["config"] == _expected_config(SegmentationConfig, models["segment"], num_categories=n_cats,
+                                                       other_class=cfg["segment"]["distractors"] == "other")
     assert ck["completion"]["config"] == _expected_config(CompletionConfig, models["completion"])
     assert ck["deformation"]["config"] == _expected_config(DeformationConfig, models["deformation"],
                                                            num_categories=n_cats)
@@ -158,8 +159,10 @@ def test_paper_config_runs_every_stage_on_cpu(tmp_path):
     sec = cfg["segment"]["classifier"]
     assert clf["config"] == _expected_config(CropClassifierConfig, models["classifier"], num_categories=n_cats,
                                              crop_size=sec.get("crop_size", 64), margin=sec.get("margin", 0.15),
-                                             mask_head=sec.get("refine_masks", False))
-    assert clf["config"]["mask_head"]  # paper.yaml redraws the masks as small.yaml does
+                                             mask_head=sec.get("refine_masks", False),
+                                             background=sec.get("background", False))
+    # paper.yaml redraws the masks and rejects the proposed distractors as small.yaml does
+    assert clf["config"]["mask_head"] and clf["config"]["background"]
     assert (clf["config"]["crop_size"], clf["config"]["widths"], clf["config"]["depths"]) == (
         96, [32, 64, 128, 256], [2, 2, 2, 2])
     ck["classifier"] = clf

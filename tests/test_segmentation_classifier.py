@@ -355,7 +355,8 @@ def test_segment_stage_trains_the_classifier_and_resumes_it(clf_run, monkeypatch
     assert torch.load(seg_dir / "last.pt", weights_only=True)["state"]["step"] == 4  # the net's, untouched
     metrics = json.loads((seg_dir / "metrics.json").read_text())
     val = metrics["classifier"]["val"]
-    assert set(val["per_category"]) == set(names) and 0.0 <= val["accuracy"] <= 1.0
+    # ci.yaml's classifier has the background class (its confusion matrix's last row and column)
+    assert set(val["per_category"]) == set(names) | {"background"} and 0.0 <= val["accuracy"] <= 1.0
     assert val["instances"] == sum(v["instances"] for v in val["per_category"].values()) > 0
     assert np.array(val["confusion"]).sum() == val["instances"]
     assert metrics["classifier"]["train"]["step"] == 20 and set(metrics["mask_ap"]) >= {"AP", "AP50"}
