@@ -53,15 +53,13 @@ def evaluate_setting(run: Path, split: str, out: Path, min_height: float, erosio
         return json.loads(done.read_text())
     from drpose.estimator import PoseEstimator
     from pipelines.config import load_pipeline_config
-    from pipelines.stages.evaluate import evaluate_split
+    from pipelines.stages.evaluate import evaluate_split, symmetric_categories
 
     cfg = load_pipeline_config(run / "config.yaml")
     est = PoseEstimator.from_run(run, device="cpu", seed=cfg.seed, size_quantile=cfg.evaluate.size_quantile,
                                  detected_mask_min_height=min_height, detected_mask_erosion=erosion)
-    symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in est.categories]
-    if cfg.evaluate.symmetric is not None:
-        symmetric = list(cfg.evaluate.symmetric)
-    return evaluate_split(est, run / "data" / split, out, masks="predicted", symmetric=symmetric,
+    return evaluate_split(est, run / "data" / split, out, masks="predicted",
+                          symmetric=symmetric_categories(cfg, est.categories),
                           oracle=False, plots=False)
 
 

@@ -28,7 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
 
 from benchmarks.readme import machine_line  # noqa: E402
 
@@ -58,26 +57,26 @@ def best_match(masks: np.ndarray, gt: np.ndarray) -> int:
     return j if iou[j] >= 0.5 else -1
 
 
-def background_probability(net, color: np.ndarray, depth: np.ndarray, scale: float) -> np.ndarray:
-    """The net's background probability at the frame's resolution: (H, W) float."""
+def proposals_and_background(seg, color: np.ndarray, depth: np.ndarray):
+    """One forward pass of the segmenter's net: its class-agnostic proposals (what
+    :meth:`Segmenter.__call__` hands the classifier) and its background probability at the
+    frame's resolution, (H, W) float."""
     from drpose.models.segmentation.net import upsample_output
+    from drpose.models.segmentation.postprocess import instances_from_output, network_inputs
 
-    H, W = depth.shape
-    size = (max(1, round(H * scale)), max(1, round(W * scale)))
-    c = torch.from_numpy(color).permute(2, 0, 1)[None].float() / 255.0
-    d = torch.from_numpy(depth)[None, None].float()
-    c = F.interpolate(c, size=size, mode="bilinear", align_corners=False, antialias=scale < 1).clamp(0, 1)
-    d = F.interpolate(d, size=size, mode="nearest-exact")[:, 0]
+    cfg = seg.net.config
+    c, d, (H, W) = network_inputs(color, depth, seg.frame_scale(*depth.shape), cfg.inputs)
     with torch.inference_mode():
-        out = upsample_output(net.eval()(c, d), (H, W))
-    return out.semantic.float().softmax(dim=1)[0, 0].numpy()
+        out = seg.net.eval()(c, d)
+    kw = {**cfg.postprocess_defaults(), "score_threshold": seg.spec.score_threshold}
+    proposals = instances_from_output(out, (H, W), agnostic=True, other=cfg.other_class, **kw)[0]
+    return proposals, upsample_output(out, (H, W)).semantic.float().softmax(dim=1)[0, 0].numpy()
 
 
 def measure(run: Path, split: str, frames: int) -> dict:
     from drpose.data import FrameDataset
     from drpose.inference import read_inference_spec
     from drpose.models.segmentation.plane import frame_height
-    from drpose.models.segmentation.postprocess import detect
     from drpose.segmenter import Segmenter
 
     spec = read_inference_spec(run)
@@ -93,14 +92,12 @@ def measure(run: Path, split: str, frames: int) -> dict:
         fr = ds[int(i)]
         color, depth, mask = fr["color"].numpy(), fr["depth"].numpy(), fr["mask"].numpy()
         nocs_y = fr["nocs"].numpy()[..., 1]
-        p_bg = background_probability(seg.net, color, depth, seg.frame_scale(*depth.shape))
+        proposals, p_bg = proposals_and_background(seg, color, depth)
         hb = height_bins(frame_height(torch.from_numpy(depth)).numpy())
         table = (mask == 0) & (depth > 0)
         t = sem.setdefault("(no object)", np.zeros((2, nh)))
         np.add.at(t[0], hb[table], p_bg[table] > 0.5)
         np.add.at(t[1], hb[table], 1)
-        proposals = detect(seg.net, color, depth, scale=seg.frame_scale(*depth.shape), agnostic=True,
-                           score_threshold=seg.spec.score_threshold)
         outputs = seg.classify(proposals, color, depth, score_threshold=seg.spec.score_threshold) \
             if seg.classifier is not None else seg(color, depth)
         inst = fr["instances"]

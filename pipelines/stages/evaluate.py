@@ -72,6 +72,7 @@ from drpose.geometry import chamfer_distance
 from drpose.utils.io import write_json_atomic, write_text_atomic
 from drpose.eval.coco import DetFrame
 from drpose.eval.detections import decode_detections, read_coco_detections
+from pipelines.config import PipelineConfig
 from pipelines.scoring import category_lut, frame_ground_truth, run_evaluate, score_masks
 from pipelines.runner import StageContext
 from pipelines.stages import StageError, data_dir
@@ -335,6 +336,14 @@ def evaluate_split(
     return metrics
 
 
+def symmetric_categories(cfg: PipelineConfig, categories: list[str]) -> list[str]:
+    """The categories scored as symmetric: ``evaluate.symmetric``, or by default those of
+    ``categories`` with symmetry ``y`` in the data config."""
+    if cfg.evaluate.symmetric is not None:
+        return list(cfg.evaluate.symmetric)
+    return [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in categories]
+
+
 def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     """Runner body of ``evaluate``: see the module docstring. Returns the headline summary.
 
@@ -349,11 +358,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     split_dir = data_dir(ctx, ev.split)  # the stages' one check of the rendered split, before loading nets
     estimator = PoseEstimator.from_run(ctx.run_dir, device=ctx.device, seed=cfg.seed,
                                        size_quantile=ev.size_quantile)
-    cats = estimator.categories
-    if ev.symmetric is not None:
-        symmetric = list(ev.symmetric)
-    else:
-        symmetric = [c.name for c in cfg.data.categories if c.symmetry == "y" and c.name in cats]
+    symmetric = symmetric_categories(cfg, estimator.categories)
     gt_block = None
     vis_worst = int(getattr(ev, "vis_worst", 8))  # evaluate.vis_worst: failure overlays per category, 0 = none
     if str(ev.masks) == "predicted":

@@ -20,6 +20,7 @@ __all__ = [
     "find_centers",
     "group_pixels",
     "instances_from_output",
+    "network_inputs",
     "semantic_argmax",
     "window_max",
 ]
@@ -254,6 +255,25 @@ def _frame_tensors(color: Any, depth: Any, inputs: str) -> tuple[Tensor | None, 
     return c, d, size
 
 
+def network_inputs(color: Any, depth: Any, scale: float, inputs: str, device: torch.device | str = "cpu"
+                   ) -> tuple[Tensor | None, Tensor | None, tuple[int, int]]:
+    """One frame as the network sees it: (H, W, 3) uint8 colour and (H, W) metres resized by
+    ``scale`` (colour bilinear, antialiased when shrinking; depth nearest, so depths are never
+    blended across edges) -> (1, 3, h, w) float [0, 1], (1, h, w) float32 on ``device`` (None for
+    an input ``inputs`` does not read) and the frame's (H, W)."""
+    c, d, (H, W) = _frame_tensors(color, depth, inputs)
+    size = (max(1, round(H * scale)), max(1, round(W * scale)))
+    c = None if c is None else c.to(device)
+    d = None if d is None else d.to(device)
+    if size != (H, W):
+        if c is not None:
+            c = F.interpolate(c, size=size, mode="bilinear", align_corners=False,
+                              antialias=scale < 1).clamp_(0, 1)
+        if d is not None:
+            d = F.interpolate(d.unsqueeze(1), size=size, mode="nearest-exact").squeeze(1)
+    return c, d, (H, W)
+
+
 def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, agnostic: bool = False,
            **postprocess: Any) -> Detections:
     """Instances of one frame at its ORIGINAL resolution.
@@ -278,17 +298,7 @@ def detect(net: nn.Module, color: Any, depth: Any, *, scale: float = 1.0, agnost
     kw.update(postprocess)
     if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
-    c, d, (H, W) = _frame_tensors(color, depth, cfg.inputs)
-    size = (max(1, round(H * scale)), max(1, round(W * scale)))
-    device = next(model.parameters()).device
-    c = None if c is None else c.to(device)
-    d = None if d is None else d.to(device)
-    if size != (H, W):
-        if c is not None:
-            c = F.interpolate(c, size=size, mode="bilinear", align_corners=False,
-                              antialias=scale < 1).clamp_(0, 1)
-        if d is not None:
-            d = F.interpolate(d.unsqueeze(1), size=size, mode="nearest-exact").squeeze(1)
+    c, d, (H, W) = network_inputs(color, depth, scale, cfg.inputs, next(model.parameters()).device)
     was_training = model.training
     model.eval()
     try:
