@@ -44,6 +44,8 @@ segment:
     cache_mb: 64
     background: true     # as small.yaml: the background class
     refine_masks: true   # as small.yaml: the mask head
+    flip_test: true        # as small.yaml: mirrored crops averaged in
+    drop_background: false # as small.yaml: background-likeliest instances kept, low-scored
 
 completion:
   points: 256

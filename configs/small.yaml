@@ -51,6 +51,10 @@ segment:
     background: true
     # a mask head that redraws each proposal's mask on its crop: mask AP 39.8 -> 47.8 (docs/status.md)
     refine_masks: true
+    # inference: mirrored crops averaged in, background-likeliest instances kept at their lowered score:
+    # mask AP 68.6 -> 69.8 on 300 val frames (docs/status.md)
+    flip_test: true
+    drop_background: false
 
 completion:
   points: 1024

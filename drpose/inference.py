@@ -53,11 +53,18 @@ class SegmenterSpec(StrictModel):
 
     ``image_size``: (H, W) of the frames it was trained on; ``scale``: the factor frames are
     resized by before the network; ``score_threshold``: detections below are dropped.
+    With an instance classifier: ``flip_test`` averages its softmax (and mask logits) over each
+    crop and the crop mirrored left-right; ``drop_background`` drops the instances its background
+    class finds likeliest, and False keeps them at their category's score, which the background
+    probability lowers (``segment.classifier.flip_test`` / ``drop_background``; docs/networks.md,
+    "Instance classifier"). Both default to the behaviour of runs written before them.
     """
 
     image_size: tuple[int, int]
     scale: float = Field(gt=0, le=4)
     score_threshold: float = Field(ge=0, le=1)
+    flip_test: bool = False
+    drop_background: bool = True
 
 
 # the largest detected_mask_min_height (metres): above it the filter would cut objects, not the table

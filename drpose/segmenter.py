@@ -30,7 +30,7 @@ from drpose.models.checkpoint import CheckpointError, build_from_checkpoint
 from drpose.models.segmentation import (CropClassifier, Detections, SegmentationNet, crop_boxes, detect, frame_height,
                                         frame_plane, instance_crops, paste_masks, plane_height)
 
-__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "disjoint_masks", "erode_masks",
+__all__ = ["Segmenter", "SegmenterInputError", "name_instances", "classify_crops", "disjoint_masks", "erode_masks",
            "drop_table_pixels", "SEGMENTATION_KIND", "CLASSIFIER_KIND", "CLASSIFIER_FILE"]
 
 SEGMENTATION_KIND = "segmentation"
@@ -56,6 +56,27 @@ def name_instances(prob: np.ndarray, background: bool) -> tuple[np.ndarray, np.n
     p = cats[np.arange(len(label)), label]
     named = prob.argmax(axis=1) < cats.shape[1] if background else np.ones(len(label), bool)
     return label, named, p
+
+
+def classify_crops(classifier: CropClassifier, crops: torch.Tensor, flip: bool = False
+                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The classifier's softmax (K, C[+1]) float32 and, with a mask head, mask logits (K, S, S) (else
+    None) for ``crops`` (K, in_channels, S, S). ``flip``: both averaged with those of the crops
+    mirrored left-right (the mirrored mask logits mirrored back), test-time flipping as in
+    Mask R-CNN's evaluations; training flips the crops too."""
+    def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if classifier.config.mask_head:
+            logits, masks = classifier(x, with_masks=True)
+        else:
+            logits, masks = classifier(x), None
+        return logits.float().softmax(dim=1), masks
+
+    prob, masks = run(crops)
+    if flip:
+        prob2, masks2 = run(crops.flip(-1))
+        prob = 0.5 * (prob + prob2)
+        masks = None if masks is None else 0.5 * (masks + masks2.flip(-1))
+    return prob, masks
 
 
 def disjoint_masks(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
@@ -233,6 +254,9 @@ class Segmenter:
         (both must hold: a well-separated instance and a confident name). A classifier with a
         background class drops the instances it finds likeliest background; for the others the
         probability is the plain softmax one, i.e. P(class | object) x (1 - p_background).
+        With ``spec.drop_background`` False those instances are kept too, at that lowered score
+        (a low-ranked detection costs AP less than a missed object). With ``spec.flip_test`` the
+        classifier's outputs are averaged over each crop and its mirror (:func:`classify_crops`).
         Detections under ``score_threshold`` are dropped, the rest sorted by
         score. Masks stay as proposed, unless the classifier has a mask head: then each mask is
         the head's redrawing of it at crop resolution, pasted back (:func:`paste_masks`) and made
@@ -256,12 +280,13 @@ class Segmenter:
         self.classifier.eval()
         try:
             with torch.inference_mode():
-                x = crops.to(device)
-                logits, mask_logits = self.classifier(x, with_masks=True) if c.mask_head else (self.classifier(x), None)
-                prob = logits.float().softmax(dim=1).cpu().double().numpy()
+                prob, mask_logits = classify_crops(self.classifier, crops.to(device), flip=self.spec.flip_test)
+                prob = prob.cpu().double().numpy()
         finally:
             self.classifier.train(was)
         label, named, p = name_instances(prob, c.background)
+        if not self.spec.drop_background:
+            named = np.ones_like(named)  # p already carries the background probability: 1 - p_bg
         scores = det.scores * p
         keep = np.flatnonzero(named & (scores >= score_threshold))
         masks = det.masks

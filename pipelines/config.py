@@ -225,6 +225,13 @@ class SegmentClassifier(StrictModel):
     # cross-entropy x `mask_weight` on the object samples; docs/networks.md, "Instance classifier")
     refine_masks: bool = False
     mask_weight: float = Field(1.0, gt=0.0)
+    # inference (segmenter, evaluate, predict): average the softmax and mask logits over each crop
+    # and its mirror image; keep the instances the background class finds likeliest, at their
+    # category's score (false) or drop them (true) (docs/networks.md, "Instance classifier")
+    flip_test: bool = False
+    drop_background: bool = True
+
+    LATER: ClassVar[dict[str, Any]] = {"flip_test": False, "drop_background": True}  # added 2026-12-18
 
 
 class SegmentStage(_TrainStage):

@@ -21,7 +21,7 @@ from drpose.inference import SegmenterSpec  # noqa: E402
 from drpose.models import MODEL_REGISTRY, build_from_checkpoint, save_checkpoint  # noqa: E402
 from drpose.models.segmentation import (CropClassifier, CropClassifierConfig, detect, frame_height,  # noqa: E402
                                         instance_crops)
-from drpose.segmenter import CLASSIFIER_KIND, Segmenter, name_instances  # noqa: E402
+from drpose.segmenter import CLASSIFIER_KIND, Segmenter, classify_crops, name_instances  # noqa: E402
 from drpose.utils.config import ConfigError  # noqa: E402
 from pipelines.config import load_pipeline_config  # noqa: E402
 from pipelines.stages import segment as segment_stage  # noqa: E402
@@ -144,6 +144,79 @@ def test_segmenter_drops_instances_classified_background():
     # without the background column the same weights name B a mug, as before
     old = Segmenter(net, CATS, spec, classifier=BackgroundForced(background=False))(color, depth)
     assert old.class_ids.tolist() == [1, 3]
+
+
+def test_segmenter_keeps_background_instances_at_their_lowered_score_when_asked():
+    color, depth = fake_frame()
+    net = FakeNet()
+    agnostic = detect(net, color, depth, agnostic=True, min_area=1, score_threshold=0.0)
+    kept = Segmenter(net, CATS, SegmenterSpec(image_size=(H, W), scale=1.0, score_threshold=0.0,
+                                              drop_background=False), classifier=BackgroundForced())
+    d = kept(color, depth)
+    crops = instance_crops(torch.from_numpy(color).permute(2, 0, 1), torch.from_numpy(depth),
+                           torch.from_numpy(agnostic.masks), 32, height=frame_height(torch.from_numpy(depth)))
+    p = kept.classifier(crops).softmax(dim=1).double().numpy()
+    assert p[1].argmax() == 3  # B: background is its likeliest column
+    label = int(p[1, :3].argmax())
+    assert d.class_ids.tolist() == [1, label + 1] and np.array_equal(d.masks[1], agnostic.masks[1])
+    assert d.scores.tolist() == pytest.approx([agnostic.scores[0] * p[0, 0], agnostic.scores[1] * p[1, label]],
+                                              rel=1e-5)
+    assert d.scores[1] < d.scores[0]
+    # the score threshold still drops it: its category probability is under 1 - p_background
+    high = Segmenter(net, CATS, SegmenterSpec(image_size=(H, W), scale=1.0, score_threshold=float(d.scores[1]) + 1e-6,
+                                              drop_background=False), classifier=BackgroundForced())
+    assert high(color, depth).class_ids.tolist() == [1]
+
+
+class Sided(CropClassifier):
+    """Logits that tell left from right (the mask channel's mass per half) and mask logits = the
+    mask channel x a left-to-right ramp, so mirroring changes both."""
+
+    def __init__(self):
+        super().__init__(CropClassifierConfig.preset("small", num_categories=2, crop_size=8, widths=(8,),
+                                                     depths=(1,), stem_width=8, mask_head=True))
+
+    def forward(self, crops, with_masks=False):
+        m = crops[:, 4]
+        left, right = m[..., :4].sum((1, 2)), m[..., 4:].sum((1, 2))
+        logits = torch.stack([left, right], dim=1) * 0.1
+        ramp = torch.linspace(0.0, 1.0, m.shape[-1])
+        return (logits, m * ramp) if with_masks else logits
+
+
+def test_flip_test_averages_each_crop_with_its_mirror():
+    torch.manual_seed(0)
+    clf = Sided().eval()
+    crops = torch.rand(3, clf.config.in_channels, 8, 8)
+    prob, masks = classify_crops(clf, crops)
+    logits, mask_logits = clf(crops, with_masks=True)
+    torch.testing.assert_close(prob, logits.softmax(1))
+    torch.testing.assert_close(masks, mask_logits)
+    prob, masks = classify_crops(clf, crops, flip=True)
+    mirrored = crops.flip(-1)
+    torch.testing.assert_close(prob, 0.5 * (logits.softmax(1) + clf(mirrored).softmax(1)))
+    ramp = torch.linspace(0.0, 1.0, 8)
+    torch.testing.assert_close(masks, 0.5 * crops[:, 4] * (ramp + ramp.flip(0)))  # mirrored back: symmetric ramp
+    assert not torch.allclose(prob, logits.softmax(1))
+
+
+def test_pipeline_config_passes_the_inference_options_and_hashes_them_only_when_set(tmp_path):
+    from pipelines.config import hash_record
+
+    raw = tiny_config(NOCS_CATS)
+    for key in ("flip_test", "drop_background"):  # ci.yaml sets both; unset, they keep the earlier behaviour
+        raw["segment"]["classifier"].pop(key, None)
+    before = load_pipeline_config(write_config(tmp_path / "a.yaml", raw))
+    spec = segment_stage.segmenter_spec(before)
+    assert spec.flip_test is False and spec.drop_background is True
+    raw["segment"]["classifier"].update(flip_test=True, drop_background=False)
+    after = load_pipeline_config(write_config(tmp_path / "b.yaml", raw))
+    spec = segment_stage.segmenter_spec(after)
+    assert spec.flip_test is True and spec.drop_background is False
+    assert "flip_test" not in hash_record(before.segment)["classifier"]
+    assert hash_record(after.segment)["classifier"]["flip_test"] is True
+    # an inference.json written before the options loads with the earlier behaviour
+    assert SegmenterSpec(image_size=(H, W), scale=1.0, score_threshold=0.1).drop_background is True
 
 
 def test_checkpoints_without_background_load_and_classify_as_before(tmp_path):

@@ -112,8 +112,10 @@ def classifier_config(cfg: PipelineConfig, source: str = "<config>") -> CropClas
 def segmenter_spec(cfg: PipelineConfig) -> SegmenterSpec:
     """How the run's segmenter sees frames (the ``segmenter`` entry of ``inference.json``)."""
     cam = cfg.data.camera
+    c = cfg.segment.classifier
     return SegmenterSpec(image_size=(cam.height, cam.width), scale=cfg.segment.scale,
-                         score_threshold=cfg.segment.score_threshold)
+                         score_threshold=cfg.segment.score_threshold, flip_test=c.flip_test,
+                         drop_background=c.drop_background)
 
 
 def segmentation_terms(net: SegmentationNet, batch: dict[str, Tensor], *,
