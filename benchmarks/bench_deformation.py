@@ -16,6 +16,14 @@ The priors are the other run's, so the "prior" column is that run's category pri
 this data's instances: the comparison deformed vs undeformed is over the same instances.
 ``KEY=VALUE`` overrides the config (e.g. ``deformation.train.steps=1200``,
 ``deformation.completion_categories=[]`` to train without the completion feed).
+
+``--instance-frame`` asks whether the posed input is what the net cannot get past. It turns the
+instance points (after the completion feed) with the ground-truth rotation before the net sees
+them, in training and in every report: ``camera`` leaves them as the stage has them; ``upright``
+turns each instance's centred points so that its up axis (R's second column) is +y, leaving the
+yaw unknown, as a table-plane estimate could at inference; ``object`` maps them into the object's
+frame, (p - t) R (metres, NOCS axes). The last two are oracles: they bound what a frame estimate
+could give, they are not a method.
 """
 from __future__ import annotations
 
@@ -33,6 +41,25 @@ import torch  # noqa: E402
 from benchmarks.readme import machine_line  # noqa: E402
 
 
+FRAMES = ("camera", "upright", "object")
+
+
+def framed_points(points: "torch.Tensor", R: "torch.Tensor", t: "torch.Tensor", frame: str) -> "torch.Tensor":
+    """points (B, N, 3) camera-frame metres of instances posed by R (B, 3, 3), t (B, 3) ->
+    the same points in ``frame`` (:data:`FRAMES`; see the module docstring), (B, N, 3)."""
+    from drpose.geometry import rotation_to_y
+
+    R, t = R.to(points.dtype), t.to(points.dtype)
+    if frame == "camera":
+        return points
+    if frame == "object":
+        return (points - t[:, None]) @ R
+    if frame == "upright":
+        Q = rotation_to_y(R[:, :, 1])
+        return (points - points.mean(dim=1, keepdim=True)) @ Q.transpose(1, 2)
+    raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", required=True, type=Path)
@@ -41,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, type=Path, help="the deformation stage folder to write (resumes)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu | cuda[:N]")
+    ap.add_argument("--instance-frame", choices=FRAMES, default="camera",
+                    help="oracle frames of the instance points (ground-truth rotation; see above)")
     ap.add_argument("overrides", nargs="*", help="KEY=VALUE config overrides")
     args = ap.parse_args(argv)
 
@@ -66,10 +95,16 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     shutil.copy(args.config, out / "source_config.yaml")
     (out / "config.json").write_text(json.dumps({"config": str(args.config), "overrides": args.overrides,
+                                                  "instance_frame": args.instance_frame,
                                                   "inputs_from": str(args.inputs_from),
                                                   "deformation": cfg.deformation.model_dump(mode="json")}, indent=1))
     torch.set_num_threads(args.threads)
     print(machine_line())
+    base = deformation.InstancePoints.forward
+
+    def forward(self, batch):  # the stage's feed, then the oracle frame
+        return framed_points(base(self, batch), batch["R"], batch["t"], args.instance_frame)
+
     from pipelines.curves import LiveCurves
 
     log = JsonlLogger(out / "log.jsonl", stage="deformation", echo=print,
@@ -77,7 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     ctx = StageContext(stage="deformation", run_dir=run_dir, stage_dir=out, cfg=cfg, device=torch.device(args.device),
                        log=log, inputs=inputs, resume=resume)
     t0 = time.perf_counter()
-    summary = deformation.run(ctx, progress=False)
+    deformation.InstancePoints.forward = forward
+    try:
+        summary = deformation.run(ctx, progress=False)
+    finally:
+        deformation.InstancePoints.forward = base
     log.close()
     metrics = json.loads((out / "metrics.json").read_text())
     for key in ("chamfer_train", "chamfer_val"):

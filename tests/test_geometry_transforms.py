@@ -78,3 +78,25 @@ def test_decompose_rejects_reflection():
     T[0, 0] = -1
     with pytest.raises(ValueError):
         decompose_similarity(T)
+
+
+def test_rotation_to_y_takes_each_direction_to_up_with_the_smallest_turn():
+    from drpose.geometry import rotation_to_y
+
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(64, 3, generator=g, dtype=torch.float64)
+    u = torch.cat([u, torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, -2.0, 1e-12]], dtype=torch.float64)])
+    Q = rotation_to_y(u)
+    un = u / u.norm(dim=-1, keepdim=True)
+    up = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close((Q @ un[..., None])[..., 0], up.expand_as(un), atol=1e-9, rtol=0)
+    torch.testing.assert_close(Q @ Q.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(Q), atol=1e-9, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(Q), torch.ones(len(u), dtype=torch.float64))
+    # the smallest turn: the angle of Q is the angle between u and +y, and u x y is left in place
+    angle = torch.rad2deg(torch.arccos(((Q.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+    torch.testing.assert_close(angle[:64], torch.rad2deg(torch.arccos(un[:64, 1])), atol=1e-6, rtol=0)
+    axis = torch.cross(un[:64], up.expand(64, 3), dim=-1)
+    torch.testing.assert_close((Q[:64] @ axis[..., None])[..., 0], axis, atol=1e-9, rtol=0)
+    torch.testing.assert_close(Q[-3], torch.eye(3, dtype=torch.float64))  # already up
+    with pytest.raises(ValueError, match=r"u must be \(\.\.\., 3\)"):
+        rotation_to_y(torch.ones(2, 4))

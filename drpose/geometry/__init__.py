@@ -15,6 +15,7 @@ from .transforms import (
     random_rotation,
     rotation_about_y,
     rotation_angle_deg,
+    rotation_to_y,
     similarity_matrix,
 )
 from .umeyama import umeyama, umeyama_is_degenerate
@@ -41,6 +42,7 @@ __all__ = [
     "ransac_umeyama",
     "ransac_umeyama_batch",
     "rotation_about_y",
+    "rotation_to_y",
     "rotation_angle_deg",
     "similarity_matrix",
     "three_nn_interpolate",

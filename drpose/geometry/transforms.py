@@ -15,6 +15,7 @@ __all__ = [
     "decompose_similarity",
     "apply_similarity",
     "rotation_about_y",
+    "rotation_to_y",
     "quaternion_to_matrix",
     "random_rotation",
     "rotation_angle_deg",
@@ -95,6 +96,31 @@ def rotation_about_y(theta: Tensor) -> Tensor:
     o, z = torch.ones_like(theta), torch.zeros_like(theta)
     rows = [torch.stack([c, z, s], -1), torch.stack([z, o, z], -1), torch.stack([-s, z, c], -1)]
     return torch.stack(rows, -2)
+
+
+def rotation_to_y(u: Tensor) -> Tensor:
+    """The smallest rotation taking the direction ``u`` to +y (Rodrigues' formula about u x y).
+
+    Args:
+        u: (..., 3) non-zero directions (normalised here).
+
+    Returns:
+        (..., 3, 3) Q with Q u/|u| = +y; for u along -y, the half turn about +x.
+    """
+    if u.shape[-1] != 3:
+        raise ValueError(f"u must be (..., 3), got {tuple(u.shape)}")
+    u = u / u.norm(dim=-1, keepdim=True)
+    x, y, z = u.unbind(-1)
+    c = y  # cos of the angle to +y
+    zero = torch.zeros_like(c)
+    # v = u x (0, 1, 0) = (-z, 0, x); K = [v]_x
+    K = torch.stack([torch.stack([zero, -x, zero], -1),
+                     torch.stack([x, zero, z], -1),
+                     torch.stack([zero, -z, zero], -1)], -2)
+    eye = torch.eye(3, dtype=u.dtype, device=u.device).expand(K.shape)
+    Q = eye + K + K @ K / (1 + c).clamp(min=1e-12)[..., None, None]
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=u.dtype, device=u.device)).expand(K.shape)
+    return torch.where((c < -1 + 1e-9)[..., None, None], flip, Q)
 
 
 def quaternion_to_matrix(q: Tensor) -> Tensor:
