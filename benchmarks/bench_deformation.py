@@ -100,11 +100,6 @@ def main(argv: list[str] | None = None) -> int:
                                                   "deformation": cfg.deformation.model_dump(mode="json")}, indent=1))
     torch.set_num_threads(args.threads)
     print(machine_line())
-    base = deformation.InstancePoints.forward
-
-    def forward(self, batch):  # the stage's feed, then the oracle frame
-        return framed_points(base(self, batch), batch["R"], batch["t"], args.instance_frame)
-
     from pipelines.curves import LiveCurves
 
     log = JsonlLogger(out / "log.jsonl", stage="deformation", echo=print,
@@ -112,6 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     ctx = StageContext(stage="deformation", run_dir=run_dir, stage_dir=out, cfg=cfg, device=torch.device(args.device),
                        log=log, inputs=inputs, resume=resume)
     t0 = time.perf_counter()
+    base = deformation.InstancePoints.forward
+
+    def forward(self, batch):  # the stage's own feed, then the oracle frame; undone below
+        return framed_points(base(self, batch), batch["R"], batch["t"], args.instance_frame)
+
     deformation.InstancePoints.forward = forward
     try:
         summary = deformation.run(ctx, progress=False)
