@@ -215,6 +215,29 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
     done = yaml.safe_load((run / "segment" / "DONE.json").read_text())
     assert done["summary"]["network_reused"] is True and stage_status(run, edited)["segment"] == "done"
 
+    assert "reuse_classifier" not in events
+
+    # inference keys only (the classifier's two options): the classifier is taken too, and only
+    # the report runs
+    cfg["segment"]["classifier"]["flip_test"] = True
+    cfg["segment"]["classifier"]["drop_background"] = False
+    cfg["segment"]["score_threshold"] = 0.3
+    inference = load_pipeline_config(write_config(tmp_path / "d" / "tiny.yaml", cfg))
+    assert stage_status(run, inference)["segment"] == "stale"
+    assert run_stages(inference, run, ["segment"], registry=reg) == {"segment": "ran"}
+    events = _log_events(run)
+    assert "reuse_network" in events and "reuse_classifier" in events
+    assert events.index("train") < events.index("classifier_train")  # the net's records first, as before
+    clf_steps = [r["step"] for r in loop_curves(read_log(run / "segment" / "log.jsonl")[0], "classifier_").train]
+    assert clf_steps == [r["step"] for r in loop_curves(read_log(run / "segment.prev" / "log.jsonl")[0],
+                                                         "classifier_").train] and clf_steps
+    clf2 = _state(run / "segment" / "classifier.pt")
+    assert all(torch.equal(clf1[k], clf2[k]) for k in clf1)
+    done = yaml.safe_load((run / "segment" / "DONE.json").read_text())
+    assert done["summary"]["classifier_reused"] is True and stage_status(run, inference)["segment"] == "done"
+    assert yaml.safe_load((run / "segment" / "metrics.json").read_text())["mask_ap"] is not None
+    edited = inference
+
     # --force retrains the net, even where it could be reused
     run_stages(edited, run, ["segment"], force=["segment"], registry=reg)
     assert "reuse_network" not in _log_events(run)

@@ -31,7 +31,10 @@ A re-run made stale by keys the segmentation net does not depend on (``segment.c
 ``segment.score_threshold``) takes the finished net of ``segment.prev`` instead of training it
 again (:func:`reusable_network`; ``network.json`` records :func:`network_hash`): its
 ``last.pt`` / ``best.pt`` and its training records are copied, and the classifier and the
-report run anew. ``--force segment`` retrains both.
+report run anew. When only inference keys changed (``segment.score_threshold``,
+``segment.classifier.flip_test`` / ``drop_background``), the finished classifier is taken too
+(:func:`reusable_classifier`; ``classifier/classifier.json`` records :func:`classifier_hash`)
+and only the report runs. ``--force segment`` retrains both.
 
 Writes ``model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``) and
 ``classifier.pt`` (kind ``crop_classifier``, extra ``categories``).
@@ -76,7 +79,8 @@ from pipelines.training import TrainResult, barrier, train_loop
 
 __all__ = ["run", "network_config", "classifier_config", "segmenter_spec", "segmentation_terms", "classifier_terms",
            "classifier_report", "train_classifier", "mask_report", "render_preview", "network_hash", "reusable_network",
-           "reuse_network", "PREVIEW_FRAMES", "CLASSIFIER_DIR", "NETWORK_RECORD"]
+           "reuse_network", "classifier_hash", "reusable_classifier", "reuse_classifier", "PREVIEW_FRAMES",
+           "CLASSIFIER_DIR", "NETWORK_RECORD", "CLASSIFIER_RECORD"]
 
 PREVIEW_FRAMES = 4
 CLASSIFIER_DIR = "classifier"  # the classifier's last.pt / best.pt / tb, apart from the net's
@@ -86,6 +90,11 @@ _NOT_NETWORK = ("classifier", "score_threshold")
 _NETWORK_STATE = ("last.pt", "best.pt")
 # the net's log records a reuse copies (its resumes too, so its curves read as they did)
 _NETWORK_EVENTS = {("", k) for k in ("train", "val", "resume", "nonfinite")}
+CLASSIFIER_RECORD = "classifier.json"  # in CLASSIFIER_DIR: {"hash": classifier_hash}, once it is trained
+# segment keys that only the segmenter's inference reads: neither network's weights depend on them
+_INFERENCE = ("score_threshold",)
+_CLASSIFIER_INFERENCE = ("flip_test", "drop_background")
+_CLASSIFIER_EVENTS = {("classifier_", k) for k in ("train", "val", "resume", "nonfinite")}
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> SegmentationConfig:
@@ -268,6 +277,7 @@ def train_classifier(ctx: StageContext, data: ClassifierData, *, progress: bool 
     which = finalize_weights(model, stage_dir, val is not None)
     save_checkpoint(ctx.stage_dir / CLASSIFIER_FILE, model, data.config, CLASSIFIER_KIND,
                     extra={"categories": category_names(cfg), "weights": which, "step": result.step})
+    write_json_atomic(stage_dir / CLASSIFIER_RECORD, {"hash": classifier_hash(cfg, _data_run(ctx))})
     return TrainedClassifier(model.eval(), result, which)
 
 
@@ -277,6 +287,16 @@ def network_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
     stage hash: :func:`~pipelines.config.hash_record`), the run seed and ``data_run`` (the data
     stage's DONE ``run_id``)."""
     sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in _NOT_NETWORK}
+    return config_hash({"segment": sec, "seed": cfg.seed, "data": data_run})
+
+
+def classifier_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
+    """Hash of what the classifier's weights are taken to depend on: the ``segment`` section less
+    :data:`_INFERENCE` and ``classifier`` less :data:`_CLASSIFIER_INFERENCE` (as
+    :func:`network_hash`, the run seed and ``data_run``). The net's keys stay in: a classifier is
+    reused only beside a reused net, so that its log records follow the net's as in a straight run."""
+    sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in _INFERENCE}
+    sec["classifier"] = {k: v for k, v in sec["classifier"].items() if k not in _CLASSIFIER_INFERENCE}
     return config_hash({"segment": sec, "seed": cfg.seed, "data": data_run})
 
 
@@ -314,6 +334,35 @@ def reuse_network(ctx: StageContext, prev: Path) -> Optional[dict]:
         ctx.log("reuse_network", source=str(prev), hash=record.get("hash"), records=len(lines))
     barrier()
     return record.get("val")
+
+
+def reusable_classifier(ctx: StageContext, prev: Optional[Path]) -> Optional[Path]:
+    """``prev`` (the :func:`reusable_network` folder, None: no reuse) when its classifier also
+    finished under this run's :func:`classifier_hash`; else None."""
+    if prev is None:
+        return None
+    record = read_marker(prev / CLASSIFIER_DIR / CLASSIFIER_RECORD)
+    if record is None or record.get("hash") != classifier_hash(ctx.cfg, _data_run(ctx)):
+        return None
+    return prev if (prev / CLASSIFIER_DIR / "last.pt").is_file() else None
+
+
+def reuse_classifier(ctx: StageContext, prev: Path) -> None:
+    """Copy the finished classifier's training state and its log records from ``prev`` (rank 0;
+    every rank waits), after :func:`reuse_network` so the log keeps the net's records first."""
+    if ctx.is_main:
+        (ctx.stage_dir / CLASSIFIER_DIR).mkdir(parents=True, exist_ok=True)
+        for f in _NETWORK_STATE:
+            src = prev / CLASSIFIER_DIR / f
+            if src.is_file():
+                with atomic_path(ctx.stage_dir / CLASSIFIER_DIR / f) as tmp:
+                    shutil.copy2(src, tmp)
+        records, _ = read_log(prev / LOG_FILE)
+        lines = [json.dumps(r) for r in records if split_event(r["event"]) in _CLASSIFIER_EVENTS]
+        with open(ctx.stage_dir / LOG_FILE, "a") as fh:
+            fh.write("".join(line + "\n" for line in lines))
+        ctx.log("reuse_classifier", source=str(prev), records=len(lines))
+    barrier()
 
 
 def render_preview(frames: list[tuple[np.ndarray, GtFrame, DetFrame]], names: list[str]) -> np.ndarray:
@@ -382,6 +431,9 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
 
     prev = reusable_network(ctx)
     reused_val = reuse_network(ctx, prev) if prev is not None else None
+    prev_clf = reusable_classifier(ctx, prev) if clf_data is not None else None
+    if prev_clf is not None:
+        reuse_classifier(ctx, prev_clf)
 
     def report(t: Trained) -> tuple[dict, dict]:
         # the mask AP needs the classifier, which trains next (on every rank): reported below
@@ -392,7 +444,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
         return ({"categories": names, "samples": train_ds.category_counts(), "frames": len(train_ds),
                  "val": last_val},
                 {"steps": t.result.step, "weights": t.weights, "frames": len(train_ds),
-                 "network_reused": prev is not None})
+                 "network_reused": prev is not None, "classifier_reused": prev_clf is not None})
 
     extra = {"categories": names, "scale": sec.scale, "image_size": list(spec.image_size)}
     # a reused net's last.pt is at its final step: the loop restores it and trains nothing
@@ -401,7 +453,9 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
         build=lambda: SegmentationNet(net_cfg), train_set=train_ds, losses=terms, val=val,
         report=report, collate=None,
         checkpoints=[Checkpoint("model.pt", SEGMENTATION_KIND, net_cfg, extra)]), progress=progress)
-    clf = train_classifier(ctx, clf_data, progress=progress) if clf_data is not None else None
+    # a reused classifier's last.pt is at its final step too
+    clf_ctx = replace(ctx, resume=True) if prev_clf is not None else ctx
+    clf = train_classifier(clf_ctx, clf_data, progress=progress) if clf_data is not None else None
     if not ctx.is_main:
         return {}
     t: Trained = seg["trained"]
