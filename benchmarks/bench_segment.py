@@ -1,7 +1,7 @@
 """Segmentation: inference speed, a trained run's mask AP and training time, RGB-D -> poses per frame.
 
     .venv/bin/python benchmarks/bench_segment.py [--run runs/small] [--runs 10] [--threads 2]
-        [--device cpu] [--write-readme]
+        [--device cpu] [--write-readme] [--val-frames 300 --scores-out DIR]
 
 * **Speed** (``small`` preset, the run's weights when ``--run`` has ``segment/model.pt``, else
   random ones): ms per 640x480 frame of :class:`drpose.segmenter.Segmenter` (resize by the run's scale, 0.5 without a run;
@@ -15,6 +15,12 @@
   when the run's evaluate stage ran with ``masks: predicted``, the pose accuracy with detected
   masks beside GT masks (``evaluate/metrics.json``). Targets (configs/small.yaml): stage
   <= 25 min, AP50 >= 90, AP >= 70, detected-mask 10°5cm and 3D50 within 5 points of GT masks.
+
+``--val-frames N`` (with ``--run``) scores the run's segmenter as it stands (its weights and
+``inference.json`` settings) on N evenly spaced val frames, more than the stage's
+``segment.val_max``, through the stage's own report
+(:func:`pipelines.stages.segment.mask_report`), and writes the scored COCO files,
+``val_preview.png`` and ``mask_ap.json`` into ``--scores-out``.
 
 ``--write-readme`` puts the figures between ``<!-- bench:segment -->`` and
 ``<!-- /bench:segment -->`` of README.md and copies the scored COCO files of ``--run`` to
@@ -125,6 +131,22 @@ def run_figures(run: Path) -> dict[str, Any]:
     return out
 
 
+def score_val(run: Path, frames: int, out: Path, device: torch.device) -> dict[str, Any]:
+    """COCO mask AP of the run's segmenter on ``frames`` evenly spaced val frames (see the module
+    docstring); writes the scored files and ``mask_ap.json`` into ``out``."""
+    from drpose.utils.io import write_json_atomic
+    from pipelines.stages.segment import mask_report
+
+    seg, trained = _segmenter(run, device)
+    if not trained:
+        raise SystemExit(f"{run / 'segment' / 'model.pt'}: missing; --val-frames needs a trained segment stage")
+    out.mkdir(parents=True, exist_ok=True)
+    ap = mask_report(seg, run / "data" / "val", list(seg.categories), out, frames)
+    ap["frames"], ap["run"], ap["machine"] = frames, str(run), machine_line()
+    write_json_atomic(out / "mask_ap.json", ap)
+    return ap
+
+
 def _fmt(v: Any) -> str:
     return "–" if v is None else f"{v:.1f}"
 
@@ -168,7 +190,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--write-readme", action="store_true")
+    ap.add_argument("--val-frames", type=int, default=0, help="also score the run's segmenter on N val frames")
+    ap.add_argument("--scores-out", type=Path, default=None, help="where --val-frames writes its files")
     args = ap.parse_args()
+    if args.val_frames and (args.run is None or args.scores_out is None):
+        ap.error("--val-frames needs --run and --scores-out")
     torch.set_num_threads(args.threads)
     print(machine_line())
     speed = measure_speed(args.run, torch.device(args.device), args.runs)
@@ -178,6 +204,12 @@ def main() -> None:
         print(json.dumps(figs, indent=1))
     text = render(speed, figs, args.threads)
     print(text)
+    if args.val_frames:
+        scored = score_val(args.run, args.val_frames, args.scores_out, torch.device(args.device))
+        print(f"mask AP / AP50 / AP75 on {args.val_frames} val frames: "
+              + " / ".join(_fmt(scored[k]) for k in ("AP", "AP50", "AP75")))
+        print("per category AP / AP50: " + ", ".join(f"{n} {_fmt(c['AP'])} / {_fmt(c['AP50'])}"
+                                                   for n, c in scored["per_category"].items()))
     if args.write_readme:
         root = Path(__file__).resolve().parents[1]
         if figs and "segment" in figs:  # the files behind the figures, for re-scoring with any COCO tool

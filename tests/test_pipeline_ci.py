@@ -237,3 +237,27 @@ def test_ci_mask_cleanup_benchmark(ci_run, tmp_path):
     assert parse_settings("0.004:1,0:2") == [(0.004, 1), (0.0, 2)]
     with pytest.raises(SystemExit, match="'0.004' is not MIN_HEIGHT:EROSION"):
         parse_settings("0.004")
+
+
+@pytest.mark.slow
+def test_ci_segment_benchmark_scores_more_val_frames(ci_run, tmp_path):
+    """bench_segment.py --val-frames on the ci run: the run's segmenter through the stage's own
+    report; with the stage's frame count it reproduces the stage's mask AP, and the files it
+    writes re-score (pycocotools) to the figures it reports."""
+    from benchmarks.bench_segment import score_val
+    from drpose.eval.coco import mask_ap
+
+    run, _ = ci_run
+    stage = json.loads((run / "segment" / "metrics.json").read_text())["mask_ap"]
+    n = len(json.loads((run / "segment" / "val_gt_instances.json").read_text())["images"])
+    ap = score_val(run, n, tmp_path / "scores", torch.device("cpu"))
+    assert ap["frames"] == n and ap["machine"]
+    for k in ("AP", "AP50", "AP75"):
+        assert ap[k] == pytest.approx(stage[k], abs=1e-9)
+    written = json.loads((tmp_path / "scores" / "mask_ap.json").read_text())
+    assert written["AP50"] == pytest.approx(ap["AP50"])
+    rescored = mask_ap(tmp_path / "scores" / "val_gt_instances.json", tmp_path / "scores" / "val_detections.json")
+    assert rescored["AP"] == pytest.approx(ap["AP"], abs=1e-6)
+    fewer = score_val(run, n - 3, tmp_path / "fewer", torch.device("cpu"))  # the count is the one asked for
+    assert len(json.loads((tmp_path / "fewer" / "val_gt_instances.json").read_text())["images"]) == n - 3
+    assert fewer["frames"] == n - 3 and 0.0 <= fewer["AP"] <= 100.0
