@@ -79,6 +79,7 @@ deformation:
       prior_encoder: *tiny_pointnet
       global_dims: [32, 64]
       head_dims: [64, 32]
+      basis_rank: 4   # as small.yaml, so CI runs the deformation basis end to end
   train: {steps: 40, batch_size: 8, lr: 1.0e-3, checkpoint_every: 20, log_every: 10, num_workers: 0}
 
 registration:

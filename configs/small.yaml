@@ -44,7 +44,8 @@ segment:
   classifier:
     model: {preset: small}
     crop_size: 64
-    train: {steps: 800, batch_size: 64, lr: 1.0e-3, checkpoint_every: 100, val_every: 200, log_every: 50,
+    # 1200 steps (800 before): mask AP 69.8 -> 71.7 on 300 val frames, about 3 min more (docs/status.md)
+    train: {steps: 1200, batch_size: 64, lr: 1.0e-3, checkpoint_every: 100, val_every: 200, log_every: 50,
             num_workers: 0}
     cache_mb: 1024
     # a background class for distractors and table blobs: +1.8 mask AP in a one-seed probe (docs/status.md)
@@ -64,7 +65,8 @@ completion:
 
 deformation:
   points: 1024
-  model: {preset: small}
+  # + 32 learned deformation fields a category (docs/networks.md): the paper head alone learns nothing here
+  model: {preset: small, overrides: {basis_rank: 32}}
   # lr 1e-3 (SGPA 1e-4) and 300 steps: the val CD was flat after 100 (docs/status.md)
   train: {steps: 300, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, val_every: 100, log_every: 50,
           num_workers: 0}

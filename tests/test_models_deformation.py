@@ -268,3 +268,55 @@ def test_resample_points():
         resample_points(pts[:0], 4, torch.Generator())
     with pytest.raises(TypeError, match="generator"):
         shuffled_resample_indices(10, 3, 42)
+
+
+# ----------------------------------------------------------------------------- deformation basis
+
+
+def test_basis_needs_the_prior_point_count():
+    with pytest.raises(ValueError, match="prior_points"):
+        DeformationConfig.preset("small", basis_rank=4)
+    assert DeformationConfig.preset("small").basis_rank == 0  # SGPA's head alone unless asked
+
+
+def test_basis_starts_near_zero_and_checks_the_prior():
+    net = small_net(num_categories=2, basis_rank=4, prior_points=128)
+    assert net.basis.shape == (2, 4, 128, 3)
+    out = net(torch.randn(2, 64, 3) * 0.1, torch.randn(2, 128, 3) * 0.2, torch.tensor([1, 0]))
+    assert out.deltas.shape == (2, 128, 3) and out.deltas.abs().max() < 1e-2
+    with pytest.raises(ValueError, match="128"):
+        net(torch.randn(2, 64, 3) * 0.1, torch.randn(2, 96, 3) * 0.2, torch.tensor([1, 0]))
+
+
+def test_low_rank_field_is_the_mix_of_the_fields():
+    from drpose.models.deformation import low_rank_field
+
+    g = torch.Generator().manual_seed(3)
+    basis, coef = torch.randn(2, 3, 5, 3, generator=g), torch.randn(2, 3, generator=g)
+    want = torch.stack([sum(coef[b, k] * basis[b, k] for k in range(3)) for b in range(2)])
+    torch.testing.assert_close(low_rank_field(basis, coef), want)
+
+
+def test_basis_gets_gradients_and_follows_the_category():
+    net = small_net(num_categories=2, basis_rank=3, prior_points=96)
+    g = torch.Generator().manual_seed(5)
+    pts = torch.randn(1, 70, 3, generator=g) * 0.1
+    prior = sphere(96, 0.3, g)[None]
+    gt = box_surface(80, [0.3, 0.8, 0.3], g)[None]
+    deformation_loss(net(pts, prior, torch.tensor([1])), gt)["loss"].backward()
+    assert net.basis.grad[1].abs().sum() > 0 and net.basis.grad[0].abs().sum() == 0  # only category 1's fields
+    assert all(p.grad is not None for p in net.coefficients.parameters())
+
+
+def test_basis_overfits_one_batch_by_its_fields():
+    g = torch.Generator().manual_seed(0)
+    gt = torch.stack([box_surface(64, [0.3, 0.8, 0.3], g), box_surface(64, [0.7, 0.25, 0.6], g)])
+    prior = torch.stack([sphere(128, 0.3, g), sphere(128, 0.3, g)])
+    pts = gt * 0.2 + torch.tensor([0.05, 0.0, 0.8])
+    net = small_net(num_categories=1, basis_rank=4, prior_points=128)
+    for p in net.head.parameters():  # the fields alone: SGPA's head kept at its initial ~0
+        p.requires_grad_(False)
+    cat = torch.tensor([0, 0])
+    first, last = overfit(lambda: deformation_loss(net(pts, prior, cat), gt)["loss"],
+                          [p for p in net.parameters() if p.requires_grad], lr=3e-3)
+    assert last < 0.3 * first, (first, last)

@@ -4,13 +4,19 @@ Two PointNet++ MSG encoders (instance points; category prior), a self-attention 
 adaptor" per branch, average-pooled global features, and a per-prior-point MLP that
 regresses the deformation field D. P_def = P + D (NOCS units).
 
+Optionally (``basis_rank`` K > 0; ours, docs/networks.md "Deformation") D gains a low-rank
+term: per category K learned deformation fields over the prior's points, mixed by K
+coefficients an MLP reads from the instance's global feature. The SGPA head sees each prior
+point only through translation-invariant PointNet++ features, so the point-specific part of
+an instance's deformation is slow to learn from the Chamfer loss; a free field per point is not.
+
 Input units: instance points are metric camera-frame points (metres); they are centred at
 their mean before the encoder (the encoder only sees relative coordinates, so this changes
 nothing but floating-point conditioning). They are not rescaled: the ball radii are metric.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from pydantic import Field, model_validator
@@ -27,6 +33,7 @@ __all__ = [
     "DeformationOutput",
     "SelfAttention",
     "deformation_loss",
+    "low_rank_field",
 ]
 
 _SMALL_ENCODER = PointNet2Config.PRESETS["small"]
@@ -43,6 +50,11 @@ class DeformationConfig(PresetConfig):
     head_dims: tuple[int, ...] = (512, 256)
     head_init_std: float = Field(1e-4, ge=0.0)  # last layer ~ N(0, std), bias 0: D starts ~ 0
     center_points: bool = True
+    # K deformation fields per category over the prior's points (0: SGPA's head alone); needs
+    # prior_points, the prior's point count (the stage sets it from prior.points)
+    basis_rank: int = Field(0, ge=0)
+    prior_points: Optional[int] = Field(None, ge=3)
+    basis_init_std: float = Field(0.01, gt=0.0)  # the fields start ~ N(0, std); their coefficients ~ 0
 
     PRESETS = {
         "paper": {},
@@ -61,6 +73,8 @@ class DeformationConfig(PresetConfig):
             raise ValueError(f"instance and prior encoders must output the same width ({ci} vs {cp})")
         if ci % self.attention_heads:
             raise ValueError(f"encoder width {ci} is not divisible by attention_heads={self.attention_heads}")
+        if self.basis_rank and self.prior_points is None:
+            raise ValueError(f"basis_rank={self.basis_rank} needs prior_points (the prior's point count)")
         return self
 
     @property
@@ -136,6 +150,15 @@ class DeformationNet(nn.Module):
         nn.init.normal_(last.weight, 0.0, config.head_init_std)
         nn.init.zeros_(last.bias)
         self.head = nn.Sequential(*layers, last)
+        self.basis: Optional[nn.Parameter] = None
+        if config.basis_rank:
+            k, g = config.basis_rank, config.global_dims[-1]
+            self.basis = nn.Parameter(torch.randn(config.num_categories, k, config.prior_points, 3)
+                                      * config.basis_init_std)
+            coef_last = nn.Linear(config.head_dims[-1], k * config.num_categories)
+            nn.init.normal_(coef_last.weight, 0.0, config.head_init_std)
+            nn.init.zeros_(coef_last.bias)
+            self.coefficients = nn.Sequential(nn.Linear(g, config.head_dims[-1]), nn.ReLU(), coef_last)
 
     def forward(self, points: Tensor, prior: Tensor, category: Tensor | None = None) -> DeformationOutput:
         check_points("points", points, min_points=3)
@@ -161,7 +184,14 @@ class DeformationNet(nn.Module):
             [prior_local, prior_global.expand(-1, -1, n_p), inst_global.expand(-1, -1, n_p)], dim=1
         )
         out = self.head(feat).view(b, self.config.num_categories, 3, n_p)
-        deltas = out[torch.arange(b, device=out.device), category].transpose(1, 2)  # (B, Np, 3)
+        rows = torch.arange(b, device=out.device)
+        deltas = out[rows, category].transpose(1, 2)  # (B, Np, 3)
+        if self.basis is not None:
+            if n_p != self.config.prior_points:
+                raise ValueError(f"prior has {n_p} points, but this network's deformation basis is over "
+                                 f"{self.config.prior_points} (basis_rank={self.config.basis_rank})")
+            coef = self.coefficients(inst_global[..., 0]).view(b, self.config.num_categories, -1)[rows, category]
+            deltas = deltas + low_rank_field(self.basis[category], coef)
         return DeformationOutput(deltas, prior + deltas)
 
     def _check_category(self, category: Tensor | None, b: int, device: torch.device) -> Tensor:
@@ -179,6 +209,11 @@ class DeformationNet(nn.Module):
         if lo < 0 or hi >= k:
             raise ValueError(f"category index out of range [0, {k}): min {lo}, max {hi} (indices are 0-based)")
         return category.long()
+
+
+def low_rank_field(basis: Tensor, coefficients: Tensor) -> Tensor:
+    """basis (B, K, Np, 3) deformation fields, coefficients (B, K) -> (B, Np, 3) their mix."""
+    return torch.einsum("bknd,bk->bnd", basis, coefficients)
 
 
 def deformation_loss(
