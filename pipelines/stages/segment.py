@@ -323,17 +323,25 @@ def reuse_network(ctx: StageContext, prev: Path) -> Optional[dict]:
     last val record of ``prev`` (None without one)."""
     record = read_marker(prev / NETWORK_RECORD) or {}
     if ctx.is_main:
-        for f in _NETWORK_STATE:
-            if (prev / f).is_file():
-                with atomic_path(ctx.stage_dir / f) as tmp:  # a kill mid-copy leaves no torn last.pt
-                    shutil.copy2(prev / f, tmp)
-        records, _ = read_log(prev / LOG_FILE)
-        lines = [json.dumps(r) for r in records if split_event(r["event"]) in _NETWORK_EVENTS]
-        with open(ctx.stage_dir / LOG_FILE, "a") as fh:  # before the classifier's, as in a straight run
-            fh.write("".join(line + "\n" for line in lines))
-        ctx.log("reuse_network", source=str(prev), hash=record.get("hash"), records=len(lines))
+        n = _copy_training(prev, ctx.stage_dir, "", _NETWORK_EVENTS)  # before the classifier's records
+        ctx.log("reuse_network", source=str(prev), hash=record.get("hash"), records=n)
     barrier()
     return record.get("val")
+
+
+def _copy_training(prev: Path, stage_dir: Path, sub: str, events: set) -> int:
+    """Copy ``prev/sub``'s training state (:data:`_NETWORK_STATE`) to ``stage_dir/sub`` and
+    append ``prev``'s log records of ``events`` to the stage's log; returns how many."""
+    (stage_dir / sub).mkdir(parents=True, exist_ok=True)
+    for f in _NETWORK_STATE:
+        if (prev / sub / f).is_file():
+            with atomic_path(stage_dir / sub / f) as tmp:  # a kill mid-copy leaves no torn last.pt
+                shutil.copy2(prev / sub / f, tmp)
+    records, _ = read_log(prev / LOG_FILE)
+    lines = [json.dumps(r) for r in records if split_event(r["event"]) in events]
+    with open(stage_dir / LOG_FILE, "a") as fh:
+        fh.write("".join(line + "\n" for line in lines))
+    return len(lines)
 
 
 def reusable_classifier(ctx: StageContext, prev: Optional[Path]) -> Optional[Path]:
@@ -351,17 +359,8 @@ def reuse_classifier(ctx: StageContext, prev: Path) -> None:
     """Copy the finished classifier's training state and its log records from ``prev`` (rank 0;
     every rank waits), after :func:`reuse_network` so the log keeps the net's records first."""
     if ctx.is_main:
-        (ctx.stage_dir / CLASSIFIER_DIR).mkdir(parents=True, exist_ok=True)
-        for f in _NETWORK_STATE:
-            src = prev / CLASSIFIER_DIR / f
-            if src.is_file():
-                with atomic_path(ctx.stage_dir / CLASSIFIER_DIR / f) as tmp:
-                    shutil.copy2(src, tmp)
-        records, _ = read_log(prev / LOG_FILE)
-        lines = [json.dumps(r) for r in records if split_event(r["event"]) in _CLASSIFIER_EVENTS]
-        with open(ctx.stage_dir / LOG_FILE, "a") as fh:
-            fh.write("".join(line + "\n" for line in lines))
-        ctx.log("reuse_classifier", source=str(prev), records=len(lines))
+        n = _copy_training(prev, ctx.stage_dir, CLASSIFIER_DIR, _CLASSIFIER_EVENTS)
+        ctx.log("reuse_classifier", source=str(prev), records=n)
     barrier()
 
 
