@@ -286,8 +286,7 @@ def network_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
     :data:`_NOT_NETWORK` (its options added later left out at their earlier value, as in the
     stage hash: :func:`~pipelines.config.hash_record`), the run seed and ``data_run`` (the data
     stage's DONE ``run_id``)."""
-    sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in _NOT_NETWORK}
-    return config_hash({"segment": sec, "seed": cfg.seed, "data": data_run})
+    return _segment_hash(cfg, data_run, _NOT_NETWORK)
 
 
 def classifier_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
@@ -295,8 +294,16 @@ def classifier_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
     :data:`_INFERENCE` and ``classifier`` less :data:`_CLASSIFIER_INFERENCE` (as
     :func:`network_hash`, the run seed and ``data_run``). The net's keys stay in: a classifier is
     reused only beside a reused net, so that its log records follow the net's as in a straight run."""
-    sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in _INFERENCE}
-    sec["classifier"] = {k: v for k, v in sec["classifier"].items() if k not in _CLASSIFIER_INFERENCE}
+    return _segment_hash(cfg, data_run, _INFERENCE, _CLASSIFIER_INFERENCE)
+
+
+def _segment_hash(cfg: PipelineConfig, data_run: Optional[str], drop: tuple[str, ...],
+                  drop_classifier: tuple[str, ...] = ()) -> str:
+    """config_hash of the ``segment`` section (:func:`~pipelines.config.hash_record`) less
+    ``drop`` and ``classifier`` less ``drop_classifier``, with the run seed and ``data_run``."""
+    sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in drop}
+    if "classifier" in sec:
+        sec["classifier"] = {k: v for k, v in sec["classifier"].items() if k not in drop_classifier}
     return config_hash({"segment": sec, "seed": cfg.seed, "data": data_run})
 
 
