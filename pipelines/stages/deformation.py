@@ -54,10 +54,13 @@ __all__ = ["run", "network_config", "completion_categories", "load_completion", 
 
 
 def network_config(cfg: PipelineConfig, source: str = "<config>") -> DeformationConfig:
-    """Deformation net config with one output head per run category, over the run's prior
-    (``prior_points`` = ``prior.points``; only a deformation basis reads it)."""
-    return model_config(DeformationConfig, cfg.deformation.model, "deformation.model",
-                        {"num_categories": len(category_names(cfg)), "prior_points": cfg.prior.points}, source)
+    """Deformation net config with one output head per run category (and, with a deformation
+    basis, ``prior_points`` = ``prior.points``)."""
+    forced: dict[str, Any] = {"num_categories": len(category_names(cfg))}
+    if cfg.deformation.model.overrides.get("basis_rank") or DeformationConfig.PRESETS.get(
+            cfg.deformation.model.preset, {}).get("basis_rank"):
+        forced["prior_points"] = cfg.prior.points
+    return model_config(DeformationConfig, cfg.deformation.model, "deformation.model", forced, source)
 
 
 def completion_categories(cfg: PipelineConfig, trained: Sequence[str], source: str = "<config>") -> list[str]:
