@@ -171,6 +171,10 @@ def render(speed: dict[str, Any], figs: dict[str, Any] | None, threads: int) -> 
         for name, c in (ap.get("per_category") or {}).items():
             lines.append(f"| {name} | {_fmt(c['AP'])} | {_fmt(c['AP50'])} | {_fmt(c['AP75'])} | {c['gt']} |")
         lines.append("")
+        if ap.get("errors"):
+            from drpose.eval.mask_errors import format_mask_errors
+
+            lines += [format_mask_errors(ap["errors"]), ""]
     if figs and "pose" in figs:
         keys = ("3D50", "10deg5cm", "5deg2cm")
         lines += ["Pose accuracy (%) with the run's own masks (`detected`) and with GT masks:", "",

@@ -77,13 +77,16 @@ def score_masks(gt_frames: Sequence[Any], det_frames: Sequence[Any], names: list
     (COCO results, RLE masks), then scores exactly those files with pycocotools
     (:func:`drpose.eval.coco.mask_ap`), so any COCO tool re-scoring them gets the same numbers.
     ``gt_frames`` / ``det_frames``: :class:`drpose.eval.coco.GtFrame` / ``DetFrame`` per image.
-    Returns the mask AP dict with ``files`` (the two names) added.
+    Returns the mask AP dict with ``files`` (the two names) and ``errors``
+    (:func:`drpose.eval.mask_errors.mask_errors` of the same files: where the misses went) added.
     """
     from drpose.eval.coco import coco_ground_truth, coco_results, mask_ap, write_coco
+    from drpose.eval.mask_errors import mask_errors
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     gt_path, det_path = out / f"{prefix}gt_instances.json", out / f"{prefix}detections.json"
     write_coco(gt_path, coco_ground_truth(gt_frames, names))
     write_coco(det_path, coco_results(det_frames))
-    return {**mask_ap(gt_path, det_path, names=names), "files": [gt_path.name, det_path.name]}
+    return {**mask_ap(gt_path, det_path, names=names), "files": [gt_path.name, det_path.name],
+            "errors": mask_errors(gt_path, det_path)}

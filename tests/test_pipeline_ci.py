@@ -120,6 +120,10 @@ def test_ci_all_stages_and_run_directory_contract(ci_run):
     gt_file, det_file = run / "evaluate" / "gt_instances.json", run / "evaluate" / "detections.json"
     assert m["segmentation"]["files"] == [gt_file.name, det_file.name]
     again = mask_ap(gt_file, det_file)
+    from drpose.eval.mask_errors import mask_errors
+
+    assert mask_errors(gt_file, det_file) == m["segmentation"]["errors"]
+    assert "Where the " in report and "GT instances went at mask IoU 0.5" in report
     assert {k: again[k] for k in ("AP", "AP50", "AP75")} == {k: m["segmentation"][k] for k in ("AP", "AP50", "AP75")}
     dets = json.loads(det_file.read_text())
     if dets:  # an independent COCOeval over the same files agrees

@@ -153,7 +153,9 @@ def test_segment_stage_outputs_resume_and_staleness(seg_run, monkeypatch, tmp_pa
     path, run = seg_run
     cfg = load_pipeline_config(path)
     metrics = yaml.safe_load((run / "segment" / "metrics.json").read_text())
-    assert set(metrics["mask_ap"]) >= {"AP", "AP50", "AP75", "per_category", "files"}
+    assert set(metrics["mask_ap"]) >= {"AP", "AP50", "AP75", "per_category", "files", "errors"}
+    errors = metrics["mask_ap"]["errors"]  # every val GT instance gets one outcome
+    assert sum(v["n"] for v in errors["gt"].values()) == errors["gt_instances"] > 0
     assert set(metrics["mask_ap"]["per_category"]) == {"bottle", "camera", "mug"}
     for f in ("model.pt", "val_gt_instances.json", "val_detections.json", "val_preview.png"):
         assert (run / "segment" / f).is_file(), f

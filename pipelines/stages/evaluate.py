@@ -72,6 +72,7 @@ from drpose.geometry import chamfer_distance
 from drpose.utils.io import write_json_atomic, write_text_atomic
 from drpose.eval.coco import DetFrame
 from drpose.eval.detections import decode_detections, read_coco_detections
+from drpose.eval.mask_errors import format_mask_errors
 from pipelines.config import PipelineConfig
 from pipelines.scoring import category_lut, frame_ground_truth, run_evaluate, score_masks
 from pipelines.runner import StageContext
@@ -470,4 +471,6 @@ def masks_markdown(metrics: dict[str, Any]) -> str:
         for name, c in seg["per_category"].items():
             lines.append(f"| {name} | {fmt(c['AP'])} | {fmt(c['AP50'])} | {fmt(c['AP75'])} | {c['gt']} | "
                          f"{c['detections']} |")
+        if seg.get("errors"):
+            lines += ["", format_mask_errors(seg["errors"])]
     return "\n".join(lines)
