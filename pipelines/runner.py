@@ -17,6 +17,12 @@ with either counts as current. Markers inside a stage folder:
   dependency to the ``run_id`` of the marker it was built on, so re-running an upstream stage
   (``--force``) also makes its dependants stale even when no config changed.
 
+A stage runs under an exclusive lock, ``runs/<name>/.<stage>.lock`` (``flock``, held by the
+main rank, released when the process ends however it ends), so two invocations cannot write one
+stage folder at once; independent stages (``segment`` beside ``prior``) may run in separate
+processes. The lock file records the holder's pid, host, start time and command line, which the
+refused invocation's error names.
+
 Before each stage body the runner sets torch's intra-op thread count from the config's
 ``threads`` (:func:`pipelines.config.resolve_threads`) — the one place that decides it — so a
 stage computes the same floats whether it runs after the data stage in one ``all`` process or
@@ -31,8 +37,11 @@ The bodies of the stages live elsewhere and are passed in as a registry
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
+import socket
 import shutil
 import sys
 import time
@@ -67,6 +76,7 @@ __all__ = [
     "run_stages",
     "write_run_config",
     "read_marker",
+    "stage_lock",
 ]
 
 STAGES = ["data", "prior", "segment", "completion", "deformation", "registration", "evaluate"]
@@ -95,6 +105,30 @@ _BOOKKEEPING = {STARTED, LOG}
 
 class RunnerError(RuntimeError):
     """A stage cannot run (unknown stage, missing dependency, no registered body)."""
+
+
+@contextlib.contextmanager
+def stage_lock(run_dir: Path, stage: str):
+    """Hold ``run_dir/.<stage>.lock`` exclusively for the block (see the module docstring); raise
+    RunnerError naming the holder when another process holds it."""
+    path = Path(run_dir) / f".{stage}.lock"
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise RunnerError(f"{path}: stage '{stage}' is being run by {holder}; wait for it to finish "
+                              "or stop it (two invocations must not write one stage)") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()} since {_now()}: {' '.join(sys.argv)}\n")
+        f.flush()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()  # an unheld lock file names nobody
 
 
 def _now() -> str:
@@ -485,11 +519,20 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
              echo: Optional[Callable[[str], None]], tensorboard: bool = False) -> bool:
     """Run stage ``s`` unless it is done (then False); see :func:`run_stages`."""
     _barrier()  # every rank decides on the same state of the markers
-    status = stage_status(run_dir, cfg)
-    if status[s] == "done" and s not in force:
-        if echo:
-            echo(f"[{s}] done (inputs unchanged), skipped")
-        return False
+    with stage_lock(run_dir, s) if main else contextlib.nullcontext():
+        status = stage_status(run_dir, cfg)  # after the lock: a holder may just have finished it
+        if status[s] == "done" and s not in force:
+            if echo:
+                echo(f"[{s}] done (inputs unchanged), skipped")
+            return False
+        return _run_unlocked(s, cfg, run_dir, registry, force, hashes, threads, rank, main, device, echo,
+                             status, tensorboard)
+
+
+def _run_unlocked(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, StageFn], force: set[str],
+                  hashes: dict[str, dict[str, str]], threads: int, rank: int, main: bool, device: torch.device,
+                  echo: Optional[Callable[[str], None]], status: dict[str, str], tensorboard: bool = False) -> bool:
+    """The body of :func:`_run_one` for a stage that runs, under its lock."""
     if s not in registry:
         raise RunnerError(f"no implementation registered for stage '{s}'")
     deps = stage_dependencies(s, cfg)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 import torch
@@ -16,6 +17,7 @@ from pipelines.runner import (
     run_stages,
     stage_dependencies,
     stage_hashes,
+    stage_lock,
     stage_status,
     upstream_of,
 )
@@ -78,6 +80,26 @@ def test_first_run_then_everything_skipped(tmp_path):
     rec2 = Recorder()
     assert run_stages(cfg, run_dir, STAGES, registry=rec2.registry()) == {s: "skipped" for s in STAGES}
     assert rec2.calls == []
+
+
+def test_a_stage_being_run_elsewhere_is_refused_by_name(tmp_path):
+    cfg, rec = config(), Recorder()
+    run_dir = tmp_path / "unit"
+    run_stages(cfg, run_dir, ["data"], registry=rec.registry())
+    with stage_lock(run_dir, "prior"):  # as another process would hold it (flock: per open file)
+        holder = (run_dir / ".prior.lock").read_text()
+        assert f"pid {os.getpid()}" in holder
+        with pytest.raises(RunnerError, match=r"\.prior\.lock: stage 'prior' is being run by pid \d+"):
+            run_stages(cfg, run_dir, ["prior"], registry=rec.registry())
+        assert stage_status(run_dir, cfg)["prior"] == "missing" and "prior" not in rec.calls
+        # an independent stage runs beside it
+        assert run_stages(cfg, run_dir, ["segment"], registry=rec.registry()) == {"segment": "ran"}
+    assert (run_dir / ".prior.lock").read_text() == ""  # released, and names nobody
+    assert run_stages(cfg, run_dir, ["prior"], registry=rec.registry()) == {"prior": "ran"}
+    with stage_lock(run_dir, "prior"):
+        with pytest.raises(RunnerError, match="being run"):
+            run_stages(cfg, run_dir, ["prior"], registry=rec.registry())  # done, but maybe being forced
+    assert run_stages(cfg, run_dir, ["prior"], registry=rec.registry()) == {"prior": "skipped"}
 
 
 def test_upstream_change_makes_downstream_stale(tmp_path):
