@@ -15,7 +15,8 @@ undeformed prior, training subset and val, per category) land in ``DIR``, with i
 The priors are the other run's, so the "prior" column is that run's category prior scored on
 this data's instances: the comparison deformed vs undeformed is over the same instances.
 ``KEY=VALUE`` overrides the config (e.g. ``deformation.train.steps=1200``,
-``deformation.completion_categories=[]`` to train without the completion feed).
+``deformation.completion_categories=[]`` to train without the completion feed; ``--inputs-from``
+then needs no completion stage).
 
 ``--instance-frame`` asks whether the posed input is what the net cannot get past. It turns the
 instance points (after the completion feed) with the ground-truth rotation before the net sees
@@ -64,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", required=True, type=Path)
     ap.add_argument("--runs-root", required=True, type=Path, help="its <name>/data holds the rendered splits")
-    ap.add_argument("--inputs-from", required=True, type=Path, help="a run with done prior and completion stages")
+    ap.add_argument("--inputs-from", required=True, type=Path, help="a run with a done prior stage (and completion, unless "
+                    "deformation.completion_categories=[])")
     ap.add_argument("--out", required=True, type=Path, help="the deformation stage folder to write (resumes)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu | cuda[:N]")
@@ -76,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipelines.config import load_pipeline_config
     from pipelines.runner import DONE, JsonlLogger, StageContext, read_marker
     from pipelines.stages import deformation
+    from pipelines.stages.completion import DISABLED
 
     cfg = load_pipeline_config(args.config, args.overrides)
     run_dir = args.runs_root / cfg.name
@@ -83,12 +86,18 @@ def main(argv: list[str] | None = None) -> int:
         sys.exit(f"{run_dir / 'data' / 'train'}: not rendered; run: drpose-pipeline data -c {args.config} "
                  f"--runs-root {args.runs_root}")
     inputs = {"data": run_dir / "data"}
+    out = args.out
     for s in ("prior", "completion"):
         d = args.inputs_from / s
-        if read_marker(d / DONE) is None:
-            sys.exit(f"{d}: the {s} stage is not done (no {DONE})")
+        if s == "completion" and cfg.deformation.completion_categories == [] and read_marker(d / DONE) is None:
+            d = out / "completion-unused"  # no feed: the stage reads a disabled completion stage's folder
+            d.mkdir(parents=True, exist_ok=True)
+            (d / DISABLED).write_text(json.dumps({"reason": "deformation.completion_categories=[]"}))
+        elif read_marker(d / DONE) is None:
+            sys.exit(f"{d}: the {s} stage is not done (no {DONE})"
+                     + ("; without the completion feed (deformation.completion_categories=[]) it is not needed"
+                        if s == "completion" else ""))
         inputs[s] = d
-    out = args.out
     if (out / "metrics.json").is_file():
         sys.exit(f"{out}: already finished (metrics.json); remove the folder to train again")
     resume = (out / "last.pt").is_file()

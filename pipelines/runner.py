@@ -112,7 +112,12 @@ def stage_lock(run_dir: Path, stage: str):
     """Hold ``run_dir/.<stage>.lock`` exclusively for the block (see the module docstring); raise
     RunnerError naming the holder when another process holds it."""
     path = Path(run_dir) / f".{stage}.lock"
-    with open(path, "a+") as f:
+    try:
+        f = open(path, "a+")
+    except OSError as e:
+        raise RunnerError(f"{path}: cannot create the stage's lock file ({e.strerror or e}); "
+                          "the run folder must be writable to run a stage") from None
+    with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -519,8 +524,12 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
              echo: Optional[Callable[[str], None]], tensorboard: bool = False) -> bool:
     """Run stage ``s`` unless it is done (then False); see :func:`run_stages`."""
     _barrier()  # every rank decides on the same state of the markers
+    if stage_status(run_dir, cfg)[s] == "done" and s not in force:  # no lock: a done run may be read-only
+        if echo:
+            echo(f"[{s}] done (inputs unchanged), skipped")
+        return False
     with stage_lock(run_dir, s) if main else contextlib.nullcontext():
-        status = stage_status(run_dir, cfg)  # after the lock: a holder may just have finished it
+        status = stage_status(run_dir, cfg)  # again under the lock: a holder may just have finished it
         if status[s] == "done" and s not in force:
             if echo:
                 echo(f"[{s}] done (inputs unchanged), skipped")

@@ -96,10 +96,10 @@ def test_a_stage_being_run_elsewhere_is_refused_by_name(tmp_path):
         assert run_stages(cfg, run_dir, ["segment"], registry=rec.registry()) == {"segment": "ran"}
     assert (run_dir / ".prior.lock").read_text() == ""  # released, and names nobody
     assert run_stages(cfg, run_dir, ["prior"], registry=rec.registry()) == {"prior": "ran"}
-    with stage_lock(run_dir, "prior"):
-        with pytest.raises(RunnerError, match="being run"):
-            run_stages(cfg, run_dir, ["prior"], registry=rec.registry())  # done, but maybe being forced
-    assert run_stages(cfg, run_dir, ["prior"], registry=rec.registry()) == {"prior": "skipped"}
+    with stage_lock(run_dir, "prior"):  # a done stage is skipped without the lock
+        assert run_stages(cfg, run_dir, ["prior"], registry=rec.registry()) == {"prior": "skipped"}
+        with pytest.raises(RunnerError, match="being run"):  # but not re-run beside its holder
+            run_stages(cfg, run_dir, ["prior"], registry=rec.registry(), force=["prior"])
 
 
 def test_upstream_change_makes_downstream_stale(tmp_path):
@@ -347,3 +347,13 @@ def test_prerendered_data_with_the_same_config_is_adopted(tmp_path):
     _prerender(tmp_path / "d", cfg)
     (tmp_path / "d" / "data" / "train" / "dataset.json").unlink()
     assert stage_status(tmp_path / "d", cfg)["data"] == "stale"
+
+
+def test_a_done_run_on_read_only_media_skips_and_a_due_stage_says_why(read_only):
+    src, ro = read_only
+    cfg, rec = config(), Recorder()
+    run_stages(cfg, src / "unit", ["data", "prior"], registry=rec.registry())
+    assert run_stages(cfg, ro / "unit", ["data", "prior"], registry=rec.registry()) == {
+        "data": "skipped", "prior": "skipped"}
+    with pytest.raises(RunnerError, match=r"\.segment\.lock: cannot create the stage's lock file"):
+        run_stages(cfg, ro / "unit", ["segment"], registry=rec.registry())
