@@ -240,13 +240,28 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
     assert yaml.safe_load((run / "segment" / "metrics.json").read_text())["mask_ap"] is not None
     edited = inference
 
-    # --force retrains the net, even where it could be reused
+    # --force retrains both, even where they could be reused
     run_stages(edited, run, ["segment"], force=["segment"], registry=reg)
-    assert "reuse_network" not in _log_events(run)
+    events = _log_events(run)
+    assert "reuse_network" not in events and "reuse_classifier" not in events
+    clf3 = _state(run / "segment" / "classifier.pt")
+    assert all(torch.equal(clf1[k], clf3[k]) for k in clf1)  # its own seed: whatever the net drew
 
-    # a key the net depends on: trained again, other weights
+    # a key only the net depends on: the net trains again (other weights), the classifier is taken
     cfg["segment"]["train"]["lr"] = 5e-3
     relr = load_pipeline_config(write_config(tmp_path / "c" / "tiny.yaml", cfg))
     run_stages(relr, run, ["segment"], registry=reg)
-    assert "reuse_network" not in _log_events(run)
+    events = _log_events(run)
+    assert "reuse_network" not in events and "reuse_classifier" in events
+    assert events.index("train") < events.index("classifier_train")  # the net's new records first
     assert any(not torch.equal(net0[k], v) for k, v in _state(run / "segment" / "model.pt").items())
+    clf4 = _state(run / "segment" / "classifier.pt")
+    assert all(torch.equal(clf3[k], clf4[k]) for k in clf3)
+    done = yaml.safe_load((run / "segment" / "DONE.json").read_text())
+    assert done["summary"]["classifier_reused"] is True and done["summary"]["network_reused"] is False
+
+    # a key the classifier depends on: trained again
+    cfg["segment"]["noise_prob"] = 0.25
+    renoise = load_pipeline_config(write_config(tmp_path / "e" / "tiny.yaml", cfg))
+    run_stages(renoise, run, ["segment"], registry=reg)
+    assert "reuse_classifier" not in _log_events(run)

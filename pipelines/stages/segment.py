@@ -30,11 +30,11 @@ confusion matrix).
 A re-run made stale by keys the segmentation net does not depend on (``segment.classifier``,
 ``segment.score_threshold``) takes the finished net of ``segment.prev`` instead of training it
 again (:func:`reusable_network`; ``network.json`` records :func:`network_hash`): its
-``last.pt`` / ``best.pt`` and its training records are copied, and the classifier and the
-report run anew. When only inference keys changed (``segment.score_threshold``,
-``segment.classifier.flip_test`` / ``drop_background``), the finished classifier is taken too
-(:func:`reusable_classifier`; ``classifier/classifier.json`` records :func:`classifier_hash`)
-and only the report runs. ``--force segment`` retrains both.
+``last.pt`` / ``best.pt`` and its training records are copied. Likewise the finished classifier
+is taken when no key it depends on changed (:func:`reusable_classifier`;
+``classifier/classifier.json`` records :func:`classifier_hash`, which leaves out the net's own
+keys and the inference keys ``segment.score_threshold``, ``segment.classifier.flip_test`` /
+``drop_background``). The report always runs anew. ``--force segment`` retrains both.
 
 Writes ``model.pt`` (kind ``segmentation``, extra ``categories``, ``scale``, ``image_size``) and
 ``classifier.pt`` (kind ``crop_classifier``, extra ``categories``).
@@ -93,6 +93,9 @@ _NETWORK_EVENTS = {("", k) for k in ("train", "val", "resume", "nonfinite")}
 CLASSIFIER_RECORD = "classifier.json"  # in CLASSIFIER_DIR: {"hash": classifier_hash}, once it is trained
 # segment keys that only the segmenter's inference reads: neither network's weights depend on them
 _INFERENCE = ("score_threshold",)
+# segment keys only the segmentation net's training reads (a key missing here costs a needless
+# classifier retraining, never a wrong reuse)
+_NETWORK_ONLY = ("train", "model", "scale", "crop", "scale_jitter", "hard_pixel_fraction", "val_max")
 _CLASSIFIER_INFERENCE = ("flip_test", "drop_background")
 _CLASSIFIER_EVENTS = {("classifier_", k) for k in ("train", "val", "resume", "nonfinite")}
 
@@ -290,11 +293,11 @@ def network_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
 
 
 def classifier_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
-    """Hash of what the classifier's weights are taken to depend on: the ``segment`` section less
-    :data:`_INFERENCE` and ``classifier`` less :data:`_CLASSIFIER_INFERENCE` (as
-    :func:`network_hash`, the run seed and ``data_run``). The net's keys stay in: a classifier is
-    reused only beside a reused net, so that its log records follow the net's as in a straight run."""
-    return _segment_hash(cfg, data_run, _INFERENCE, _CLASSIFIER_INFERENCE)
+    """Hash of what the classifier's weights depend on: the ``segment`` section less
+    :data:`_INFERENCE` and :data:`_NETWORK_ONLY`, and ``classifier`` less
+    :data:`_CLASSIFIER_INFERENCE` (as :func:`network_hash`, the run seed and ``data_run``). The
+    classifier trains on ground-truth crops from its own seed, so the net's keys do not enter."""
+    return _segment_hash(cfg, data_run, _INFERENCE + _NETWORK_ONLY, _CLASSIFIER_INFERENCE)
 
 
 def _segment_hash(cfg: PipelineConfig, data_run: Optional[str], drop: tuple[str, ...],
@@ -351,11 +354,13 @@ def _copy_training(prev: Path, stage_dir: Path, sub: str, events: set) -> int:
     return len(lines)
 
 
-def reusable_classifier(ctx: StageContext, prev: Optional[Path]) -> Optional[Path]:
-    """``prev`` (the :func:`reusable_network` folder, None: no reuse) when its classifier also
-    finished under this run's :func:`classifier_hash`; else None."""
-    if prev is None:
+def reusable_classifier(ctx: StageContext) -> Optional[Path]:
+    """``<run>/segment.prev`` when its classifier finished under this run's
+    :func:`classifier_hash` and this is a fresh (stale, not forced, not resumed) run; else None
+    (whether or not the net is reused: :func:`reusable_network`)."""
+    if ctx.forced or ctx.resume:
         return None
+    prev = prev_dir(ctx.stage_dir)
     record = read_marker(prev / CLASSIFIER_DIR / CLASSIFIER_RECORD)
     if record is None or record.get("hash") != classifier_hash(ctx.cfg, _data_run(ctx)):
         return None
@@ -364,7 +369,7 @@ def reusable_classifier(ctx: StageContext, prev: Optional[Path]) -> Optional[Pat
 
 def reuse_classifier(ctx: StageContext, prev: Path) -> None:
     """Copy the finished classifier's training state and its log records from ``prev`` (rank 0;
-    every rank waits), after :func:`reuse_network` so the log keeps the net's records first."""
+    every rank waits), after the net is trained or reused, so the log keeps the net's records first."""
     if ctx.is_main:
         n = _copy_training(prev, ctx.stage_dir, CLASSIFIER_DIR, _CLASSIFIER_EVENTS)
         ctx.log("reuse_classifier", source=str(prev), records=n)
@@ -437,9 +442,7 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
 
     prev = reusable_network(ctx)
     reused_val = reuse_network(ctx, prev) if prev is not None else None
-    prev_clf = reusable_classifier(ctx, prev) if clf_data is not None else None
-    if prev_clf is not None:
-        reuse_classifier(ctx, prev_clf)
+    prev_clf = reusable_classifier(ctx) if clf_data is not None else None
 
     def report(t: Trained) -> tuple[dict, dict]:
         # the mask AP needs the classifier, which trains next (on every rank): reported below
@@ -459,7 +462,8 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
         build=lambda: SegmentationNet(net_cfg), train_set=train_ds, losses=terms, val=val,
         report=report, collate=None,
         checkpoints=[Checkpoint("model.pt", SEGMENTATION_KIND, net_cfg, extra)]), progress=progress)
-    # a reused classifier's last.pt is at its final step too
+    if prev_clf is not None:  # its last.pt is at its final step: the loop trains nothing
+        reuse_classifier(ctx, prev_clf)
     clf_ctx = replace(ctx, resume=True) if prev_clf is not None else ctx
     clf = train_classifier(clf_ctx, clf_data, progress=progress) if clf_data is not None else None
     if not ctx.is_main:
