@@ -41,8 +41,8 @@ import contextlib
 import fcntl
 import json
 import os
-import socket
 import shutil
+import socket
 import sys
 import time
 import uuid
@@ -534,11 +534,11 @@ def _run_one(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, 
             if echo:
                 echo(f"[{s}] done (inputs unchanged), skipped")
             return False
-        return _run_unlocked(s, cfg, run_dir, registry, force, hashes, threads, rank, main, device, echo,
+        return _run_held(s, cfg, run_dir, registry, force, hashes, threads, rank, main, device, echo,
                              status, tensorboard)
 
 
-def _run_unlocked(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, StageFn], force: set[str],
+def _run_held(s: str, cfg: PipelineConfig, run_dir: Path, registry: Mapping[str, StageFn], force: set[str],
                   hashes: dict[str, dict[str, str]], threads: int, rank: int, main: bool, device: torch.device,
                   echo: Optional[Callable[[str], None]], status: dict[str, str], tensorboard: bool = False) -> bool:
     """The body of :func:`_run_one` for a stage that runs, under its lock."""
