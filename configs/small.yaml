@@ -9,13 +9,14 @@ data:
   seed: 0
   frames: {train: 400, val: 300}   # val: >= 300 frames, so a 2-point difference is not noise
   frames_per_shard: 50
-  categories:   # procedural meshes; val renders the held-out instances (a quarter of each category)
-    - {name: bottle, symmetry: y, models: 12}
-    - {name: bowl, symmetry: y, models: 12}
-    - {name: camera, models: 12}
-    - {name: can, symmetry: y, models: 12}
-    - {name: laptop, models: 12}
-    - {name: mug, models: 12}
+  # procedural meshes, 200 a category (12 before: docs/status.md); val renders the held-out quarter
+  categories:
+    - {name: bottle, symmetry: y, models: 200}
+    - {name: bowl, symmetry: y, models: 200}
+    - {name: camera, models: 200}
+    - {name: can, symmetry: y, models: 200}
+    - {name: laptop, models: 200}
+    - {name: mug, models: 200}
   scene:
     objects: [2, 5]
     distractors: [0, 2]
