@@ -80,7 +80,7 @@ def score_masks(gt_frames: Sequence[Any], det_frames: Sequence[Any], names: list
     Returns the mask AP dict with ``files`` (the two names) and ``errors``
     (:func:`drpose.eval.mask_errors.mask_errors` of the same files: where the misses went) added.
     """
-    from drpose.eval.coco import coco_ground_truth, coco_results, mask_ap, write_coco
+    from drpose.eval.coco import coco_ground_truth, coco_results, load_coco, mask_ap, write_coco
     from drpose.eval.mask_errors import mask_errors
 
     out = Path(out)
@@ -88,5 +88,6 @@ def score_masks(gt_frames: Sequence[Any], det_frames: Sequence[Any], names: list
     gt_path, det_path = out / f"{prefix}gt_instances.json", out / f"{prefix}detections.json"
     write_coco(gt_path, coco_ground_truth(gt_frames, names))
     write_coco(det_path, coco_results(det_frames))
-    return {**mask_ap(gt_path, det_path, names=names), "files": [gt_path.name, det_path.name],
-            "errors": mask_errors(gt_path, det_path)}
+    gt, results = load_coco(gt_path), load_coco(det_path)  # read once, scored twice
+    return {**mask_ap(gt, results, names=names), "files": [gt_path.name, det_path.name],
+            "errors": mask_errors(gt, results)}

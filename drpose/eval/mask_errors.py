@@ -141,7 +141,8 @@ def mask_errors(gt: Mapping | str | Path, results: list | str | Path, *, t: floa
     for image_id in sizes:
         G, Dt = gts_by.get(image_id, []), dets_by.get(image_id, [])
         g_rle = [_rle(a["segmentation"], sizes[image_id], f"{gt_src}: annotation {a['id']}") for a in G]
-        d_rle = [_rle(d["segmentation"], sizes[image_id], res_src) for d in Dt]
+        d_rle = [{"size": d["segmentation"]["size"], "counts": d["segmentation"]["counts"].encode("ascii")}
+                 for d in Dt]  # already checked and compressed by _check_results
         g_area = np.array([float(mask_util.area(r)) for r in g_rle], dtype=np.float64)
         d_area = np.array([float(mask_util.area(r)) for r in d_rle], dtype=np.float64)
         if G and Dt:

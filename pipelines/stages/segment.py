@@ -318,13 +318,7 @@ def reusable_network(ctx: StageContext) -> Optional[Path]:
     """``<run>/segment.prev`` when its segmentation net finished under the same
     :func:`network_hash` and this is a fresh (stale, not forced, not resumed) run; else None.
     Every rank decides alike: it reads only ``segment.prev`` and the data marker."""
-    if ctx.forced or ctx.resume:
-        return None
-    prev = prev_dir(ctx.stage_dir)
-    record = read_marker(prev / NETWORK_RECORD)
-    if record is None or record.get("hash") != network_hash(ctx.cfg, _data_run(ctx)):
-        return None
-    return prev if (prev / "last.pt").is_file() else None
+    return _reusable(ctx, "", NETWORK_RECORD, network_hash)
 
 
 def reuse_network(ctx: StageContext, prev: Path) -> Optional[dict]:
@@ -358,13 +352,19 @@ def reusable_classifier(ctx: StageContext) -> Optional[Path]:
     """``<run>/segment.prev`` when its classifier finished under this run's
     :func:`classifier_hash` and this is a fresh (stale, not forced, not resumed) run; else None
     (whether or not the net is reused: :func:`reusable_network`)."""
+    return _reusable(ctx, CLASSIFIER_DIR, CLASSIFIER_RECORD, classifier_hash)
+
+
+def _reusable(ctx: StageContext, sub: str, record_name: str, hash_fn) -> Optional[Path]:
+    """``segment.prev`` when this is a fresh (not forced, not resumed) run and ``prev/sub`` holds
+    a finished training (``last.pt``) whose ``record_name`` has this run's ``hash_fn``; else None."""
     if ctx.forced or ctx.resume:
         return None
     prev = prev_dir(ctx.stage_dir)
-    record = read_marker(prev / CLASSIFIER_DIR / CLASSIFIER_RECORD)
-    if record is None or record.get("hash") != classifier_hash(ctx.cfg, _data_run(ctx)):
+    record = read_marker(prev / sub / record_name)
+    if record is None or record.get("hash") != hash_fn(ctx.cfg, _data_run(ctx)):
         return None
-    return prev if (prev / CLASSIFIER_DIR / "last.pt").is_file() else None
+    return prev if (prev / sub / "last.pt").is_file() else None
 
 
 def reuse_classifier(ctx: StageContext, prev: Path) -> None:
