@@ -36,6 +36,7 @@ segment:
   train: {steps: 40, batch_size: 4, checkpoint_every: 20, log_every: 10, num_workers: 0}
   val_max: 8
   distractors: other   # as small.yaml: distractors are proposed, the classifier's background class rejects them
+  cache_mb: 256        # decoded frames shared by the net's and the classifier's training (24 frames: 44 MiB)
   classifier:   # the instance classifier, tiny: 32x32 crops, two 8/16-wide stages
     model: {preset: small, overrides: {stem_width: 8, widths: [8, 16], depths: [1, 1], dropout: 0.0}}
     crop_size: 32

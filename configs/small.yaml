@@ -40,6 +40,8 @@ segment:
   val_max: 60
   # objects of no run category are a class of their own that the classifier rejects (docs/status.md)
   distractors: other
+  # decoded frames in memory for the net and the classifier: the 400 training frames take 703 MiB
+  cache_mb: 1024
   # the instance classifier on 64x64 full-resolution crops (docs/networks.md, "Instance classifier");
   # 800 steps of 64 are 42 epochs of the training instances, 9-12 min with the mask head (docs/status.md)
   classifier:

@@ -259,9 +259,14 @@ class SegmentStage(_TrainStage):
     # their own that the net proposes and the classifier's background class rejects at full
     # resolution (docs/networks.md, "Other objects"; needs classifier.background when enabled)
     distractors: Literal["background", "other"] = "background"
+    # MiB of decoded frames the net's and the classifier's training keep in memory (a 640x480
+    # frame is 1.8 MiB; docs/pipeline.md, "Frame cache"): changes no value
+    cache_mb: int = Field(0, ge=0)
     classifier: SegmentClassifier = Field(default_factory=SegmentClassifier)
 
-    LATER: ClassVar[dict[str, Any]] = {"distractors": "background"}  # added 2026-12-18 (hash_record)
+    OPERATIONAL: ClassVar[tuple[str, ...]] = ("cache_mb",)
+    # options added on 2026-12-18 (hash_record): distractors, then cache_mb
+    LATER: ClassVar[dict[str, Any]] = {"distractors": "background", "cache_mb": 0}
 
     @model_validator(mode="after")
     def _other_needs_a_background_class(self) -> "SegmentStage":

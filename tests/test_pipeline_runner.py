@@ -122,12 +122,12 @@ def test_upstream_change_makes_downstream_stale(tmp_path):
 
 
 def test_operational_edits_leave_stages_done(tmp_path):
-    """log_every / checkpoint_every / num_workers / segment.classifier.cache_mb change no weight:
-    the result hash keeps the stages done; val_every does change one (best.pt)."""
+    """log_every / checkpoint_every / num_workers / segment.cache_mb / segment.classifier.cache_mb
+    change no weight: the result hash keeps the stages done; val_every does change one (best.pt)."""
     cfg, rec = config(), Recorder()
     run_stages(cfg, tmp_path, STAGES, registry=rec.registry())
     ops = config(prior={"train": {"log_every": 7, "checkpoint_every": 3, "num_workers": 0}},
-                 registration={"train": {"log_every": 9}}, segment={"classifier": {"cache_mb": 64}})
+                 registration={"train": {"log_every": 9}}, segment={"cache_mb": 512, "classifier": {"cache_mb": 64}})
     assert stage_hashes(ops) != stage_hashes(cfg)  # the input hash still records them
     assert stage_hashes(ops, result=True) == stage_hashes(cfg, result=True)
     assert stage_status(tmp_path, ops) == {s: "done" for s in STAGES}
@@ -149,6 +149,8 @@ def test_an_option_added_later_leaves_old_runs_done_at_its_earlier_value():
     other = config(segment={"distractors": "other", "classifier": {"background": True}})
     assert hash_record(other.segment)["distractors"] == "other"
     assert stage_hashes(other)["segment"] != stage_hashes(config(segment={"classifier": {"background": True}}))["segment"]
+    # segment.cache_mb too (at 0)
+    assert "cache_mb" not in hash_record(cfg.segment) and hash_record(config(segment={"cache_mb": 8}).segment)["cache_mb"] == 8
 
 
 def test_markers_without_result_hash_match_on_the_input_hash_only(tmp_path):

@@ -265,3 +265,15 @@ def test_segment_rerun_reuses_the_net_when_only_the_classifier_changed(tmp_path)
     renoise = load_pipeline_config(write_config(tmp_path / "e" / "tiny.yaml", cfg))
     run_stages(renoise, run, ["segment"], registry=reg)
     assert "reuse_classifier" not in _log_events(run)
+
+
+def test_the_frame_cache_enters_neither_network_hash(tmp_path):
+    """segment.cache_mb changes no sample (tests/test_data_frame_cache.py), so neither the net's
+    nor the classifier's reuse hash sees it."""
+    cfg = tiny_config(NOCS_CATS, steps=4)
+    a = load_pipeline_config(write_config(tmp_path / "a" / "tiny.yaml", cfg))
+    cfg["segment"]["cache_mb"] = 256
+    b = load_pipeline_config(write_config(tmp_path / "b" / "tiny.yaml", cfg))
+    assert b.segment.cache_mb == 256
+    assert segment_stage.network_hash(a, "r") == segment_stage.network_hash(b, "r")
+    assert segment_stage.classifier_hash(a, "r") == segment_stage.classifier_hash(b, "r")

@@ -38,9 +38,10 @@ from torch.utils.data import Dataset
 from drpose.models.segmentation.classifier import boxes_from_extents, instance_crops
 from drpose.models.segmentation.plane import frame_plane, plane_height
 
+from .frame_cache import FrameCache
 from .noise import DepthNoise, add_depth_noise
 from .segmentation import ColorJitter, checked_augmentation, jitter_color
-from .shards import (ShardFormatError, ShardInfo, _LazyShards, _read, category_labels, check_run_categories,
+from .shards import (ShardFormatError, ShardInfo, _LazyShards, category_labels, check_run_categories,
                      checked_categories, read_dataset)
 
 __all__ = ["InstanceCropDataset", "coarsen_mask", "ellipse_mask", "background_count"]
@@ -127,6 +128,10 @@ class InstanceCropDataset(Dataset):
         mask_targets: also yield ``mask``, the instance's exact mask in the crop (before the
             mask coarsening; all 0 for background samples), the target of the classifier's
             mask head.
+        frame_cache: decoded whole frames kept in memory
+            (:class:`~drpose.data.frame_cache.FrameCache`, may be shared with other datasets):
+            the table blobs and the windows beyond ``cache_mb`` cut from them instead of
+            decoding the shard again; None: none kept. The samples are the same either way.
 
     Sample: crop (Cin, S, S) float32 (channels as :func:`instance_crops`), label () int64 0-based
     (and mask (S, S) float32 0/1 with ``mask_targets``).
@@ -157,6 +162,7 @@ class InstanceCropDataset(Dataset):
         blob_share: float = 0.5,
         blob_size: tuple[float, float] = (24.0, 160.0),
         mask_targets: bool = False,
+        frame_cache: FrameCache | None = None,
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -242,6 +248,7 @@ class InstanceCropDataset(Dataset):
         self._cache: dict[int, _Window] = {}
         self._cached_bytes = 0
         self._planes: dict[tuple[int, int], tuple[Tensor, bool]] = {}  # (shard, frame) -> frame_plane
+        self.frame_cache = FrameCache() if frame_cache is None else frame_cache
 
     # -- bookkeeping
     def __len__(self) -> int:
@@ -305,7 +312,7 @@ class InstanceCropDataset(Dataset):
             return hit
         si, fr, k = (int(self._index[c][i]) for c in ("shard", "frame", "k"))
         info, f = self.shards[si], self._files.get(si)
-        inst = _read(f, info.path, "mask", fr, fr) == k  # (H, W)
+        inst = self.frame_cache.read(f, info.path, "mask", fr) == k  # (H, W)
         H, W = inst.shape
         rows, cols = np.flatnonzero(inst.any(1)), np.flatnonzero(inst.any(0))
         if rows.size == 0:
@@ -323,19 +330,19 @@ class InstanceCropDataset(Dataset):
             y1, x1 = y0 + side, x0 + side
         ya, yb = max(min(y0, int(rows[0])), 0), min(max(y1, int(rows[-1]) + 1), H)
         xa, xb = max(min(x0, int(cols[0])), 0), min(max(x1, int(cols[-1]) + 1), W)
-        sel = (fr, slice(ya, yb), slice(xa, xb))
+        sel = (slice(ya, yb), slice(xa, xb))
         plane = (torch.zeros(3, dtype=torch.float64), False)
         if self.use_height and (si, fr) not in self._planes:
-            depth = _read(f, info.path, "depth", fr, fr)
+            depth = self.frame_cache.read(f, info.path, "depth", fr)
             metres = depth.astype(np.float32) * np.float32(info.depth_unit)
             self._planes[(si, fr)] = frame_plane(torch.from_numpy(metres))
             depth = depth[ya:yb, xa:xb].copy()
         else:
-            depth = _read(f, info.path, "depth", sel, fr)
+            depth = self.frame_cache.read(f, info.path, "depth", fr, sel)
         if self.use_height:
             plane = self._planes[(si, fr)]
         extent = (int(rows[0]) - ya, int(rows[-1]) - ya, int(cols[0]) - xa, int(cols[-1]) - xa)
-        w = _Window((ya, xa), _read(f, info.path, "color", sel, fr), depth, inst[ya:yb, xa:xb].copy(), extent,
+        w = _Window((ya, xa), self.frame_cache.read(f, info.path, "color", fr, sel), depth, inst[ya:yb, xa:xb].copy(), extent,
                     float(info.depth_unit), plane)
         if self._cached_bytes + w.nbytes <= self.cache_bytes:
             self._cache[i] = w
@@ -358,7 +365,7 @@ class InstanceCropDataset(Dataset):
         """The (Cin, S, S) crop of a table blob in frame ``self._frames[f]`` (class docstring)."""
         si, fr, objects = self._frames[f]
         info, fh = self.shards[si], self._files.get(si)
-        inst = _read(fh, info.path, "mask", fr, fr)
+        inst = self.frame_cache.read(fh, info.path, "mask", fr)
         free = ~np.isin(inst, objects)  # (H, W) no run-category object
         cand = np.flatnonzero(free)
         if cand.size == 0:
@@ -381,9 +388,9 @@ class InstanceCropDataset(Dataset):
         ext = torch.tensor([[rows[0], rows[-1], cols[0], cols[-1]]])
         y0, x0, side = boxes_from_extents(ext, self.margin)[0].tolist()
         ya, yb, xa, xb = max(y0, 0), min(y0 + side, H), max(x0, 0), min(x0 + side, W)
-        sel = (fr, slice(ya, yb), slice(xa, xb))
-        color = torch.from_numpy(_read(fh, info.path, "color", sel, fr)).permute(2, 0, 1).float().div_(255.0)
-        depth = _read(fh, info.path, "depth", sel, fr).astype(np.float32) * np.float32(info.depth_unit)
+        sel = (slice(ya, yb), slice(xa, xb))
+        color = torch.from_numpy(self.frame_cache.read(fh, info.path, "color", fr, sel)).permute(2, 0, 1).float().div_(255.0)
+        depth = self.frame_cache.read(fh, info.path, "depth", fr, sel).astype(np.float32) * np.float32(info.depth_unit)
         depth_t, mask = torch.from_numpy(depth), mask[ya:yb, xa:xb]
         flip = False
         if self.augment:
@@ -393,7 +400,7 @@ class InstanceCropDataset(Dataset):
         height = None
         if self.use_height:
             if (si, fr) not in self._planes:
-                full = _read(fh, info.path, "depth", fr, fr).astype(np.float32) * np.float32(info.depth_unit)
+                full = self.frame_cache.read(fh, info.path, "depth", fr).astype(np.float32) * np.float32(info.depth_unit)
                 self._planes[(si, fr)] = frame_plane(torch.from_numpy(full))
             height = plane_height(depth_t, *self._planes[(si, fr)], origin=(ya, xa))
         crop = instance_crops(color, depth_t, torch.from_numpy(mask)[None], self.crop_size, margin=self.margin,

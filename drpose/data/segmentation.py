@@ -28,8 +28,9 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from .frame_cache import FrameCache
 from .noise import DepthNoise, add_depth_noise
-from .shards import (ShardInfo, _LazyShards, _read, category_labels, check_run_categories, checked_categories,
+from .shards import (ShardInfo, _LazyShards, category_labels, check_run_categories, checked_categories,
                      read_dataset)
 
 __all__ = [
@@ -191,6 +192,9 @@ class SegmentationDataset(Dataset):
         scale_jitter: (lo, hi) range of the log-uniform factor on ``scale`` when augmenting.
         color_jitter: :class:`ColorJitter` ranges; None: no colour jitter.
         other_objects: see ``categories`` (the segment stage's ``segment.distractors: other``).
+        frame_cache: decoded frames kept in memory (:class:`~drpose.data.frame_cache.FrameCache`,
+            may be shared with other datasets); None: every sample decodes its frame. The
+            samples are the same either way.
 
     Sample (torch tensors; (h,w) = ``size``):
         color (3,h,w) float32 in [0,1] (0 outside the frame); depth (h,w) float32 metres, 0 = no
@@ -216,6 +220,7 @@ class SegmentationDataset(Dataset):
         scale_jitter: tuple[float, float] = (0.8, 1.25),
         color_jitter: ColorJitter | None = ColorJitter(),
         other_objects: bool = False,
+        frame_cache: FrameCache | None = None,
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -281,6 +286,7 @@ class SegmentationDataset(Dataset):
         self._k, self._label = cat_["k"], cat_["label"]  # (R,) per instance row
         self.image_size: tuple[int, int] = (int(first[1]), int(first[2]))
         self._files = _LazyShards([s.path for s in self.shards])
+        self.frame_cache = FrameCache() if frame_cache is None else frame_cache
 
     # -- bookkeeping
     def __len__(self) -> int:
@@ -346,9 +352,9 @@ class SegmentationDataset(Dataset):
         si, fr = (int(v) for v in self._frames[i])
         info = self.shards[si]
         f, path = self._files.get(si), info.path
-        color = _read(f, path, "color", fr, fr)  # (H,W,3) uint8
-        depth = _read(f, path, "depth", fr, fr)  # (H,W) uint16 mm
-        mask = _read(f, path, "mask", fr, fr)  # (H,W) uint8
+        color = self.frame_cache.read(f, path, "color", fr)  # (H,W,3) uint8
+        depth = self.frame_cache.read(f, path, "depth", fr)  # (H,W) uint16 mm
+        mask = self.frame_cache.read(f, path, "mask", fr)  # (H,W) uint8
         sem_lut, inst_lut = self._luts(i)
 
         rng = np.random.default_rng([self.seed, self.epoch, i])

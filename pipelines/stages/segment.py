@@ -56,6 +56,7 @@ from torch.utils.data import default_collate
 
 from drpose.data import FrameDataset
 from drpose.data.crops import InstanceCropDataset
+from drpose.data.frame_cache import FrameCache
 from drpose.data.noise import DepthNoise
 from drpose.data.segmentation import SegmentationDataset
 from drpose.eval.coco import DetFrame, GtFrame
@@ -86,7 +87,7 @@ PREVIEW_FRAMES = 4
 CLASSIFIER_DIR = "classifier"  # the classifier's last.pt / best.pt / tb, apart from the net's
 NETWORK_RECORD = "network.json"  # {"hash": network_hash, "val": the net's last val}, once the net is trained
 # segment keys the segmentation net's weights do not depend on
-_NOT_NETWORK = ("classifier", "score_threshold")
+_NOT_NETWORK = ("classifier", "score_threshold", "cache_mb")  # cache_mb: memory only, no value changes
 _NETWORK_STATE = ("last.pt", "best.pt")
 # the net's log records a reuse copies (its resumes too, so its curves read as they did)
 _NETWORK_EVENTS = {("", k) for k in ("train", "val", "resume", "nonfinite")}
@@ -144,17 +145,19 @@ def _noise(cfg: PipelineConfig) -> DepthNoise:
                       holes=n.holes, hole_radius=tuple(n.hole_radius))
 
 
-def _dataset(ctx: StageContext, split: str, train: bool) -> SegmentationDataset:
+def _dataset(ctx: StageContext, split: str, train: bool, frames: FrameCache) -> SegmentationDataset:
     """Training: ``segment.crop`` crops, augmented when ``segment.augment``; validation: whole resized frames."""
     cfg, sec = ctx.cfg, ctx.cfg.segment
     cam = cfg.data.camera
     size = tuple(sec.crop) if train else (round(cam.height * sec.scale), round(cam.width * sec.scale))
     return SegmentationDataset([data_dir(ctx, split)], categories=category_names(cfg), size=size, scale=sec.scale,
                                augment=train and sec.augment, seed=cfg.seed, noise=_noise(cfg), noise_prob=sec.noise_prob,
-                               scale_jitter=tuple(sec.scale_jitter), other_objects=sec.distractors == "other")
+                               scale_jitter=tuple(sec.scale_jitter), other_objects=sec.distractors == "other",
+                               frame_cache=frames)
 
 
-def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClassifierConfig) -> InstanceCropDataset:
+def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClassifierConfig,
+                  frames: FrameCache) -> InstanceCropDataset:
     """Ground-truth instance crops of a split; augmented (box, flip, colour, mask jitter, the data
     config's depth noise with ``segment.noise_prob``) in training when ``segment.augment``; with
     the classifier's background class also distractor and table-blob crops."""
@@ -167,7 +170,7 @@ def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClass
                                noise=_noise(cfg), noise_prob=sec.noise_prob,
                                cache_mb=csec.cache_mb, background=net_cfg.background,
                                background_fraction=csec.background_fraction, blob_share=csec.blob_share,
-                               mask_targets=net_cfg.mask_head)
+                               mask_targets=net_cfg.mask_head, frame_cache=frames)
 
 
 def classifier_terms(net: nn.Module, batch: dict[str, Tensor], *, mask_weight: float = 1.0) -> dict[str, Tensor]:
@@ -240,20 +243,22 @@ class TrainedClassifier:
     weights: str  # 'best' | 'last'
 
 
-def classifier_data(ctx: StageContext) -> ClassifierData:
+def classifier_data(ctx: StageContext, frames: Optional[FrameCache] = None) -> ClassifierData:
     """The classifier's config, training crops (``segment.split``) and validation (at most
-    ``segment.classifier.val_max`` crops of ``segment.val_split``, evenly spaced)."""
+    ``segment.classifier.val_max`` crops of ``segment.val_split``, evenly spaced); ``frames``:
+    decoded frames to share (None: a cache of ``segment.cache_mb`` of its own)."""
     cfg, sec = ctx.cfg, ctx.cfg.segment
     csec = sec.classifier
     net_cfg = classifier_config(cfg)
-    train_ds = _crop_dataset(ctx, sec.split, True, net_cfg)
+    frames = FrameCache(sec.cache_mb) if frames is None else frames
+    train_ds = _crop_dataset(ctx, sec.split, True, net_cfg, frames)
     if len(train_ds) == 0:
         raise StageError(f"{ctx.stage}: no classifier training samples (split '{sec.split}' has no instance of "
                          f"{category_names(cfg)} with >= {csec.min_pixels} visible pixels; "
                          "segment.classifier.min_pixels)")
     val = None
     if sec.val_split is not None:
-        val_ds = _crop_dataset(ctx, sec.val_split, False, net_cfg)
+        val_ds = _crop_dataset(ctx, sec.val_split, False, net_cfg, frames)
         idx = evenly_spaced(len(val_ds), csec.val_max)
         terms = partial(classifier_terms, mask_weight=csec.mask_weight)
         val = Validation(val_ds, idx, csec.train.batch_size, terms, collate=default_collate) if idx else None
@@ -297,7 +302,7 @@ def classifier_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
     :data:`_INFERENCE` and :data:`_NETWORK_ONLY`, and ``classifier`` less
     :data:`_CLASSIFIER_INFERENCE` (as :func:`network_hash`, the run seed and ``data_run``). The
     classifier trains on ground-truth crops from its own seed, so the net's keys do not enter."""
-    return _segment_hash(cfg, data_run, _INFERENCE + _NETWORK_ONLY, _CLASSIFIER_INFERENCE)
+    return _segment_hash(cfg, data_run, _INFERENCE + _NETWORK_ONLY + ("cache_mb",), _CLASSIFIER_INFERENCE)
 
 
 def _segment_hash(cfg: PipelineConfig, data_run: Optional[str], drop: tuple[str, ...],
@@ -429,15 +434,16 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     names = category_names(cfg)
     net_cfg = network_config(cfg)
     spec = segmenter_spec(cfg)
-    train_ds = _dataset(ctx, sec.split, True)
+    frames = FrameCache(sec.cache_mb)  # the net's and the classifier's samples read the same frames
+    train_ds = _dataset(ctx, sec.split, True, frames)
     terms = partial(segmentation_terms, hard_pixel_fraction=sec.hard_pixel_fraction)
     val = None
     if sec.val_split is not None:
-        val_ds = _dataset(ctx, sec.val_split, False)
+        val_ds = _dataset(ctx, sec.val_split, False, frames)
         idx = evenly_spaced(len(val_ds), sec.val_max)
         val = Validation(val_ds, idx, sec.train.batch_size, terms, collate=default_collate) if idx else None
 
-    clf_data = classifier_data(ctx) if sec.classifier.enabled else None
+    clf_data = classifier_data(ctx, frames) if sec.classifier.enabled else None
     seg: dict[str, Any] = {}
 
     prev = reusable_network(ctx)
