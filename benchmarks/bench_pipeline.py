@@ -67,7 +67,7 @@ def _json(path: Path) -> Optional[dict]:
 
 
 def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optional[float], dry_run: bool,
-               workers: int, run: bool = True) -> dict[str, Any]:
+               workers: int, run: bool = True, parallel: int = 1) -> dict[str, Any]:
     """Run (or resume) one config and collect its figures; ``run=False`` only collects them."""
     cfg_path = ROOT / "configs" / f"{name}.yaml"
     cfg = load_pipeline_config(cfg_path)
@@ -80,8 +80,8 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
     elif first_only:
         rc, secs, timed_out = _invoke(["data", *common, "-j", str(workers)], deadline)
     else:
-        rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers)], deadline)
-    out: dict[str, Any] = {"config": name, "run_dir": str(run_dir), "exit_code": rc, "wall_s": secs,
+        rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers), "--parallel", str(parallel)], deadline)
+    out: dict[str, Any] = {"config": name, "run_dir": str(run_dir), "exit_code": rc, "wall_s": secs, "parallel": parallel,
                            "timed_out": timed_out, "status": stage_status(run_dir, cfg)}
     done = {s: read_marker(run_dir / s / "DONE.json") or {} for s in STAGES}
     # every invocation of a stage that was killed (deadline) and resumed counts
@@ -208,6 +208,10 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
                                   + (", stopped by --max-minutes" if r["timed_out"] else "") + ")")
 
     lines.append("| **total** | " + " | ".join(total(r) for r in results) + " |")
+    # stages side by side (all --parallel) end sooner than their sum; only a timed invocation knows it
+    lines.append("| wall clock of this `all` | " + " | ".join(
+        _fmt(r["wall_s"]) + (f" (`--parallel {r['parallel']}`)" if r.get("parallel", 1) > 1 else "")
+        if r.get("wall_s") and not r["timed_out"] else "n/a" for r in results) + " |")
     lines.append("| torch threads | " + " | ".join(
         "/".join(sorted({str(t) for t in r.get("stage_threads", {}).values() if t is not None})) or "n/a"
         for r in results) + " |")
@@ -267,12 +271,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-minutes", type=float, default=None, help="per config; the run resumes next time")
     ap.add_argument("--dry-run", action="store_true", help="ci fully, only the first stage of the others")
     ap.add_argument("--workers", type=int, default=2, help="rendering processes")
+    ap.add_argument("--parallel", type=int, default=1,
+                    help="all --parallel N: prior, segment, completion, deformation N at a time (docs/pipeline.md)")
     ap.add_argument("--write-readme", action="store_true")
     ap.add_argument("--note", default="", help="conditions of the measurement, printed after the machine line")
     args = ap.parse_args(argv)
 
     results = [run_config(n.strip(), args.runs_root, ablate=not args.no_ablate, max_minutes=args.max_minutes,
-                          dry_run=args.dry_run, workers=args.workers, run=not args.no_run)
+                          dry_run=args.dry_run, workers=args.workers, run=not args.no_run, parallel=args.parallel)
                for n in args.configs.split(",") if n.strip()]
     if args.write_readme and not args.dry_run:
         for r in results:

@@ -43,14 +43,9 @@ def _fail(msg: str, code: int = 2):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    """Errors caused by the inputs (config, data, checkpoints) or the disk (read-only, full,
-    permissions: any OSError): reported as one line without a traceback."""
-    from datagen.meshes import BadMeshError
-    from pipelines.runner import RunnerError
-    from pipelines.stages import StageError
-    from pipelines.training import NonFiniteLossError
+    from pipelines.runner import user_errors
 
-    return (ValueError, OSError, RunnerError, StageError, NonFiniteLossError, BadMeshError)
+    return user_errors()
 
 
 def _report(e: BaseException):
@@ -119,18 +114,31 @@ def _force_list(force: Optional[list[str]]) -> list[str]:
 
 
 def _run(stages: list[str], config: Optional[Path], run: Optional[str], force: Optional[list[str]],
-         runs_root: Path, workers: int, progress: bool, overrides: Optional[list[str]] = None) -> None:
-    """Load, start torch.distributed (torchrun), run ``stages``, report."""
+         runs_root: Path, workers: int, progress: bool, overrides: Optional[list[str]] = None,
+         parallel: int = 1) -> None:
+    """Load, start torch.distributed (torchrun), run ``stages``, report; with ``parallel`` > 1
+    the stages in processes of their own (:mod:`pipelines.parallel`)."""
     from pipelines.registry import build_registry
     from pipelines.runner import STAGES, run_stages, stage_status
     try:
         cfg, run_dir, _ = _load_run(config, run, runs_root, overrides)
     except _user_errors() as e:
         _report(e)
-    with _distributed_job(cfg.device) as main:
-        res = run_stages(cfg, run_dir, STAGES if stages == ["all"] else stages, _force_list(force),
-                         registry=build_registry(workers=workers, progress=progress),
-                         echo=typer.echo if main else None)
+    wanted = STAGES if stages == ["all"] else stages
+    if parallel > 1:
+        from pipelines.parallel import run_parallel
+
+        main = True
+        try:
+            res = run_parallel(cfg, run_dir, wanted, _force_list(force), parallel=parallel, workers=workers,
+                               echo=typer.echo)
+        except _user_errors() as e:
+            _report(e)
+    else:
+        with _distributed_job(cfg.device) as main:
+            res = run_stages(cfg, run_dir, wanted, _force_list(force),
+                             registry=build_registry(workers=workers, progress=progress),
+                             echo=typer.echo if main else None)
     if main:
         status = stage_status(run_dir, cfg)
         typer.echo(f"{run_dir}: " + ", ".join(f"{s} {res[s]}" for s in res)
@@ -167,12 +175,17 @@ _OVERRIDES = typer.Argument(None, metavar="KEY=VALUE", show_default=False,
                             "YAML value, e.g. registration.train.steps=2000 name=exp2 (docs/pipeline.md).")
 
 
+_PARALLEL = typer.Option(1, "--parallel", min=1,
+                         help="Run prior, segment, completion and deformation up to N at a time, each in a "
+                         "process of its own with 1/N of the threads (docs/pipeline.md, 'Stages in parallel').")
+
+
 @app.command("all")
 def all_stages(overrides: Optional[list[str]] = _OVERRIDES, config: Optional[Path] = _CONFIG,
                run: Optional[str] = _RUN, force: Optional[list[str]] = _FORCE, runs_root: Path = _ROOT,
-               workers: int = _WORKERS, progress: bool = _PROGRESS) -> None:
+               workers: int = _WORKERS, progress: bool = _PROGRESS, parallel: int = _PARALLEL) -> None:
     """Run every stage (data -> prior, segment, completion -> deformation -> registration -> evaluate); done ones are skipped."""
-    _run(["all"], config, run, force, runs_root, workers, progress, overrides)
+    _run(["all"], config, run, force, runs_root, workers, progress, overrides, parallel)
 
 
 @app.command("data")

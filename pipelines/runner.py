@@ -77,6 +77,7 @@ __all__ = [
     "write_run_config",
     "read_marker",
     "stage_lock",
+    "user_errors",
 ]
 
 STAGES = ["data", "prior", "segment", "completion", "deformation", "registration", "evaluate"]
@@ -105,6 +106,16 @@ _BOOKKEEPING = {STARTED, LOG}
 
 class RunnerError(RuntimeError):
     """A stage cannot run (unknown stage, missing dependency, no registered body)."""
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Errors caused by the inputs (config, data, checkpoints) or the disk (read-only, full,
+    permissions: any OSError): the command line reports them as one line without a traceback."""
+    from datagen.meshes import BadMeshError
+    from pipelines.stages import StageError
+    from pipelines.training import NonFiniteLossError
+
+    return (ValueError, OSError, RunnerError, StageError, NonFiniteLossError, BadMeshError)
 
 
 @contextlib.contextmanager

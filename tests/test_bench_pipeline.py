@@ -86,3 +86,14 @@ def test_run_config_without_running_collects_the_run_as_it_is(tmp_path, monkeypa
     r = bp.run_config("ci", tmp_path, ablate=True, max_minutes=None, dry_run=False, workers=1, run=False)
     assert r["exit_code"] == 0 and r["metrics"]["legacy"]["10deg5cm"] == 56.0
     assert set(r["status"].values()) <= {"missing", "partial", "done", "stale"}
+
+
+def test_run_config_passes_parallel_and_render_shows_the_wall_clock(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(bp, "_invoke", lambda args, deadline: (calls.append(args), (0, 3600.0, False))[1])
+    r = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, parallel=2)
+    assert calls[0][0] == "all" and calls[0][-2:] == ["--parallel", "2"] and r["parallel"] == 2
+    text = bp.render([r])
+    assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in text
+    collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
+    assert "| wall clock of this `all` | n/a |" in bp.render([collected])

@@ -1,0 +1,201 @@
+"""``drpose-pipeline all --parallel N``: independent stages in processes of their own
+(docs/pipeline.md, "Stages in parallel").
+
+On a few CPU cores one training process with all of them uses them poorly (two threads run a
+step well under twice as fast as one), and `segment` depends on `data` alone. So the stages
+between `data` and `registration` (:data:`LANE_STAGES`) run up to N at a time, each with
+1/N of the run's threads; the others (`data`, `registration`, `evaluate`) run alone with all of
+them. A stage starts once the stages it depends on have finished, those on the way to
+`registration` first (the longest chain), each in a child process (``spawn``) that runs
+:func:`pipelines.runner.run_stages` for that stage, so its markers, lock, resume and hashes
+are those of a sequential run. Its console output goes to ``<run>/logs/<stage>.txt``; the
+parent prints when each starts and ends, and every minute what the running ones are at.
+
+Each stage's thread count is a fixed function of the stage and N, not of timing, so a run
+gives the same numbers whichever stage finishes first (a thread count changes a training's
+floats in the last bits; each marker records its ``threads``).
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Optional
+
+from pipelines.config import PipelineConfig, resolve_threads
+from pipelines.runner import (STAGES, RunnerError, _check_stage, _dist, stage_dependencies, upstream_of,
+                              write_run_config)
+
+__all__ = ["LANE_STAGES", "LOG_DIR", "stage_threads", "launch_order", "run_parallel"]
+
+LANE_STAGES = ("prior", "segment", "completion", "deformation")
+LOG_DIR = "logs"  # <run>/logs/<stage>.txt: a child's console output
+
+
+def stage_threads(stage: str, total: int, parallel: int) -> int:
+    """Threads of ``stage`` when ``total`` threads are shared by ``parallel`` lanes."""
+    return max(1, total // parallel) if stage in LANE_STAGES and parallel > 1 else total
+
+
+def launch_order(ready: Iterable[str], cfg: PipelineConfig) -> list[str]:
+    """``ready`` stages in the order they get a free lane: those `registration` depends on
+    first (the longest chain of the run), then in pipeline order."""
+    chain = set(upstream_of("registration", cfg))
+    return sorted(ready, key=lambda s: (s not in chain, STAGES.index(s)))
+
+
+def _die_with_parent() -> None:
+    """Linux: SIGTERM this process when its parent ends (a killed ``all`` leaves no stage
+    running on its own); elsewhere nothing."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _child(stage: str, cfg: PipelineConfig, run_dir: str, force: bool, threads: int, workers: int,
+           log_path: str, registry_factory: Optional[Callable[..., Mapping]], results) -> None:
+    """Body of a stage's process: console to ``log_path``, run the stage, report its result."""
+    _die_with_parent()
+    log = open(log_path, "a", buffering=1)
+    os.dup2(log.fileno(), 1)
+    os.dup2(log.fileno(), 2)
+    sys.stdout = sys.stderr = log
+    from drpose.utils.errors import error_message
+    from pipelines.registry import build_registry
+    from pipelines.runner import run_stages, user_errors
+
+    registry = (registry_factory or build_registry)(workers=workers, progress=False)
+    try:
+        res = run_stages(cfg.model_copy(update={"threads": threads}), run_dir, [stage], [stage] if force else [],
+                         registry=registry, echo=print)
+    except user_errors() as e:
+        print(f"error: {error_message(e)}", flush=True)
+        results.put((stage, "failed", error_message(e)))
+        sys.exit(2)
+    except BaseException as e:
+        results.put((stage, "failed", f"{type(e).__name__}: {e}"))
+        raise
+    results.put((stage, res[stage], ""))
+
+
+def _progress(run_dir: Path, stage: str, cfg: PipelineConfig) -> str:
+    """What a running stage is at, from the last line of its log.jsonl."""
+    try:
+        with open(run_dir / stage / "log.jsonl", "rb") as f:
+            f.seek(max(0, os.fstat(f.fileno()).st_size - 4096))
+            last = json.loads(f.read().splitlines()[-1])
+    except (OSError, ValueError, IndexError):
+        return "starting"
+    event, step = last.get("event", "?"), last.get("step")
+    train = getattr(getattr(cfg, stage, None), "train", None)
+    if step is None:
+        return event
+    return f"{event} step {step}" + (f"/{train.steps}" if train is not None and event == "train" else "")
+
+
+def run_parallel(cfg: PipelineConfig, run_dir: str | Path, stages: Iterable[str], force: Iterable[str] = (), *,
+                 parallel: int = 2, workers: int = 1, echo: Callable[[str], None] = print,
+                 registry_factory: Optional[Callable[..., Mapping]] = None, poll_s: float = 0.5,
+                 report_s: float = 60.0) -> dict[str, str]:
+    """Run ``stages`` as :func:`~pipelines.runner.run_stages` does, :data:`LANE_STAGES` up to
+    ``parallel`` at a time (module docstring); returns stage -> 'ran' | 'skipped'.
+
+    ``registry_factory(workers=, progress=)`` builds the stage bodies in each child (default
+    :func:`pipelines.registry.build_registry`; it must be importable by name, as ``spawn``
+    pickles it). A stage that fails stops new starts; the running ones finish, then a
+    RunnerError names the failed stage and its console log.
+    """
+    if parallel < 1:
+        raise RunnerError(f"--parallel must be >= 1, got {parallel}")
+    if _dist()[1] or int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise RunnerError("--parallel starts processes of its own: run it without torchrun")
+    run_dir = Path(run_dir)
+    wanted = set(stages)
+    for s in wanted | set(force):
+        _check_stage(s)
+    force = set(force)
+    if not force <= wanted:
+        raise RunnerError(f"--force {sorted(force - wanted)}: not among the stages being run {sorted(wanted)}")
+    order = [s for s in STAGES if s in wanted]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_run_config(cfg, run_dir)
+    logs = run_dir / LOG_DIR
+    logs.mkdir(exist_ok=True)
+    total = resolve_threads(cfg.threads)
+    ctx = mp.get_context("spawn")
+    results = ctx.SimpleQueue()
+    running: dict[str, tuple] = {}  # stage -> (process, start time, log path)
+    finished: dict[str, str] = {}
+    failed: dict[str, str] = {}
+    last_report = time.monotonic()
+
+    def ready() -> list[str]:
+        return [s for s in order if s not in finished and s not in running and s not in failed
+                and all(d in finished for d in stage_dependencies(s, cfg) if d in wanted)]
+
+    def launch(s: str) -> None:
+        t = stage_threads(s, total, parallel)
+        log = logs / f"{s}.txt"
+        p = ctx.Process(target=_child, name=f"drpose-{s}",
+                        args=(s, cfg, str(run_dir), s in force, t, workers, str(log), registry_factory, results))
+        p.start()
+        running[s] = (p, time.monotonic(), log)
+        echo(f"[{s}] started: {t} thread{'s' if t > 1 else ''}, console in {log}")
+
+    def reap() -> None:
+        while not results.empty():
+            s, res, why = results.get()
+            (failed if res == "failed" else finished)[s] = why if res == "failed" else res
+        for s, (p, t0, log) in list(running.items()):
+            if p.is_alive():
+                continue
+            p.join()
+            while not results.empty():  # what it put just before it ended
+                r, res, why = results.get()
+                (failed if res == "failed" else finished)[r] = why if res == "failed" else res
+            if s not in finished and s not in failed:
+                failed[s] = f"its process ended with exit code {p.exitcode}"
+            del running[s]
+            if s in finished:
+                echo(f"[{s}] done (inputs unchanged), skipped" if finished[s] == "skipped"
+                     else f"[{s}] ran in {(time.monotonic() - t0) / 60:.1f} min")
+            else:
+                echo(f"[{s}] failed: {failed[s]} (console: {log})")
+
+    try:
+        while True:
+            reap()
+            if not failed:
+                for s in launch_order(ready(), cfg):
+                    solo = s not in LANE_STAGES or parallel == 1
+                    busy_solo = any(r not in LANE_STAGES for r in running)
+                    if busy_solo or (solo and running) or len(running) >= parallel:
+                        break
+                    launch(s)
+            if not running and (failed or len(finished) == len(order)):
+                break
+            if not running and not ready():
+                raise RunnerError(f"stages {[s for s in order if s not in finished]} cannot start (no dependency "
+                                  "left to wait for): a scheduling fault, please report it")
+            if time.monotonic() - last_report >= report_s and running:
+                echo("[parallel] " + "; ".join(f"{s}: {_progress(run_dir, s, cfg)}" for s in running))
+                last_report = time.monotonic()
+            time.sleep(poll_s)
+    except BaseException:
+        for p, _, _ in running.values():
+            p.terminate()  # each resumes from its last checkpoint on the next run
+        for p, _, _ in running.values():
+            p.join()
+        raise
+    if failed:
+        s, why = next(iter(failed.items()))
+        tail = "".join((logs / f"{s}.txt").read_text(errors="replace").splitlines(keepends=True)[-5:])
+        raise RunnerError(f"stage '{s}' failed: {why}; console: {logs / f'{s}.txt'}; its last lines:\n{tail}")
+    return {s: finished[s] for s in order if s in finished}
