@@ -1,11 +1,10 @@
 """``drpose-pipeline all --parallel N``: independent stages in processes of their own
 (docs/pipeline.md, "Stages in parallel").
 
-On a few CPU cores one training process with all of them uses them poorly (two threads run a
-step well under twice as fast as one), and `segment` depends on `data` alone. So the stages
-between `data` and `registration` (:data:`LANE_STAGES`) run up to N at a time, each with
-1/N of the run's threads; the others (`data`, `registration`, `evaluate`) run alone with all of
-them. A stage starts once the stages it depends on have finished, those on the way to
+On a few CPU cores some training stages use a second thread poorly (their step is well under
+twice as fast with two), and `segment` depends on `data` alone. So :data:`LANE_STAGES`
+(`segment`, `completion`, `deformation`) run up to N at a time, each with 1/N of the run's
+threads; the others (`data`, `prior`, `registration`, `evaluate`) run alone with all of them. A stage starts once the stages it depends on have finished, those on the way to
 `registration` first (the longest chain), each in a child process (``spawn``) that runs
 :func:`pipelines.runner.run_stages` for that stage, so its markers, lock, resume and hashes
 are those of a sequential run. Its console output goes to ``<run>/logs/<stage>.txt``; the
@@ -27,12 +26,14 @@ from pathlib import Path
 from typing import Callable, Iterable, Mapping, Optional
 
 from pipelines.config import PipelineConfig, resolve_threads
-from pipelines.runner import (STAGES, RunnerError, _check_stage, _dist, stage_dependencies, upstream_of,
-                              write_run_config)
+from pipelines.runner import (STAGES, RunnerError, _check_stage, _dist, stage_dependencies, stage_status,
+                              upstream_of, write_run_config)
 
 __all__ = ["LANE_STAGES", "LOG_DIR", "stage_threads", "launch_order", "run_parallel"]
 
-LANE_STAGES = ("prior", "segment", "completion", "deformation")
+# the stages that gain little from a second thread (configs/small.yaml on 2 cores: segment 33.3 ->
+# 26.3 min, completion 24.3 -> 22.8); the prior nearly halves its step, so it runs alone
+LANE_STAGES = ("segment", "completion", "deformation")
 LOG_DIR = "logs"  # <run>/logs/<stage>.txt: a child's console output
 
 
@@ -59,14 +60,20 @@ def _die_with_parent() -> None:
         pass
 
 
+_RAN, _SKIPPED, _USER_ERROR = 0, 3, 2  # a child's exit codes (any other: it crashed, traceback in its log)
+
+
 def _child(stage: str, cfg: PipelineConfig, run_dir: str, force: bool, threads: int, workers: int,
-           log_path: str, registry_factory: Optional[Callable[..., Mapping]], results) -> None:
-    """Body of a stage's process: console to ``log_path``, run the stage, report its result."""
+           log_path: str, registry_factory: Optional[Callable[..., Mapping]]) -> None:
+    """Body of a stage's process: console to ``log_path``, run the stage, exit with its result
+    (:data:`_RAN`, :data:`_SKIPPED`, or :data:`_USER_ERROR` after an ``error:`` line)."""
     _die_with_parent()
     log = open(log_path, "a", buffering=1)
     os.dup2(log.fileno(), 1)
     os.dup2(log.fileno(), 2)
     sys.stdout = sys.stderr = log
+    print(f"--- {time.strftime('%Y-%m-%dT%H:%M:%S%z')} pid {os.getpid()}: stage {stage}, {threads} "
+          f"thread{'s' if threads > 1 else ''}{', forced' if force else ''} (all --parallel)")
     from drpose.utils.errors import error_message
     from pipelines.registry import build_registry
     from pipelines.runner import run_stages, user_errors
@@ -77,12 +84,18 @@ def _child(stage: str, cfg: PipelineConfig, run_dir: str, force: bool, threads: 
                          registry=registry, echo=print)
     except user_errors() as e:
         print(f"error: {error_message(e)}", flush=True)
-        results.put((stage, "failed", error_message(e)))
-        sys.exit(2)
-    except BaseException as e:
-        results.put((stage, "failed", f"{type(e).__name__}: {e}"))
-        raise
-    results.put((stage, res[stage], ""))
+        sys.exit(_USER_ERROR)
+    sys.exit(_RAN if res[stage] == "ran" else _SKIPPED)
+
+
+def _why(log: Path, code: int) -> str:
+    """A failed child's reason: its last ``error:`` line, else its exit code."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        lines = []
+    errors = [x[len("error: "):] for x in lines if x.startswith("error: ")]
+    return errors[-1] if code == _USER_ERROR and errors else f"its process ended with exit code {code}"
 
 
 def _progress(run_dir: Path, stage: str, cfg: PipelineConfig) -> str:
@@ -130,7 +143,6 @@ def run_parallel(cfg: PipelineConfig, run_dir: str | Path, stages: Iterable[str]
     logs.mkdir(exist_ok=True)
     total = resolve_threads(cfg.threads)
     ctx = mp.get_context("spawn")
-    results = ctx.SimpleQueue()
     running: dict[str, tuple] = {}  # stage -> (process, start time, log path)
     finished: dict[str, str] = {}
     failed: dict[str, str] = {}
@@ -141,32 +153,30 @@ def run_parallel(cfg: PipelineConfig, run_dir: str | Path, stages: Iterable[str]
                 and all(d in finished for d in stage_dependencies(s, cfg) if d in wanted)]
 
     def launch(s: str) -> None:
+        if s not in force and stage_status(run_dir, cfg)[s] == "done":  # no process to skip it
+            finished[s] = "skipped"
+            echo(f"[{s}] done (inputs unchanged), skipped")
+            return
         t = stage_threads(s, total, parallel)
         log = logs / f"{s}.txt"
         p = ctx.Process(target=_child, name=f"drpose-{s}",
-                        args=(s, cfg, str(run_dir), s in force, t, workers, str(log), registry_factory, results))
+                        args=(s, cfg, str(run_dir), s in force, t, workers, str(log), registry_factory))
         p.start()
         running[s] = (p, time.monotonic(), log)
         echo(f"[{s}] started: {t} thread{'s' if t > 1 else ''}, console in {log}")
 
     def reap() -> None:
-        while not results.empty():
-            s, res, why = results.get()
-            (failed if res == "failed" else finished)[s] = why if res == "failed" else res
         for s, (p, t0, log) in list(running.items()):
             if p.is_alive():
                 continue
             p.join()
-            while not results.empty():  # what it put just before it ended
-                r, res, why = results.get()
-                (failed if res == "failed" else finished)[r] = why if res == "failed" else res
-            if s not in finished and s not in failed:
-                failed[s] = f"its process ended with exit code {p.exitcode}"
             del running[s]
-            if s in finished:
-                echo(f"[{s}] done (inputs unchanged), skipped" if finished[s] == "skipped"
+            if p.exitcode in (_RAN, _SKIPPED):
+                finished[s] = "ran" if p.exitcode == _RAN else "skipped"
+                echo(f"[{s}] done (inputs unchanged), skipped" if p.exitcode == _SKIPPED
                      else f"[{s}] ran in {(time.monotonic() - t0) / 60:.1f} min")
             else:
+                failed[s] = _why(log, p.exitcode)
                 echo(f"[{s}] failed: {failed[s]} (console: {log})")
 
     try:

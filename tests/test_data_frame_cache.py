@@ -73,17 +73,22 @@ def test_the_budget_bounds_what_is_kept_and_beyond_it_windows_are_read(root):
         FrameCache(mb=-1)
 
 
-def test_segmentation_samples_are_the_same_with_the_cache(root):
-    kw = dict(categories=CATS, size=(48, 64), scale=0.5, augment=True, seed=2, noise_prob=0.5)
-    plain = SegmentationDataset([root], **kw)
-    cache = FrameCache(mb=64)
-    cached = SegmentationDataset([root], frame_cache=cache, **kw)
-    for epoch in (0, 1):
+def assert_same_samples(plain, cached, epochs=(0, 1)) -> None:
+    """Every sample of both datasets, bit for bit, in each epoch (each epoch's augmentation)."""
+    for epoch in epochs:
         plain.set_epoch(epoch)
         cached.set_epoch(epoch)
         for i in range(len(plain)):
             a, b = plain[i], cached[i]
             assert all(torch.equal(a[k], b[k]) for k in a), (epoch, i)
+
+
+def test_segmentation_samples_are_the_same_with_the_cache(root):
+    kw = dict(categories=CATS, size=(48, 64), scale=0.5, augment=True, seed=2, noise_prob=0.5)
+    plain = SegmentationDataset([root], **kw)
+    cache = FrameCache(mb=64)
+    cached = SegmentationDataset([root], frame_cache=cache, **kw)
+    assert_same_samples(plain, cached)
     assert len(cache) == 3 * len(plain) and cache.hits == 3 * len(plain)  # colour, depth, mask; epoch 1 all hits
 
 
@@ -99,10 +104,5 @@ def test_crop_samples_are_the_same_with_a_shared_cache(root):
     filled = len(cache)
     cached = InstanceCropDataset([root], CATS, frame_cache=cache, **kw)
     assert plain.num_background > 0
-    for epoch in (0, 1):
-        plain.set_epoch(epoch)
-        cached.set_epoch(epoch)
-        for i in range(len(plain)):
-            a, b = plain[i], cached[i]
-            assert all(torch.equal(a[k], b[k]) for k in a), (epoch, i)
+    assert_same_samples(plain, cached)
     assert len(cache) == filled and cache.hits > 0  # every frame the crops read was there already
