@@ -1,7 +1,8 @@
-# Small scale: trains every stage for real on 2 CPU cores (`drpose-pipeline all --config configs/small.yaml`).
+# Small scale: trains every stage for real on 2 CPU cores (`drpose-pipeline all --config configs/small.yaml
+# --parallel 2`: segment beside completion -> deformation, one thread each; docs/pipeline.md).
 # Networks: the `small` presets (docs/networks.md); schedules: each stage's reference recipe, shortened.
 # Stage times and accuracy per machine: README (bench:pipeline, bench:segment) and docs/status.md; on the
-# slower 2-core machine (AMD EPYC) the whole run is over the 2-hour budget (docs/status.md).
+# slower 2-core machine (AMD EPYC) the whole run takes about 1.96 h with --parallel 2, 2.3 h without.
 # Deviation from the reference for CPU time: registration sources capped at 2000 observed points (6000).
 seed: 0
 device: auto
