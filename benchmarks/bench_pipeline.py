@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="ci fully, only the first stage of the others")
     ap.add_argument("--workers", type=int, default=2, help="rendering processes")
     ap.add_argument("--parallel", type=int, default=1,
-                    help="all --parallel N: prior, segment, completion, deformation N at a time (docs/pipeline.md)")
+                    help="all --parallel N: segment, completion, deformation N at a time (docs/pipeline.md)")
     ap.add_argument("--write-readme", action="store_true")
     ap.add_argument("--note", default="", help="conditions of the measurement, printed after the machine line")
     args = ap.parse_args(argv)

@@ -176,8 +176,9 @@ _OVERRIDES = typer.Argument(None, metavar="KEY=VALUE", show_default=False,
 
 
 _PARALLEL = typer.Option(1, "--parallel", min=1,
-                         help="Run prior, segment, completion and deformation up to N at a time, each in a "
-                         "process of its own with 1/N of the threads (docs/pipeline.md, 'Stages in parallel').")
+                         help="Run segment, completion and deformation up to N at a time with 1/N of the "
+                         "threads, the other stages alone with all, each in a process of its own "
+                         "(docs/pipeline.md, 'Stages in parallel').")
 
 
 @app.command("all")
