@@ -4,11 +4,13 @@
 On a few CPU cores some training stages use a second thread poorly (their step is well under
 twice as fast with two), and `segment` depends on `data` alone. So :data:`LANE_STAGES`
 (`segment`, `completion`, `deformation`) run up to N at a time, each with 1/N of the run's
-threads; the others (`data`, `prior`, `registration`, `evaluate`) run alone with all of them. A stage starts once the stages it depends on have finished, those on the way to
+threads; the others (`data`, `prior`, `registration`, `evaluate`) run alone with all of them.
+A stage starts once the stages it depends on have finished, those on the way to
 `registration` first (the longest chain), each in a child process (``spawn``) that runs
 :func:`pipelines.runner.run_stages` for that stage, so its markers, lock, resume and hashes
-are those of a sequential run. Its console output goes to ``<run>/logs/<stage>.txt``; the
-parent prints when each starts and ends, and every minute what the running ones are at.
+are those of a sequential run; a done stage is skipped without one. Its console output goes
+to ``<run>/logs/<stage>.txt``; the parent prints when each starts and ends, and every minute
+what the running ones are at. A child reports through its exit code, and dies with the parent.
 
 Each stage's thread count is a fixed function of the stage and N, not of timing, so a run
 gives the same numbers whichever stage finishes first (a thread count changes a training's
