@@ -196,7 +196,8 @@ def _fmt(v: Any, nd: int = 1) -> str:
 
 
 def render(results: list[dict[str, Any]], note: str = "") -> str:
-    lines = [f"Machine: {machine_line()}." + (f" {note}" if note else ""), ""]
+    lines = [f"Machine: {machine_line()}; these figures compare only with figures from the same CPU model."
+             + (f" {note}" if note else ""), ""]
     names = [r["config"] for r in results]
     lines += ["| stage | " + " | ".join(f"`{n}` (s)" for n in names) + " |", "|---|" + "---:|" * len(names)]
     for s in STAGES:

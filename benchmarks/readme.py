@@ -7,16 +7,28 @@ import re
 from pathlib import Path
 
 
+def vector_isa(flags: set[str]) -> str:
+    """'AVX-512', 'AVX2 only' or '' from a CPU's /proc/cpuinfo flags: machines of one kind have
+    differed in it, and with it in their BLAS kernels and speed (figures compare only within one)."""
+    if "avx512f" in flags:
+        return "AVX-512"
+    return "AVX2 only" if "avx2" in flags else ""
+
+
 def machine_line() -> str:
-    """One line naming the machine: CPU model, cores, RAM, GPU if any."""
-    cpu = platform.processor() or platform.machine()
+    """One line naming the machine: CPU model (and its vector instruction set), cores, RAM, GPU if any."""
+    name, flags = None, set()
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        for line in Path("/proc/cpuinfo").read_text().splitlines():  # the first CPU's lines
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and name is None:
+                name = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
     except OSError:
         pass
+    cpu, isa = name or platform.processor() or platform.machine(), vector_isa(flags)
+    cpu = f"{cpu} ({isa})" if isa else cpu
     mem = ""
     try:
         kb = int(Path("/proc/meminfo").read_text().split()[1])

@@ -97,3 +97,12 @@ def test_run_config_passes_parallel_and_render_shows_the_wall_clock(tmp_path, mo
     assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in text
     collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
     assert "| wall clock of this `all` | n/a |" in bp.render([collected])
+
+
+def test_the_machine_line_names_the_vector_instruction_set():
+    from benchmarks.readme import machine_line, vector_isa
+
+    assert vector_isa({"sse2", "avx", "avx2", "fma"}) == "AVX2 only"
+    assert vector_isa({"avx2", "avx512f", "avx512bw"}) == "AVX-512" and vector_isa({"sse2"}) == ""
+    line = machine_line()
+    assert " cores" in line and "Machine: " + line in bp.render([{"config": "ci", "stage_s": {}, "timed_out": False}])

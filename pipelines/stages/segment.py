@@ -87,7 +87,7 @@ PREVIEW_FRAMES = 4
 CLASSIFIER_DIR = "classifier"  # the classifier's last.pt / best.pt / tb, apart from the net's
 NETWORK_RECORD = "network.json"  # {"hash": network_hash, "val": the net's last val}, once the net is trained
 # segment keys the segmentation net's weights do not depend on
-_NOT_NETWORK = ("classifier", "score_threshold", "cache_mb")  # cache_mb: memory only, no value changes
+_NOT_NETWORK = ("classifier", "score_threshold")
 _NETWORK_STATE = ("last.pt", "best.pt")
 # the net's log records a reuse copies (its resumes too, so its curves read as they did)
 _NETWORK_EVENTS = {("", k) for k in ("train", "val", "resume", "nonfinite")}
@@ -243,14 +243,13 @@ class TrainedClassifier:
     weights: str  # 'best' | 'last'
 
 
-def classifier_data(ctx: StageContext, frames: Optional[FrameCache] = None) -> ClassifierData:
+def classifier_data(ctx: StageContext, frames: FrameCache) -> ClassifierData:
     """The classifier's config, training crops (``segment.split``) and validation (at most
-    ``segment.classifier.val_max`` crops of ``segment.val_split``, evenly spaced); ``frames``:
-    decoded frames to share (None: a cache of ``segment.cache_mb`` of its own)."""
+    ``segment.classifier.val_max`` crops of ``segment.val_split``, evenly spaced), reading
+    through ``frames`` (the stage's cache, shared with the net's datasets)."""
     cfg, sec = ctx.cfg, ctx.cfg.segment
     csec = sec.classifier
     net_cfg = classifier_config(cfg)
-    frames = FrameCache(sec.cache_mb) if frames is None else frames
     train_ds = _crop_dataset(ctx, sec.split, True, net_cfg, frames)
     if len(train_ds) == 0:
         raise StageError(f"{ctx.stage}: no classifier training samples (split '{sec.split}' has no instance of "
@@ -302,13 +301,15 @@ def classifier_hash(cfg: PipelineConfig, data_run: Optional[str]) -> str:
     :data:`_INFERENCE` and :data:`_NETWORK_ONLY`, and ``classifier`` less
     :data:`_CLASSIFIER_INFERENCE` (as :func:`network_hash`, the run seed and ``data_run``). The
     classifier trains on ground-truth crops from its own seed, so the net's keys do not enter."""
-    return _segment_hash(cfg, data_run, _INFERENCE + _NETWORK_ONLY + ("cache_mb",), _CLASSIFIER_INFERENCE)
+    return _segment_hash(cfg, data_run, _INFERENCE + _NETWORK_ONLY, _CLASSIFIER_INFERENCE)
 
 
 def _segment_hash(cfg: PipelineConfig, data_run: Optional[str], drop: tuple[str, ...],
                   drop_classifier: tuple[str, ...] = ()) -> str:
     """config_hash of the ``segment`` section (:func:`~pipelines.config.hash_record`) less
-    ``drop`` and ``classifier`` less ``drop_classifier``, with the run seed and ``data_run``."""
+    ``drop`` and its operational keys (``cache_mb``: no weight depends on them), and
+    ``classifier`` less ``drop_classifier``, with the run seed and ``data_run``."""
+    drop = (*drop, *type(cfg.segment).OPERATIONAL)
     sec = {k: v for k, v in hash_record(cfg.segment).items() if k not in drop}
     if "classifier" in sec:
         sec["classifier"] = {k: v for k, v in sec["classifier"].items() if k not in drop_classifier}
