@@ -1,16 +1,13 @@
-# Small scale: trains every stage for real on 2 CPU cores (`drpose-pipeline all --config configs/small.yaml
-# --parallel 2`: segment beside completion -> deformation, one thread each; docs/pipeline.md).
+# Small scale: every stage trained for real on 2 CPU cores; run it with `all --parallel 2` (docs/pipeline.md).
 # Networks: the `small` presets (docs/networks.md); schedules: each stage's reference recipe, shortened.
-# Stage times and accuracy per machine: README (bench:pipeline, bench:segment) and docs/status.md; on the
-# slower 2-core machine (AMD EPYC) the whole run takes about 1.96 h with --parallel 2, 2.3 h without.
-# Deviation from the reference for CPU time: registration sources capped at 2000 observed points (6000).
+# Stage times and accuracy per machine: README (bench:pipeline, bench:segment) and docs/status.md.
 seed: 0
 device: auto
 data:
   seed: 0
   frames: {train: 400, val: 300}   # val: >= 300 frames, so a 2-point difference is not noise
   frames_per_shard: 50
-  # procedural meshes, 200 a category (12 before: docs/status.md); val renders the held-out quarter
+  # 200 procedural meshes a category; val renders the held-out quarter (docs/status.md)
   categories:
     - {name: bottle, symmetry: y, models: 200}
     - {name: bowl, symmetry: y, models: 200}
@@ -41,23 +38,21 @@ segment:
   val_max: 60
   # objects of no run category are a class of their own that the classifier rejects (docs/status.md)
   distractors: other
-  # decoded frames in memory for the net and the classifier: the 400 training frames take 703 MiB
+  # decoded frames kept in memory for the net and the classifier (400 frames: 703 MiB)
   cache_mb: 1024
-  # the instance classifier on 64x64 full-resolution crops (docs/networks.md, "Instance classifier");
-  # 800 steps of 64 are 42 epochs of the training instances, 9-12 min with the mask head (docs/status.md)
+  # the instance classifier on 64x64 full-resolution crops (docs/networks.md, "Instance classifier")
   classifier:
     model: {preset: small}
     crop_size: 64
-    # 1200 steps (800 before): mask AP 69.8 -> 71.7 on 300 val frames, about 3 min more (docs/status.md)
+    # 1200 steps of 64 crops, about 63 epochs of the training instances (docs/status.md)
     train: {steps: 1200, batch_size: 64, lr: 1.0e-3, checkpoint_every: 100, val_every: 200, log_every: 50,
             num_workers: 0}
     cache_mb: 1024
-    # a background class for distractors and table blobs: +1.8 mask AP in a one-seed probe (docs/status.md)
+    # a background class for distractors and table blobs (docs/networks.md)
     background: true
-    # a mask head that redraws each proposal's mask on its crop: mask AP 39.8 -> 47.8 (docs/status.md)
+    # a mask head that redraws each proposal's mask on its crop (docs/networks.md)
     refine_masks: true
-    # inference: mirrored crops averaged in, background-likeliest instances kept at their lowered score:
-    # mask AP 68.6 -> 69.8 on 300 val frames (docs/status.md)
+    # inference: mirrored crops averaged in; background-likeliest instances kept at a lowered score
     flip_test: true
     drop_background: false
 
@@ -71,7 +66,7 @@ deformation:
   points: 1024
   # + 32 learned deformation fields a category (docs/networks.md): the paper head alone learns nothing here
   model: {preset: small, overrides: {basis_rank: 32}}
-  # lr 1e-3 (SGPA 1e-4) and 300 steps: the val CD was flat after 100 (docs/status.md)
+  # lr 1e-3 (SGPA 1e-4) and 300 steps (docs/status.md)
   train: {steps: 300, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, val_every: 100, log_every: 50,
           num_workers: 0}
   val_max: 128
@@ -88,7 +83,6 @@ registration:
 
 evaluate:
   split: val
-  # size_quantile 1, the reference's 2 max |S| (the 0.99 quantile scored lower; docs/status.md)
   # the segmenter's masks lose their table pixels, then 1 px of edge, before the pose networks (docs/status.md)
   detected_mask_min_height: 0.004
   detected_mask_erosion: 1

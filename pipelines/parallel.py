@@ -21,13 +21,13 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Optional
 
 from pipelines.config import PipelineConfig, resolve_threads
+from pipelines.processes import console_tail, console_to, die_with_parent
 from pipelines.runner import (STAGES, RunnerError, _check_stage, _dist, stage_dependencies, stage_status,
                               upstream_of, write_run_config)
 
@@ -51,17 +51,6 @@ def launch_order(ready: Iterable[str], cfg: PipelineConfig) -> list[str]:
     return sorted(ready, key=lambda s: (s not in chain, STAGES.index(s)))
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGTERM this process when its parent ends (a killed ``all`` leaves no stage
-    running on its own); elsewhere nothing."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 _RAN, _SKIPPED, _USER_ERROR = 0, 3, 2  # a child's exit codes (any other: it crashed, traceback in its log)
 
 
@@ -69,13 +58,9 @@ def _child(stage: str, cfg: PipelineConfig, run_dir: str, force: bool, threads: 
            log_path: str, registry_factory: Optional[Callable[..., Mapping]]) -> None:
     """Body of a stage's process: console to ``log_path``, run the stage, exit with its result
     (:data:`_RAN`, :data:`_SKIPPED`, or :data:`_USER_ERROR` after an ``error:`` line)."""
-    _die_with_parent()
-    log = open(log_path, "a", buffering=1)
-    os.dup2(log.fileno(), 1)
-    os.dup2(log.fileno(), 2)
-    sys.stdout = sys.stderr = log
-    print(f"--- {time.strftime('%Y-%m-%dT%H:%M:%S%z')} pid {os.getpid()}: stage {stage}, {threads} "
-          f"thread{'s' if threads > 1 else ''}{', forced' if force else ''} (all --parallel)")
+    die_with_parent()
+    console_to(log_path, f"stage {stage}, {threads} thread{'s' if threads > 1 else ''}"
+                         f"{', forced' if force else ''} (all --parallel)")
     from drpose.utils.errors import error_message
     from pipelines.registry import build_registry
     from pipelines.runner import run_stages, user_errors
@@ -208,6 +193,6 @@ def run_parallel(cfg: PipelineConfig, run_dir: str | Path, stages: Iterable[str]
         raise
     if failed:
         s, why = next(iter(failed.items()))
-        tail = "".join((logs / f"{s}.txt").read_text(errors="replace").splitlines(keepends=True)[-5:])
+        tail = console_tail(logs / f"{s}.txt")
         raise RunnerError(f"stage '{s}' failed: {why}; console: {logs / f'{s}.txt'}; its last lines:\n{tail}")
     return {s: finished[s] for s in order if s in finished}

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -301,6 +302,56 @@ def test_evaluate_stage_links_its_vis_from_report_md(fixture_run, tmp_path, one_
     assert sum(c["predicted"] + c["missed"] for c in vis["per_class"].values()) == \
         sum(c["gt"] for c in m["counts"].values())
     assert not (stage_dir / "oracle" / "vis").exists()  # the oracle is scored, not drawn
+
+
+def test_evaluate_passes_side_by_side_equal_one_after_the_other(fixture_run, tmp_path):
+    from drpose.estimator import PoseEstimator
+    from pipelines.config import PipelineConfig
+    from pipelines.runner import JsonlLogger, StageContext
+    from pipelines.stages import StageError
+    from pipelines.stages.evaluate import CONSOLE, GT_MASKS, _both_passes, side_pass_threads
+
+    run, data = fixture_run
+    cpu = torch.device("cpu")
+    assert [side_pass_threads(cpu, t) for t in (1, 2, 3, 4)] == [0, 1, 1, 2]
+    assert side_pass_threads(torch.device("cuda"), 4) == 0  # an accelerator: one after the other
+    cfg = PipelineConfig.model_validate({
+        "name": run.name, "device": "cpu", "verify_shards": False,
+        "data": {"categories": [{"name": "can", "symmetry": "y"}, {"name": "camera"}, {"name": "mug"}]}})
+    est = PoseEstimator.from_run(run, device="cpu", seed=cfg.seed, size_quantile=cfg.evaluate.size_quantile)
+
+    def both(name: str, threads: int, run_dir: Path = run) -> tuple[dict, dict, Path]:
+        out = tmp_path / name
+        out.mkdir()
+        log = JsonlLogger(out / "log.jsonl", stage="evaluate")
+        ctx = StageContext(stage="evaluate", run_dir=run_dir, stage_dir=out, cfg=cfg, device=cpu, log=log)
+        # the second pass on GT masks too: this run has no segmenter, and the passes' mechanics are the test
+        second = dict(masks="gt", symmetric=["can"], vis_worst=1, progress=False, log=log)
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            res = _both_passes(ctx, est, data, ["can"], 1, second)
+            assert torch.get_num_threads() == threads  # the second pass's share is given back
+            return (*res, out)
+        finally:
+            torch.set_num_threads(before)
+
+    # two threads: the GT-mask pass in a process of its own with one, the other here with one;
+    # one thread: both here, one after the other -- the same files, numbers and log events
+    g2, d2, a = both("side", 2)
+    g1, d1, b = both("seq", 1)
+    assert (a / GT_MASKS / CONSOLE).is_file() and not (b / GT_MASKS / CONSOLE).exists()
+    for f in ("predictions.jsonl", f"{GT_MASKS}/predictions.jsonl", f"{GT_MASKS}/vis/failures.json"):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    assert (a / GT_MASKS / "predictions.jsonl").read_bytes() == (a / "predictions.jsonl").read_bytes()
+    assert g2["mean"] == g1["mean"] and d2["mean"] == d1["mean"] and g2["estimator"]["masks"] == "gt"
+    events = [[json.loads(x)["event"] for x in (d / "log.jsonl").read_text().splitlines()] for d in (a, b)]
+    assert events == [["gt_masks_pass", "evaluated", "evaluated"], ["evaluated", "evaluated"]]
+
+    # the GT-mask pass's process fails (here: no run to load): the stage says so, with its console
+    with pytest.raises(StageError, match=r"GT-mask pass failed .*exit code 1.*console: .*console\.txt") as e:
+        both("broken", 2, run_dir=tmp_path / "no-run")
+    assert "no-run/inference.json: missing" in str(e.value)  # its error, from the console's last lines
 
 
 def test_detected_masks_are_outlined_from_their_crops(fixture_run, tmp_path, monkeypatch):

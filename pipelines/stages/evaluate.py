@@ -35,7 +35,9 @@ Masks (``evaluate.masks``):
   side-by-side table at the end of ``report.md``). The detections are written as a COCO results
   file, ``detections.json`` (RLE masks), with the split's GT as ``gt_instances.json``; the
   ``segmentation`` block of ``metrics.json`` (COCO mask AP, AP50, AP75, per category) is
-  pycocotools' score of exactly these two files.
+  pycocotools' score of exactly these two files. On the CPU with two or more threads the GT-mask
+  pass runs in a process of its own with half of them, beside the detected-mask pass
+  (:func:`side_pass_threads`; docs/pipeline.md, "Threads").
 * ``gt``: one detection per annotated instance, its GT mask and class, score 1.
 * a folder of detections: per frame ``<folder>/<frame_index:06d>.npz`` (``frame_index`` =
   the frame's id in the split, as in ``predictions.jsonl``) holding ``masks`` ((N, H, W)
@@ -74,6 +76,7 @@ from drpose.eval.coco import DetFrame
 from drpose.eval.detections import decode_detections, read_coco_detections
 from drpose.eval.mask_errors import format_mask_errors
 from pipelines.config import PipelineConfig
+from pipelines.processes import console_tail, console_to, die_with_parent
 from pipelines.scoring import category_lut, frame_ground_truth, run_evaluate, score_masks
 from pipelines.runner import StageContext
 from pipelines.stages import StageError, data_dir
@@ -82,6 +85,7 @@ __all__ = ["run", "DetectionError", "load_detections", "evaluate_split", "gt_mas
 
 MIN_MASK_IOU = 0.5
 GT_MASKS = "gt_masks"  # sub-folder of the GT-mask evaluation beside a detected-mask one
+CONSOLE = "console.txt"  # gt_masks/console.txt: the GT-mask pass's output when it runs in a process of its own
 
 
 def gt_mask_dir(eval_dir: Path) -> Path:
@@ -333,8 +337,84 @@ def evaluate_split(
                                     vis_worst, progress)
     write_json_atomic(out_dir / "metrics.json", metrics)
     if log is not None:
-        log("evaluated", frames=len(records), instances=n_inst, **{f"status_{k}": v for k, v in status.items()})
+        _log_evaluated(log, metrics)
     return metrics
+
+
+def _log_evaluated(log: Any, metrics: dict[str, Any]) -> None:
+    """The ``evaluated`` event of a pass, from its metrics.json dict."""
+    est = metrics["estimator"]
+    log("evaluated", frames=metrics["num_frames"], instances=est["instances"],
+        **{f"status_{k}": v for k, v in est["status"].items()})
+
+
+def side_pass_threads(device: torch.device, threads: int) -> int:
+    """Threads of the GT-mask pass when it runs in a process of its own beside the detected-mask
+    pass: half of the stage's ``threads`` on the CPU (per-instance inference gains little from a
+    second thread, two passes side by side gain nearly twice; docs/pipeline.md, "Stages in
+    parallel"); 0 (one after the other, in this process) on an accelerator or with one thread."""
+    return threads // 2 if device.type == "cpu" and threads >= 2 else 0
+
+
+def _both_passes(ctx: StageContext, estimator: PoseEstimator, split_dir: Path, symmetric: list[str],
+                 vis_worst: int, detected_pass: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The GT-mask pass (into ``gt_masks/``) and the detected-mask pass (into the stage folder):
+    side by side when :func:`side_pass_threads` gives the first threads of its own, else one
+    after the other. Returns their metrics dicts (GT masks first)."""
+    out = ctx.stage_dir / GT_MASKS
+    total = torch.get_num_threads()
+    side = side_pass_threads(ctx.device, total)
+    if not side:
+        gm = evaluate_split(estimator, split_dir, out, masks="gt", symmetric=symmetric, oracle=False, plots=False,
+                            vis_worst=vis_worst, progress=detected_pass["progress"], log=ctx.log)
+        return gm, evaluate_split(estimator, split_dir, ctx.stage_dir, **detected_pass)
+    import multiprocessing as mp
+
+    out.mkdir(parents=True, exist_ok=True)
+    console = out / CONSOLE
+    ev = ctx.cfg.evaluate
+    proc = mp.get_context("spawn").Process(
+        target=_gt_pass, name="drpose-evaluate-gt_masks",
+        args=(str(ctx.run_dir), str(split_dir), str(out), ctx.cfg.seed, ev.size_quantile, symmetric, vis_worst,
+              side, str(console)))
+    proc.start()
+    ctx.log("gt_masks_pass", threads=side, console=str(console))
+    torch.set_num_threads(total - side)
+    try:
+        metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, **detected_pass)
+        proc.join()
+    finally:
+        torch.set_num_threads(total)
+        if proc.is_alive():  # the detected-mask pass failed or was interrupted
+            proc.terminate()
+            proc.join()
+    if proc.exitcode != 0:
+        raise StageError(f"evaluate's GT-mask pass failed (its process ended with exit code {proc.exitcode}); "
+                         f"console: {console}; its last lines:\n{console_tail(console)}")
+    gm = json.loads((out / "metrics.json").read_text())
+    _log_evaluated(ctx.log, gm)
+    return gm, metrics
+
+
+def _gt_pass(run_dir: str, split_dir: str, out_dir: str, seed: int, size_quantile: float, symmetric: list[str],
+             vis_worst: int, threads: int, console: str) -> None:
+    """Body of the GT-mask pass's process (:func:`_both_passes`): the run's estimator, as the stage
+    loads it, over ``split_dir`` with GT masks into ``out_dir``. Exit code 0 once its metrics.json
+    is written, 1 after a traceback in ``console``."""
+    import sys
+    import traceback
+
+    die_with_parent()
+    console_to(console, f"evaluate: the GT-mask pass, {threads} thread{'s' if threads > 1 else ''}")
+    torch.set_num_threads(threads)
+    try:
+        est = PoseEstimator.from_run(run_dir, device="cpu", seed=seed, size_quantile=size_quantile)
+        evaluate_split(est, Path(split_dir), Path(out_dir), masks="gt", symmetric=symmetric, oracle=False,
+                       plots=False, vis_worst=vis_worst, progress=False)
+    except BaseException:
+        traceback.print_exc()
+        sys.stdout.flush()
+        sys.exit(1)
 
 
 def symmetric_categories(cfg: PipelineConfig, categories: list[str]) -> list[str]:
@@ -362,17 +442,17 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     symmetric = symmetric_categories(cfg, estimator.categories)
     gt_block = None
     vis_worst = int(getattr(ev, "vis_worst", 8))  # evaluate.vis_worst: failure overlays per category, 0 = none
+    detected_pass = dict(masks=ev.masks, symmetric=symmetric, vis_worst=vis_worst, progress=progress, log=ctx.log)
     if str(ev.masks) == "predicted":
         if estimator.segmenter is None:
             raise StageError(f"{ctx.run_dir / 'segment' / 'model.pt'}: missing; evaluate.masks: predicted needs the "
                              "segment stage (or set evaluate.masks: gt)")
-        gm = evaluate_split(estimator, split_dir, ctx.stage_dir / GT_MASKS, masks="gt", symmetric=symmetric,
-                            oracle=False, plots=False, vis_worst=vis_worst, progress=progress, log=ctx.log)
+        gm, metrics = _both_passes(ctx, estimator, split_dir, symmetric, vis_worst, detected_pass)
         gt_block = {"mean": gm["mean"], "metrics": f"{GT_MASKS}/metrics.json"}
         if "vis" in gm:
             gt_block["vis"] = f"{GT_MASKS}/{gm['vis']['dir']}"
-    metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, masks=ev.masks, symmetric=symmetric,
-                             vis_worst=vis_worst, progress=progress and ctx.is_main, log=ctx.log)
+    else:
+        metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, **detected_pass)
     if gt_block is not None:
         metrics["gt_masks"] = gt_block
         # the deformation's quality is a property of the instances, not of the masks: the headline
