@@ -91,6 +91,9 @@ ablate:
   variants: [no_completion, completion_all, no_scaling, joint]
   # every row, the base too, trains a tenth of the steps above (README, docs/status.md)
   train_scale: 0.1
+  # two training seeds give each row a spread; every row's pose scored with GT masks (docs/pipeline.md)
+  seeds: [0, 1]
+  masks: gt
   # the joint baseline trains on the registration's recipe, not the 300-step deformation one
   joint_train: {steps: 6800, batch_size: 4, schedule: {kind: step, milestones: [0.0, 0.7], factors: [1.0, 0.1]},
                 val_every: 600, checkpoint_every: 250}

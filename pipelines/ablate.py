@@ -14,6 +14,9 @@ already completes every category) is reported as identical and not run. Results 
 ``runs/<name>-ablate/ablation.{md,json}``: the Chamfer table of the deformed priors per
 category and the 5°2cm / 5°5cm / 10°2cm / 10°5cm (and 3D50) pose accuracies of each variant.
 
+``ablate.masks`` scores every row's pose with GT or the run's own masks (default: the run's
+``evaluate.masks``); with ``gt`` no row needs a segmenter (:func:`study_masks`).
+
 ``ablate.seeds`` repeats the study with other training seeds (the run's own seed is always the
 first): seed s trains every row again with ``seed: s`` under ``runs/<name>-ablate/seed<s>/``,
 on the same data. The tables then show each row's mean over the seeds and its spread (largest
@@ -40,7 +43,7 @@ from pipelines.stages import deformation as deformation_stage
 from pipelines.stages.joint import joint_deformation_stage, joint_registration_stage
 from pipelines.training import barrier, dist_info
 
-__all__ = ["BASE_LABEL", "POSE_KEYS", "CLAIMS", "variant_config", "scaled_config", "seeded_config", "study_seeds",
+__all__ = ["BASE_LABEL", "POSE_KEYS", "CLAIMS", "study_masks", "masked_config", "variant_config", "scaled_config", "seeded_config", "study_seeds",
            "ablation_dir", "StudyRow", "study_rows", "study_stages", "link_shared_stages", "collect_results",
            "aggregate_runs", "paper_claims", "render_ablation", "run_ablation"]
 
@@ -72,6 +75,20 @@ def study_stages(cfg: PipelineConfig) -> list[str]:
     """What a row of the study runs: the evaluate stage and every stage it needs under ``cfg``
     (the segmenter only with ``evaluate.masks: predicted``)."""
     return [*upstream_of("evaluate", cfg), "evaluate"]
+
+
+def study_masks(cfg: PipelineConfig) -> str:
+    """The masks the study scores every row with: ``ablate.masks``, else ``evaluate.masks``."""
+    return cfg.ablate.masks or str(cfg.evaluate.masks)
+
+
+def masked_config(cfg: PipelineConfig, masks: str) -> PipelineConfig:
+    """``cfg`` evaluated with ``masks`` ('gt' or 'predicted'); ``cfg`` itself when it already is."""
+    if str(cfg.evaluate.masks) == masks:
+        return cfg
+    c = cfg.model_copy(deep=True)
+    c.evaluate.masks = masks
+    return c
 
 
 def variant_config(cfg: PipelineConfig, variant: str) -> PipelineConfig:
@@ -144,26 +161,32 @@ def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
     itself, or ``<name>-ablate/base`` on the shortened schedules when ``ablate.train_scale`` < 1,
     and the variants live in ``<name>-ablate/<variant>``. For another seed every row lives in
     ``<name>-ablate/seed<s>/`` (``base``, ``<variant>``) with that seed. Variants are derived from
-    their base row's config.
+    their base row's config. Every row but the run itself is evaluated with :func:`study_masks`
+    (the run keeps its own evaluate stage; :func:`collect_results` reads the masks asked for).
     """
     variants = list(cfg.ablate.variants if variants is None else variants)
     root = Path(runs_root)
     out_dir = ablation_dir(cfg, root)
     own = seed is None or seed == cfg.seed
-    ref = scaled_config(cfg) if cfg.ablate.train_scale < 1 else cfg
+    masks = study_masks(cfg)
+    ref = masked_config(scaled_config(cfg), masks) if cfg.ablate.train_scale < 1 else cfg
     if not own:
         out_dir = out_dir / f"seed{seed}"
-        base = StudyRow("base", seeded_config(ref, seed), out_dir / "base")
+        base = StudyRow("base", masked_config(seeded_config(ref, seed), masks), out_dir / "base")
     elif cfg.ablate.train_scale < 1:
         base = StudyRow("base", ref, out_dir / "base")
     else:
+        scored = str(cfg.evaluate.masks)
+        if masks != scored and not (masks == "gt" and scored == "predicted"):
+            raise ValueError(f"ablate.masks: {masks}: with ablate.train_scale 1 the base row is the run itself, "
+                             f"scored with evaluate.masks: {scored}; set ablate.masks to that, or train_scale below 1")
         base = StudyRow("base", cfg, root / cfg.name)
     hb = stage_hashes(base.cfg)
     rows = [base]
     for v in variants:
         vcfg = variant_config(base.cfg, v)  # raises on an unknown variant
         same = v != "joint" and stage_hashes(vcfg) == hb
-        rows.append(StudyRow(v, vcfg, base.run_dir if same else out_dir / v, identical=same))
+        rows.append(StudyRow(v, masked_config(vcfg, masks), base.run_dir if same else out_dir / v, identical=same))
     return rows
 
 
@@ -206,25 +229,32 @@ def _read_json(path: Path) -> Optional[dict]:
         return None
 
 
-def collect_results(run_dir: Path) -> dict[str, Any]:
+def collect_results(run_dir: Path, masks: Optional[str] = None) -> dict[str, Any]:
     """Chamfer table, pose accuracies (both IoU conventions) and stage seconds of a finished run.
 
     The Chamfer table is the evaluate stage's (the estimator's deformed priors on the evaluated
-    split) when present, else the deformation stage's validation table.
+    split) when present, else the deformation stage's validation table. ``masks`` 'gt' takes
+    the pose of a run evaluated with its own masks from the GT-mask pass beside them
+    (``evaluate/gt_masks/``; its Chamfer table is already the headline one); ``masks`` records
+    which masks the pose was scored with.
     """
     run_dir = Path(run_dir)
     ev = _read_json(run_dir / "evaluate" / "metrics.json") or {}
     chamfer, source = ev.get("chamfer"), "evaluate"
     if chamfer is None:
         chamfer, source = deformation_stage.read_chamfer(run_dir / "deformation"), "deformation (val)"
-    pose = {conv: {k: vals.get(k) for k in POSE_KEYS} for conv, vals in (ev.get("mean") or {}).items()}
+    scored = (ev.get("estimator") or {}).get("masks")
+    mean = ev.get("mean") or {}
+    if masks == "gt" and scored == "predicted":
+        mean, scored = (_read_json(run_dir / "evaluate" / "gt_masks" / "metrics.json") or {}).get("mean") or {}, "gt"
+    pose = {conv: {k: vals.get(k) for k in POSE_KEYS} for conv, vals in mean.items()}
     seconds = {}
     for s in STAGES:
         m = read_marker(run_dir / s / "DONE.json")
         if m is not None:
             seconds[s] = m.get("seconds")
     return {"run_dir": str(run_dir), "chamfer": chamfer, "chamfer_source": source if chamfer else None,
-            "pose": pose, "oracle": (ev.get("oracle") or {}).get("mean"), "seconds": seconds}
+            "pose": pose, "masks": scored, "oracle": (ev.get("oracle") or {}).get("mean"), "seconds": seconds}
 
 
 def _spread(values: list[Any]) -> Optional[float]:
@@ -320,6 +350,10 @@ def render_ablation(results: dict[str, Any]) -> str:
         lines += [f"Every row trained completion, deformation and registration for {results['train_scale']:g} "
                   "of the configured steps (`ablate.train_scale`), the base row included; compare rows with "
                   "each other, not with the full run.", ""]
+    if results.get("masks"):
+        which = {"gt": "ground-truth masks", "predicted": "the run's own segmenter's masks"}.get(
+            results["masks"], f"the detections of `{results['masks']}`")
+        lines += [f"Pose scored with {which} in every row (`ablate.masks`, else `evaluate.masks`).", ""]
     seeds = results.get("seeds") or []
     many = len(seeds) > 1
     if many:
@@ -383,8 +417,11 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
     say = echo or (lambda m: None)
     scale = cfg.ablate.train_scale
     run_dir = root / cfg.name
-    say(f"== base run {run_dir}" + (f" (data, prior and segment; training steps x {scale:g} below)" if scale < 1 else ""))
-    run_stages(cfg, run_dir, STAGES if scale == 1.0 else ("data", "prior", "segment"), registry=make(), echo=echo)
+    masks = study_masks(cfg)
+    # on the short schedules the run gives the rows only what they share with it
+    shared = [s for s in ("data", "prior", "segment") if s in study_stages(masked_config(cfg, masks))]
+    say(f"== base run {run_dir}" + (f" ({', '.join(shared)}; training steps x {scale:g} below)" if scale < 1 else ""))
+    run_stages(cfg, run_dir, STAGES if scale == 1.0 else shared, registry=make(), echo=echo)
     joint_bodies = {"deformation": partial(joint_deformation_stage, progress=progress),
                     "registration": joint_registration_stage}
     seeds = study_seeds(cfg)
@@ -402,11 +439,11 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
                     f"(shared with the run: {', '.join(linked) or 'nothing'})")
             barrier()
             run_stages(base.cfg, base.run_dir, study_stages(base.cfg), registry=make(), echo=echo)
-        runs.setdefault("base", []).append({"seed": seed, **collect_results(base.run_dir)})
+        runs.setdefault("base", []).append({"seed": seed, **collect_results(base.run_dir, masks)})
         for r in study[1:]:
             if r.identical:
                 identical.add(r.name)
-                runs.setdefault(r.name, []).append({"seed": seed, **collect_results(base.run_dir)})
+                runs.setdefault(r.name, []).append({"seed": seed, **collect_results(base.run_dir, masks)})
                 say(f"== {r.name} (seed {seed}): identical to the base run, not run")
                 continue
             joint = r.name == "joint"
@@ -418,7 +455,7 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
             barrier()
             run_stages(r.cfg, r.run_dir, study_stages(r.cfg), registry=make(joint_bodies if joint else None),
                        echo=echo)
-            runs.setdefault(r.name, []).append({"seed": seed, **collect_results(r.run_dir)})
+            runs.setdefault(r.name, []).append({"seed": seed, **collect_results(r.run_dir, masks)})
     names = category_names(ref)
     rows: dict[str, Any] = {"base": {"label": BASE_LABEL + (f", steps x {scale:g}" if scale < 1 else ""),
                                      "changes": "", **aggregate_runs(runs["base"]), "runs": runs["base"]}}
@@ -428,7 +465,7 @@ def run_ablation(cfg: PipelineConfig, runs_root: str | Path = "runs", variants: 
                       **({"identical_to_base": True} if name in identical else {}),
                       **aggregate_runs(runs[name]), "runs": runs[name]}
     result = {"base": ref.name, "split": ref.evaluate.split, "categories": names, "train_scale": scale,
-              "seeds": seeds, "variants": rows}
+              "seeds": seeds, "masks": masks, "variants": rows}
     result["claims"] = paper_claims(rows)
     if main:
         write_json_atomic(out_dir / "ablation.json", result)

@@ -381,6 +381,10 @@ class AblateConfig(StrictModel):
     # every row again with that `seed` (same data) under runs/<name>-ablate/seed<s>/, and the
     # tables show the mean and spread over the seeds (docs/pipeline.md, "Ablations").
     seeds: list[int] = Field(default_factory=list)
+    # the masks every row's pose is scored with: 'gt' or 'predicted'; None: evaluate.masks. 'gt'
+    # where evaluate.masks is 'predicted' spares each row its segmentation pass, and a run's own row
+    # (the base at train_scale 1) is read from its evaluate/gt_masks/ (docs/pipeline.md, "Ablations")
+    masks: Optional[Literal["gt", "predicted"]] = None
 
     @field_validator("seeds")
     @classmethod

@@ -323,15 +323,21 @@ def _ablate_tiny(tiny, tmp_path, variants, **ablate_keys):
 
 @pytest.mark.slow
 def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path):
-    cfg, res, out = _ablate_tiny(tiny, tmp_path, ["no_scaling"], train_scale=0.5)
+    # ablate.masks gt on a run scored with its own masks: no row trains or runs a segmenter
+    cfg, res, out = _ablate_tiny(tiny, tmp_path, ["no_scaling"], train_scale=0.5, masks="gt")
     assert res["train_scale"] == 0.5 and set(res["variants"]) == {"base", "no_scaling"}
     assert (out / "base" / "data").is_symlink() and (out / "base" / "prior").is_symlink()
     assert not (out / "base" / "registration").is_symlink()
     assert (out / "no_scaling" / "deformation").resolve() == (out / "base" / "deformation").resolve()
-    ref = ablate.scaled_config(cfg)
-    assert stage_status(out / "base", ref) == {s: "done" for s in STAGES}
+    ref = ablate.masked_config(ablate.scaled_config(cfg), "gt")
+    assert stage_status(out / "base", ref) == {s: "missing" if s == "segment" else "done" for s in STAGES}
+    assert not (tmp_path / "runs" / "tiny" / "segment").exists() and not (out / "base" / "segment").exists()
+    assert res["masks"] == "gt" and all(r["masks"] == "gt" for v in res["variants"].values() for r in v["runs"])
+    for row in ("base", "no_scaling"):
+        assert json.loads((out / row / "evaluate" / "metrics.json").read_text())["estimator"]["masks"] == "gt"
     table = (out / "ablation.md").read_text()
     assert "steps x 0.5" in table and "0.5 of the configured steps" in table
+    assert "Pose scored with ground-truth masks in every row" in table
 
 
 def test_study_seeds_rows_and_claims(tmp_path):
@@ -344,8 +350,28 @@ def test_study_seeds_rows_and_claims(tmp_path):
     assert hb["data"] == h1["data"] and hb["prior"] != h1["prior"]  # same data, retrained networks
     assert ablate.study_rows(cfg, tmp_path, seed=3)[0].run_dir == tmp_path / "x"
     assert "segment" in ablate.study_stages(cfg)  # detected masks (the default): rows train their segmenter
-    cfg.evaluate.masks = "gt"
+    # ablate.masks: every row but the run itself is scored with those masks
+    cfg.ablate.masks = "gt"
+    rows = ablate.study_rows(cfg, tmp_path, seed=1)
+    assert [r.cfg.evaluate.masks for r in rows] == ["gt", "gt"] and "segment" not in ablate.study_stages(rows[0].cfg)
+    own = ablate.study_rows(cfg, tmp_path)
+    assert own[0].cfg is cfg and own[0].cfg.evaluate.masks == "predicted" and own[1].cfg.evaluate.masks == "gt"
+    cfg.ablate.masks, cfg.evaluate.masks = "predicted", "gt"
+    with pytest.raises(ValueError, match="ablate.masks: predicted: with ablate.train_scale 1 the base row is the run"):
+        ablate.study_rows(cfg, tmp_path)  # the run was not scored with its own masks
+    assert ablate.study_rows(cfg, tmp_path, seed=1)[0].cfg.evaluate.masks == "predicted"
+    cfg.ablate.masks = None
     assert "segment" not in ablate.study_stages(cfg)
+    # a run scored with its own masks gives its GT-mask pass's figures to a GT-mask study
+    ev = tmp_path / "run" / "evaluate"
+    (ev / "gt_masks").mkdir(parents=True)
+    (ev / "metrics.json").write_text(json.dumps({"mean": {"legacy": {"10deg5cm": 30.0}},
+                                                 "estimator": {"masks": "predicted"}, "chamfer": {"mean": 1.0}}))
+    (ev / "gt_masks" / "metrics.json").write_text(json.dumps({"mean": {"legacy": {"10deg5cm": 50.0}}}))
+    got = ablate.collect_results(tmp_path / "run", "gt")
+    assert got["pose"]["legacy"]["10deg5cm"] == 50.0 and got["masks"] == "gt" and got["chamfer"]["mean"] == 1.0
+    got = ablate.collect_results(tmp_path / "run")
+    assert got["pose"]["legacy"]["10deg5cm"] == 30.0 and got["masks"] == "predicted"
     with pytest.raises(ConfigError, match="seeds"):
         validate_config(PipelineConfig, {"name": "x", "ablate": {"seeds": [1, 1]}}, "x.yaml")
 
