@@ -14,7 +14,9 @@ means the fitting is right), the mean Chamfer distance, and the ablation table.
 ``small`` takes 1.5 to 3 h on 2 CPU cores (per machine: docs/status.md). ``--max-minutes``
 stops a config after that long (the run resumes next time); ``--no-ablate`` reports the last
 study of ``runs/<name>-ablate`` if there is one, naming the rows the current config would
-re-train; ``--no-run`` runs nothing and reports the runs as they are. ``--dry-run`` runs
+re-train; ``--no-run`` runs nothing and reports the runs as they are (with the wall clock of
+a run's last timed ``all``, kept in ``<run>/logs/bench_all.json``, while no stage has finished
+since). ``--dry-run`` runs
 ``ci`` and only the first stage of the others, and writes nothing to the README. ``--write-readme`` puts the result between the ``<!-- bench:pipeline -->``
 markers of README.md and copies each non-``ci`` run's evaluation (predictions and metrics, GT-
 and detected-mask) to ``benchmarks/results/<name>/`` (:func:`publish_results`).
@@ -27,6 +29,7 @@ import os
 import subprocess
 import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Optional
 
@@ -66,6 +69,32 @@ def _json(path: Path) -> Optional[dict]:
         return None
 
 
+WALL_FILE = "logs/bench_all.json"  # a run's last timed `all`: the wall clock a later --no-run reports
+
+
+def record_wall(run_dir: Path, rc: int, secs: float, timed_out: bool, parallel: int) -> None:
+    """Keep a timed ``all``'s wall clock in ``run_dir/`` :data:`WALL_FILE`."""
+    from drpose.utils.io import write_json_atomic
+
+    write_json_atomic(run_dir / WALL_FILE, {"wall_s": round(secs, 1), "parallel": parallel, "exit_code": rc,
+                                            "timed_out": timed_out,
+                                            "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+
+
+def recorded_wall(run_dir: Path) -> Optional[dict[str, Any]]:
+    """The last timed ``all`` of ``run_dir`` (:func:`record_wall`) when it ran every stage to the
+    end and no stage has finished since (else the run is no longer the one timed); None otherwise."""
+    rec = _json(run_dir / WALL_FILE)
+    if not rec or rec.get("exit_code") != 0 or rec.get("timed_out"):
+        return None
+    end = datetime.fromisoformat(rec["finished_at"])
+    for s in STAGES:
+        m = read_marker(run_dir / s / "DONE.json")
+        if m is None or datetime.fromisoformat(m["finished_at"]) > end:
+            return None
+    return rec
+
+
 def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optional[float], dry_run: bool,
                workers: int, run: bool = True, parallel: int = 1) -> dict[str, Any]:
     """Run (or resume) one config and collect its figures; ``run=False`` only collects them."""
@@ -77,10 +106,14 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
     common = ["--config", str(cfg_path), "--runs-root", str(runs_root), "--no-progress"]
     if not run:
         rc, secs, timed_out = 0, 0.0, False
+        rec = recorded_wall(run_dir)  # the run's own timed `all`, if it is still the run timed
+        if rec is not None:
+            secs, parallel = rec["wall_s"], rec.get("parallel", 1)
     elif first_only:
         rc, secs, timed_out = _invoke(["data", *common, "-j", str(workers)], deadline)
     else:
         rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers), "--parallel", str(parallel)], deadline)
+        record_wall(run_dir, rc, secs, timed_out, parallel)
     out: dict[str, Any] = {"config": name, "run_dir": str(run_dir), "exit_code": rc, "wall_s": secs, "parallel": parallel,
                            "timed_out": timed_out, "status": stage_status(run_dir, cfg)}
     done = {s: read_marker(run_dir / s / "DONE.json") or {} for s in STAGES}

@@ -6,6 +6,7 @@ import gzip
 import json
 
 from benchmarks import bench_pipeline as bp
+from pipelines.runner import STAGES
 
 KEYS = ("3D25", "3D50", "3D75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
 
@@ -95,6 +96,19 @@ def test_run_config_passes_parallel_and_render_shows_the_wall_clock(tmp_path, mo
     assert calls[0][0] == "all" and calls[0][-2:] == ["--parallel", "2"] and r["parallel"] == 2
     text = bp.render([r])
     assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in text
+    collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
+    assert "| wall clock of this `all` | n/a |" in bp.render([collected])  # its stages never finished
+    # a run whose stages all finished before its timed `all` ended: --no-run reports that `all`'s wall clock
+    run = tmp_path / "ci"
+    for s in STAGES:
+        (run / s).mkdir(parents=True, exist_ok=True)
+        (run / s / "DONE.json").write_text(json.dumps({"stage": s, "finished_at": "2026-12-25T10:00:00+00:00"}))
+    rec = json.loads((run / bp.WALL_FILE).read_text())
+    assert rec["wall_s"] == 3600.0 and rec["parallel"] == 2 and rec["exit_code"] == 0
+    collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
+    assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in bp.render([collected])
+    # a stage finished after it (re-run by hand): that wall clock no longer describes the run
+    (run / "evaluate" / "DONE.json").write_text(json.dumps({"stage": "evaluate", "finished_at": "2999-01-01T00:00:00+00:00"}))
     collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
     assert "| wall clock of this `all` | n/a |" in bp.render([collected])
 
