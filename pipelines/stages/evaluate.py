@@ -351,14 +351,15 @@ def _log_evaluated(log: Any, metrics: dict[str, Any]) -> None:
 def side_pass_threads(device: torch.device, threads: int) -> int:
     """Threads of the GT-mask pass when it runs in a process of its own beside the detected-mask
     pass: half of the stage's ``threads`` on the CPU (per-instance inference gains little from a
-    second thread, two passes side by side gain nearly twice; docs/pipeline.md, "Stages in
-    parallel"); 0 (one after the other, in this process) on an accelerator or with one thread."""
+    second thread, two passes side by side nearly twice; docs/pipeline.md, "Threads"); 0 (one
+    after the other, in this process) on an accelerator or with one thread."""
     return threads // 2 if device.type == "cpu" and threads >= 2 else 0
 
 
 def _both_passes(ctx: StageContext, estimator: PoseEstimator, split_dir: Path, symmetric: list[str],
-                 vis_worst: int, detected_pass: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The GT-mask pass (into ``gt_masks/``) and the detected-mask pass (into the stage folder):
+                 vis_worst: int, main_pass: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The GT-mask pass (into ``gt_masks/``) and the stage's own pass (``main_pass``: the
+    :func:`evaluate_split` keywords of the detected-mask pass, into the stage folder):
     side by side when :func:`side_pass_threads` gives the first threads of its own, else one
     after the other. Returns their metrics dicts (GT masks first)."""
     out = ctx.stage_dir / GT_MASKS
@@ -366,8 +367,8 @@ def _both_passes(ctx: StageContext, estimator: PoseEstimator, split_dir: Path, s
     side = side_pass_threads(ctx.device, total)
     if not side:
         gm = evaluate_split(estimator, split_dir, out, masks="gt", symmetric=symmetric, oracle=False, plots=False,
-                            vis_worst=vis_worst, progress=detected_pass["progress"], log=ctx.log)
-        return gm, evaluate_split(estimator, split_dir, ctx.stage_dir, **detected_pass)
+                            vis_worst=vis_worst, progress=main_pass["progress"], log=ctx.log)
+        return gm, evaluate_split(estimator, split_dir, ctx.stage_dir, **main_pass)
     import multiprocessing as mp
 
     out.mkdir(parents=True, exist_ok=True)
@@ -381,7 +382,7 @@ def _both_passes(ctx: StageContext, estimator: PoseEstimator, split_dir: Path, s
     ctx.log("gt_masks_pass", threads=side, console=str(console))
     torch.set_num_threads(total - side)
     try:
-        metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, **detected_pass)
+        metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, **main_pass)
         proc.join()
     finally:
         torch.set_num_threads(total)
@@ -442,17 +443,17 @@ def run(ctx: StageContext, *, progress: bool = True) -> dict[str, Any]:
     symmetric = symmetric_categories(cfg, estimator.categories)
     gt_block = None
     vis_worst = int(getattr(ev, "vis_worst", 8))  # evaluate.vis_worst: failure overlays per category, 0 = none
-    detected_pass = dict(masks=ev.masks, symmetric=symmetric, vis_worst=vis_worst, progress=progress, log=ctx.log)
+    main_pass = dict(masks=ev.masks, symmetric=symmetric, vis_worst=vis_worst, progress=progress, log=ctx.log)
     if str(ev.masks) == "predicted":
         if estimator.segmenter is None:
             raise StageError(f"{ctx.run_dir / 'segment' / 'model.pt'}: missing; evaluate.masks: predicted needs the "
                              "segment stage (or set evaluate.masks: gt)")
-        gm, metrics = _both_passes(ctx, estimator, split_dir, symmetric, vis_worst, detected_pass)
+        gm, metrics = _both_passes(ctx, estimator, split_dir, symmetric, vis_worst, main_pass)
         gt_block = {"mean": gm["mean"], "metrics": f"{GT_MASKS}/metrics.json"}
         if "vis" in gm:
             gt_block["vis"] = f"{GT_MASKS}/{gm['vis']['dir']}"
     else:
-        metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, **detected_pass)
+        metrics = evaluate_split(estimator, split_dir, ctx.stage_dir, **main_pass)
     if gt_block is not None:
         metrics["gt_masks"] = gt_block
         # the deformation's quality is a property of the instances, not of the masks: the headline
