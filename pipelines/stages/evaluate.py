@@ -350,9 +350,9 @@ def _log_evaluated(log: Any, metrics: dict[str, Any]) -> None:
 
 def side_pass_threads(device: torch.device, threads: int) -> int:
     """Threads of the GT-mask pass when it runs in a process of its own beside the detected-mask
-    pass: half of the stage's ``threads`` on the CPU (per-instance inference gains little from a
-    second thread, two passes side by side nearly twice; docs/pipeline.md, "Threads"); 0 (one
-    after the other, in this process) on an accelerator or with one thread."""
+    pass: half of the stage's ``threads`` on the CPU (per-instance inference runs well under twice
+    as fast with two threads; docs/pipeline.md, "Threads", has the times); 0 (one after the
+    other, in this process) on an accelerator or with one thread."""
     return threads // 2 if device.type == "cpu" and threads >= 2 else 0
 
 
