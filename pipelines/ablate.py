@@ -43,9 +43,9 @@ from pipelines.stages import deformation as deformation_stage
 from pipelines.stages.joint import joint_deformation_stage, joint_registration_stage
 from pipelines.training import barrier, dist_info
 
-__all__ = ["BASE_LABEL", "POSE_KEYS", "CLAIMS", "study_masks", "masked_config", "variant_config", "scaled_config", "seeded_config", "study_seeds",
-           "ablation_dir", "StudyRow", "study_rows", "study_stages", "link_shared_stages", "collect_results",
-           "aggregate_runs", "paper_claims", "render_ablation", "run_ablation"]
+__all__ = ["BASE_LABEL", "POSE_KEYS", "CLAIMS", "study_masks", "masked_config", "variant_config", "scaled_config",
+           "seeded_config", "study_seeds", "ablation_dir", "StudyRow", "study_rows", "study_stages",
+           "link_shared_stages", "collect_results", "aggregate_runs", "paper_claims", "render_ablation", "run_ablation"]
 
 BASE_LABEL = "two-stage (configured)"
 POSE_KEYS = ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "3D50")

@@ -108,7 +108,8 @@ def test_run_config_passes_parallel_and_render_shows_the_wall_clock(tmp_path, mo
     collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
     assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in bp.render([collected])
     # a stage finished after it (re-run by hand): that wall clock no longer describes the run
-    (run / "evaluate" / "DONE.json").write_text(json.dumps({"stage": "evaluate", "finished_at": "2999-01-01T00:00:00+00:00"}))
+    later = {"stage": "evaluate", "finished_at": "2999-01-01T00:00:00+00:00"}
+    (run / "evaluate" / "DONE.json").write_text(json.dumps(later))
     collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
     assert "| wall clock of this `all` | n/a |" in bp.render([collected])
 

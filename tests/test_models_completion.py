@@ -173,7 +173,9 @@ def test_overfits_one_batch():
     p_hat, c, d = normalize_points(partial)
     gt = apply_normalization(full, c, d)
     net = small_net()
-    first, last = overfit(lambda: completion_loss(net(p_hat), gt)["loss"], net.parameters(), lr=1e-3)
+    # up to 600 steps: the AMD EPYC with AVX-512 needs a few more than 300 (10.6 % at step 300),
+    # the AVX2 machines fewer; the loop stops at 10 % either way
+    first, last = overfit(lambda: completion_loss(net(p_hat), gt)["loss"], net.parameters(), lr=1e-3, steps=600)
     assert last < 0.1 * first, (first, last)
 
 
