@@ -109,8 +109,8 @@ def test_ci_all_stages_and_run_directory_contract(ci_run):
     assert set(m["gt_masks"]["mean"]) == {"legacy", "correct"}
     gm = json.loads((run / "evaluate" / "gt_masks" / "metrics.json").read_text())
     assert gm["mean"] == m["gt_masks"]["mean"] and gm["estimator"]["masks"] == "gt"
-    # with two or more threads the GT-mask pass ran in a process of its own (tests/test_eval_vis.py)
-    side = read_marker(run / "evaluate" / "DONE.json")["threads"] >= 2
+    # on the CPU with two or more threads the GT-mask pass ran in a process of its own (tests/test_eval_vis.py)
+    side = read_marker(run / "evaluate" / "DONE.json")["threads"] >= 2 and not torch.cuda.is_available()
     assert (run / "evaluate" / "gt_masks" / "console.txt").is_file() == side
     report = (run / "evaluate" / "report.md").read_text()
     assert "## Detected masks vs ground-truth masks" in report and "| gt | correct |" in report
