@@ -221,6 +221,37 @@ def test_ci_mask_misses_benchmark(ci_run):
 
 
 @pytest.mark.slow
+def test_ci_classifier_border_benchmark(ci_run, tmp_path):
+    """benchmarks/bench_classifier_border.py on the ci run: every GT crop counted once, the
+    accuracies are the classifier's, the wrong crops are drawn."""
+    from PIL import Image
+
+    from benchmarks.bench_classifier_border import border_table, classify, draw_wrong, report, touches_border
+
+    edge, inside = np.zeros((4, 5), bool), np.zeros((4, 5), bool)
+    edge[1, 4], inside[1:3, 1:4] = True, True
+    assert touches_border(edge) and not touches_border(inside)
+    run, _ = ci_run
+    res = classify(run, "val")
+    try:
+        n = len(res["label"])
+        assert n > 0 and res["pred"].shape == res["border"].shape == res["area"].shape == (n,)
+        assert np.all(res["area"] > 0)
+        t = border_table(res)
+        assert sum(r["border"]["n"] + r["inside"]["n"] for r in t.values()) == n
+        right = sum(round((r[w]["accuracy"] or 0) * r[w]["n"]) for r in t.values() for w in ("border", "inside"))
+        assert right == int((res["pred"] == res["label"]).sum())
+        assert "| category | at the border: n |" in report(res, run, "val")
+        cat = res["categories"][int(np.bincount(res["label"]).argmax())]
+        drawn = draw_wrong(res, cat, tmp_path / "w.png")
+        j = res["categories"].index(cat)
+        assert drawn == min(24, int(((res["label"] == j) & (res["pred"] != j)).sum()))
+        assert not drawn or Image.open(tmp_path / "w.png").size[0] == 4 * 2 * 2 * res["net"].config.crop_size
+    finally:
+        res["ds"].close()
+
+
+@pytest.mark.slow
 def test_ci_mask_cleanup_benchmark(ci_run, tmp_path):
     """benchmarks/bench_mask_cleanup.py on the ci run: the stage's own setting reproduces the
     stage's detected-mask figures; a setting's folder is reused; bad settings are named."""
