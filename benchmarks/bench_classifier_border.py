@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks.readme import machine_line  # noqa: E402
+from benchmarks.readme import machine_line, run_problem  # noqa: E402
 
 BATCH = 64
 
@@ -146,17 +146,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    if not (a.run / "segment" / "classifier.pt").is_file():
-        print(f"error: {a.run}: no segment/classifier.pt (run the segment stage with its classifier)", file=sys.stderr)
-        return 2
-    if not (a.run / "data" / a.split / "dataset.json").is_file():
-        print(f"error: {a.run}: no split '{a.split}' under data/", file=sys.stderr)
+    problem = run_problem(a.run, a.split, "segment/classifier.pt", "run the segment stage with its classifier")
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
     res = classify(a.run, a.split)
-    if a.category not in res["categories"]:
-        print(f"error: --category {a.category}: not one of the run's {res['categories']}", file=sys.stderr)
-        return 2
     try:
+        if a.category not in res["categories"]:
+            print(f"error: --category {a.category}: not one of the run's {res['categories']}", file=sys.stderr)
+            return 2
         print(report(res, a.run, a.split))
         if a.png is not None:
             print(f"\n{draw_wrong(res, a.category, a.png)} crops of {a.category} named wrong drawn in {a.png}")

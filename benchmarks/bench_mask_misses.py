@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks.readme import machine_line  # noqa: E402
+from benchmarks.readme import machine_line, run_problem  # noqa: E402
 
 HEIGHT_EDGES = (0.003, 0.006, 0.01, 0.015, 0.02, 0.03, 0.05)  # metres above the table plane
 BANDS = 5
@@ -152,11 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    if not (a.run / "segment" / "model.pt").is_file():
-        print(f"error: {a.run}: no segment/model.pt (run the segment stage first)", file=sys.stderr)
-        return 2
-    if not (a.run / "data" / a.split / "dataset.json").is_file():
-        print(f"error: {a.run}: no split '{a.split}' under data/", file=sys.stderr)
+    problem = run_problem(a.run, a.split, "segment/model.pt", "run the segment stage first")
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
     print(report(measure(a.run, a.split, a.frames), a.run, a.split))
     return 0

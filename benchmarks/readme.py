@@ -1,4 +1,4 @@
-"""Shared benchmark helpers: machine description and README figure blocks."""
+"""Shared benchmark helpers: machine description, README figure blocks, a run's inputs."""
 from __future__ import annotations
 
 import os
@@ -56,3 +56,14 @@ def replace_block(readme: Path, tag: str, body: str) -> None:
     tmp = readme.with_suffix(".md.tmp")
     tmp.write_text(text)
     os.replace(tmp, readme)
+
+
+def run_problem(run: Path, split: str, needs: str, hint: str) -> str | None:
+    """The error line of a benchmark that reads the trained run ``run``: ``run/needs`` missing
+    (``hint`` says what writes it) or the split ``split`` not rendered under ``run/data/``;
+    None when both are there."""
+    if not (Path(run) / needs).is_file():
+        return f"error: {run}: no {needs} ({hint})"
+    if not (Path(run) / "data" / split / "dataset.json").is_file():
+        return f"error: {run}: no split '{split}' under data/"
+    return None

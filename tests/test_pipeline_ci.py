@@ -221,17 +221,25 @@ def test_ci_mask_misses_benchmark(ci_run):
 
 
 @pytest.mark.slow
-def test_ci_classifier_border_benchmark(ci_run, tmp_path):
+def test_ci_classifier_border_benchmark(ci_run, tmp_path, capsys):
     """benchmarks/bench_classifier_border.py on the ci run: every GT crop counted once, the
-    accuracies are the classifier's, the wrong crops are drawn."""
+    accuracies are the classifier's, the wrong crops are drawn; a run without a classifier,
+    a split not rendered and an unknown category are named."""
     from PIL import Image
 
-    from benchmarks.bench_classifier_border import border_table, classify, draw_wrong, report, touches_border
+    from benchmarks.bench_classifier_border import border_table, classify, draw_wrong, main, report, touches_border
+
+    run, _ = ci_run
+    assert main(["--run", str(tmp_path / "none")]) == 2
+    assert main(["--run", str(run), "--split", "test"]) == 2
+    assert main(["--run", str(run), "--category", "cup"]) == 2
+    err = capsys.readouterr().err
+    assert "none: no segment/classifier.pt (run the segment stage" in err and "no split 'test' under data/" in err
+    assert "--category cup: not one of the run's" in err
 
     edge, inside = np.zeros((4, 5), bool), np.zeros((4, 5), bool)
     edge[1, 4], inside[1:3, 1:4] = True, True
     assert touches_border(edge) and not touches_border(inside)
-    run, _ = ci_run
     res = classify(run, "val")
     try:
         n = len(res["label"])
