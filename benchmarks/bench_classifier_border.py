@@ -43,6 +43,7 @@ def classify(run: Path, split: str) -> dict[str, Any]:
     import h5py
 
     from drpose.data.crops import InstanceCropDataset
+    from drpose.data.frame_cache import FrameCache
     from drpose.models import MODEL_REGISTRY, build_from_checkpoint
     from pipelines.config import load_pipeline_config
 
@@ -58,16 +59,25 @@ def classify(run: Path, split: str) -> dict[str, Any]:
         for k in range(0, len(ds), BATCH):
             x = torch.stack([ds[i]["crop"] for i in range(k, min(k + BATCH, len(ds)))])
             preds.append(net(x).argmax(-1))
-    border, area, masks = [], [], {}
-    for i in range(len(ds)):
-        d = ds.describe(i)
-        key = (d["shard"], d["frame"])
-        if key not in masks:
-            with h5py.File(d["shard"], "r") as f:
-                masks[key] = f["mask"][d["frame"]]
-        m = masks[key] == d["instance"]
-        border.append(touches_border(m))
-        area.append(int(m.sum()))
+    # the samples come in shard and frame order: one file open per shard, one frame's mask held,
+    # read by the shards' own (checksummed) reader
+    border, area, reader = [], [], FrameCache(0)
+    f, at, mask = None, None, None
+    try:
+        for i in range(len(ds)):
+            d = ds.describe(i)
+            if f is None or d["shard"] != at[0]:
+                if f is not None:
+                    f.close()
+                f, at = h5py.File(d["shard"], "r"), (d["shard"], None)
+            if d["frame"] != at[1]:
+                mask, at = reader.read(f, Path(d["shard"]), "mask", d["frame"]), (d["shard"], d["frame"])
+            m = mask == d["instance"]
+            border.append(touches_border(m))
+            area.append(int(m.sum()))
+    finally:
+        if f is not None:
+            f.close()
     return {"categories": names, "label": ds.labels, "pred": torch.cat(preds).numpy() if preds else np.zeros(0, int),
             "border": np.array(border, bool), "area": np.array(area, np.int64), "ds": ds, "net": net}
 

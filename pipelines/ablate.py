@@ -169,12 +169,12 @@ def study_rows(cfg: PipelineConfig, runs_root: str | Path = "runs",
     out_dir = ablation_dir(cfg, root)
     own = seed is None or seed == cfg.seed
     masks = study_masks(cfg)
-    ref = masked_config(scaled_config(cfg), masks) if cfg.ablate.train_scale < 1 else cfg
+    ref = scaled_config(cfg) if cfg.ablate.train_scale < 1 else cfg
     if not own:
         out_dir = out_dir / f"seed{seed}"
         base = StudyRow("base", masked_config(seeded_config(ref, seed), masks), out_dir / "base")
     elif cfg.ablate.train_scale < 1:
-        base = StudyRow("base", ref, out_dir / "base")
+        base = StudyRow("base", masked_config(ref, masks), out_dir / "base")
     else:
         scored = str(cfg.evaluate.masks)
         if masks != scored and not (masks == "gt" and scored == "predicted"):

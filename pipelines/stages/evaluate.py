@@ -348,6 +348,12 @@ def _log_evaluated(log: Any, metrics: dict[str, Any]) -> None:
         **{f"status_{k}": v for k, v in est["status"].items()})
 
 
+def _gt_pass_keys(symmetric: list[str], vis_worst: int) -> dict[str, Any]:
+    """The :func:`evaluate_split` keywords of the GT-mask pass beside a detected-mask one (no
+    oracle and no plots: the stage's own pass has them), wherever it runs."""
+    return dict(masks="gt", symmetric=symmetric, oracle=False, plots=False, vis_worst=vis_worst)
+
+
 def side_pass_threads(device: torch.device, threads: int) -> int:
     """Threads of the GT-mask pass when it runs in a process of its own beside the detected-mask
     pass: half of the stage's ``threads`` on the CPU (per-instance inference runs well under twice
@@ -366,8 +372,8 @@ def _both_passes(ctx: StageContext, estimator: PoseEstimator, split_dir: Path, s
     total = torch.get_num_threads()
     side = side_pass_threads(ctx.device, total)
     if not side:
-        gm = evaluate_split(estimator, split_dir, out, masks="gt", symmetric=symmetric, oracle=False, plots=False,
-                            vis_worst=vis_worst, progress=main_pass["progress"], log=ctx.log)
+        gm = evaluate_split(estimator, split_dir, out, **_gt_pass_keys(symmetric, vis_worst),
+                            progress=main_pass["progress"], log=ctx.log)
         return gm, evaluate_split(estimator, split_dir, ctx.stage_dir, **main_pass)
     import multiprocessing as mp
 
@@ -410,8 +416,7 @@ def _gt_pass(run_dir: str, split_dir: str, out_dir: str, seed: int, size_quantil
     torch.set_num_threads(threads)
     try:
         est = PoseEstimator.from_run(run_dir, device="cpu", seed=seed, size_quantile=size_quantile)
-        evaluate_split(est, Path(split_dir), Path(out_dir), masks="gt", symmetric=symmetric, oracle=False,
-                       plots=False, vis_worst=vis_worst, progress=False)
+        evaluate_split(est, Path(split_dir), Path(out_dir), **_gt_pass_keys(symmetric, vis_worst), progress=False)
     except BaseException:
         traceback.print_exc()
         sys.stdout.flush()
