@@ -81,6 +81,11 @@ def record_wall(run_dir: Path, rc: int, secs: float, timed_out: bool, parallel: 
                                             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
 
 
+def done_stamps(run_dir: Path) -> dict[str, Optional[str]]:
+    """Each stage's DONE.json ``finished_at`` (None: not done): an ``all`` that runs a stage changes them."""
+    return {s: (read_marker(run_dir / s / "DONE.json") or {}).get("finished_at") for s in STAGES}
+
+
 def recorded_wall(run_dir: Path) -> Optional[dict[str, Any]]:
     """The last timed ``all`` of ``run_dir`` (:func:`record_wall`) when it ran every stage to the
     end and no stage has finished since (else the run is no longer the one timed); None otherwise."""
@@ -112,14 +117,21 @@ def run_config(name: str, runs_root: Path, *, ablate: bool, max_minutes: Optiona
     elif first_only:
         rc, secs, timed_out = _invoke(["data", *common, "-j", str(workers)], deadline)
     else:
+        before = done_stamps(run_dir)
         rc, secs, timed_out = _invoke(["all", *common, "-j", str(workers), "--parallel", str(parallel)], deadline)
-        record_wall(run_dir, rc, secs, timed_out, parallel)
+        if rc != 0 or timed_out or done_stamps(run_dir) != before:  # an `all` with nothing to do keeps the last record
+            record_wall(run_dir, rc, secs, timed_out, parallel)
+        elif (rec := recorded_wall(run_dir)) is not None:
+            secs, parallel = rec["wall_s"], rec.get("parallel", 1)
     out: dict[str, Any] = {"config": name, "run_dir": str(run_dir), "exit_code": rc, "wall_s": secs, "parallel": parallel,
                            "timed_out": timed_out, "status": stage_status(run_dir, cfg)}
     done = {s: read_marker(run_dir / s / "DONE.json") or {} for s in STAGES}
     # every invocation of a stage that was killed (deadline) and resumed counts
     out["stage_s"] = {s: d.get("seconds_total", d.get("seconds")) for s, d in done.items()}
     out["stage_threads"] = {s: d.get("threads") for s, d in done.items()}
+    # a stage that took its network from an earlier run of it (segment, when only its classifier
+    # changed) timed only the rest
+    out["stage_reused"] = [s for s, d in done.items() if (d.get("summary") or {}).get("network_reused")]
     out.update(accuracy(run_dir / "evaluate"))
     abl = runs_root / f"{cfg.name}-ablate"
     if ablate and run and not first_only and rc == 0:
@@ -203,12 +215,21 @@ def publish_results(run_dir: Path, dest: Path) -> list[Path]:
 
 
 def stale_ablation_rows(cfg: Any, runs_root: Path) -> list[str]:
-    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would re-train
-    (a stage not done under it)."""
+    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would re-train (a
+    stage the row runs, :func:`pipelines.ablate.study_stages`, not done under it: a row scored
+    with GT masks does not go stale when only the segmenter changed)."""
     from pipelines import ablate
 
-    return [r.name for r in ablate.study_rows(cfg, runs_root)
-            if not r.run_dir.is_dir() or any(st != "done" for st in stage_status(r.run_dir, r.cfg).values())]
+    def stale(row: Any) -> bool:
+        status = stage_status(row.run_dir, row.cfg)
+        return any(status[s] != "done" for s in ablate.study_stages(row.cfg))
+
+    out = []
+    for seed in ablate.study_seeds(cfg):
+        tag = "" if seed == cfg.seed else f" (seed {seed})"
+        out += [r.name + tag for r in ablate.study_rows(cfg, runs_root, seed=seed)
+                if not r.run_dir.is_dir() or stale(r)]
+    return out
 
 
 def ablation_seconds(abl_dir: Path) -> float:
@@ -234,7 +255,8 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
     names = [r["config"] for r in results]
     lines += ["| stage | " + " | ".join(f"`{n}` (s)" for n in names) + " |", "|---|" + "---:|" * len(names)]
     for s in STAGES:
-        lines.append(f"| {s} | " + " | ".join(_fmt(r["stage_s"].get(s)) for r in results) + " |")
+        lines.append(f"| {s} | " + " | ".join(_fmt(r["stage_s"].get(s)) + (" (network reused, not timed)" if s in
+                                                  r.get("stage_reused", ()) else "") for r in results) + " |")
     def total(r: dict[str, Any]) -> str:
         vals = [v for v in r["stage_s"].values() if v is not None]
         done = len(vals) == len(STAGES)

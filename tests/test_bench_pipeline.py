@@ -89,27 +89,49 @@ def test_run_config_without_running_collects_the_run_as_it_is(tmp_path, monkeypa
     assert set(r["status"].values()) <= {"missing", "partial", "done", "stale"}
 
 
-def test_run_config_passes_parallel_and_render_shows_the_wall_clock(tmp_path, monkeypatch):
-    calls = []
-    monkeypatch.setattr(bp, "_invoke", lambda args, deadline: (calls.append(args), (0, 3600.0, False))[1])
-    r = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, parallel=2)
-    assert calls[0][0] == "all" and calls[0][-2:] == ["--parallel", "2"] and r["parallel"] == 2
-    text = bp.render([r])
-    assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in text
-    collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
-    assert "| wall clock of this `all` | n/a |" in bp.render([collected])  # its stages never finished
-    # a run whose stages all finished before its timed `all` ended: --no-run reports that `all`'s wall clock
-    run = tmp_path / "ci"
+def _finish_stages(run, when: str) -> None:
     for s in STAGES:
         (run / s).mkdir(parents=True, exist_ok=True)
-        (run / s / "DONE.json").write_text(json.dumps({"stage": s, "finished_at": "2026-12-25T10:00:00+00:00"}))
+        (run / s / "DONE.json").write_text(json.dumps({"stage": s, "finished_at": when}))
+
+
+def test_run_config_passes_parallel_and_render_shows_the_wall_clock(tmp_path, monkeypatch):
+    from datetime import datetime, timezone
+
+    calls, run = [], tmp_path / "ci"
+
+    def timed_all(args, deadline):  # every stage runs and finishes now
+        calls.append(args)
+        _finish_stages(run, datetime.now(timezone.utc).isoformat(timespec="seconds"))
+        return 0, 3600.0, False
+
+    monkeypatch.setattr(bp, "_invoke", timed_all)
+    r = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, parallel=2)
+    assert calls[0][0] == "all" and calls[0][-2:] == ["--parallel", "2"] and r["parallel"] == 2
+    assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in bp.render([r])
     rec = json.loads((run / bp.WALL_FILE).read_text())
     assert rec["wall_s"] == 3600.0 and rec["parallel"] == 2 and rec["exit_code"] == 0
+    # its stages all finished before the timed `all` ended: --no-run reports that `all`'s wall clock
     collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
     assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in bp.render([collected])
+    # an `all` with nothing left to do (e.g. before an ablation) keeps and reports the timed one
+    monkeypatch.setattr(bp, "_invoke", lambda args, deadline: (0, 4.0, False))
+    again = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, parallel=1)
+    assert json.loads((run / bp.WALL_FILE).read_text()) == rec
+    assert "| wall clock of this `all` | 3600.0 (`--parallel 2`) |" in bp.render([again])
     # a stage finished after it (re-run by hand): that wall clock no longer describes the run
     later = {"stage": "evaluate", "finished_at": "2999-01-01T00:00:00+00:00"}
     (run / "evaluate" / "DONE.json").write_text(json.dumps(later))
+    collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
+    assert "| wall clock of this `all` | n/a |" in bp.render([collected])
+    # a segment stage re-run with its network reused timed the classifier alone, and says so
+    (run / "segment" / "DONE.json").write_text(json.dumps({"stage": "segment", "seconds": 800.0, "finished_at": later[
+        "finished_at"], "summary": {"network_reused": True}}))
+    collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
+    assert "| segment | 800.0 (network reused, not timed) |" in bp.render([collected])
+    # no stage finished at all: n/a
+    _finish_stages(run, "2000-01-01T00:00:00+00:00")
+    (run / bp.WALL_FILE).unlink()
     collected = bp.run_config("ci", tmp_path, ablate=False, max_minutes=None, dry_run=False, workers=2, run=False)
     assert "| wall clock of this `all` | n/a |" in bp.render([collected])
 

@@ -338,6 +338,15 @@ def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path)
     table = (out / "ablation.md").read_text()
     assert "steps x 0.5" in table and "0.5 of the configured steps" in table
     assert "Pose scored with ground-truth masks in every row" in table
+    # bench_pipeline's stale rows: a GT-mask row does not go stale when only the segmenter changes
+    from benchmarks.bench_pipeline import stale_ablation_rows
+
+    cfg.ablate.variants = ["no_scaling"]
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == []
+    cfg.segment.classifier.truncate = 0.3
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == []
+    cfg.registration.train.steps += 1
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == ["base", "no_scaling"]
 
 
 def test_study_seeds_rows_and_claims(tmp_path):
