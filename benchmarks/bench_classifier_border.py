@@ -53,7 +53,7 @@ def classify(run: Path, split: str) -> dict[str, Any]:
     c, names = net.config, list(ck["extra"]["categories"])
     ds = InstanceCropDataset([run / "data" / split], names, crop_size=c.crop_size, margin=c.margin, augment=False,
                              seed=cfg.seed, min_pixels=cfg.segment.classifier.min_pixels, use_height=c.use_height,
-                             depth_scale=c.depth_scale, height_scale=c.height_scale)
+                             depth_scale=c.depth_scale, height_scale=c.height_scale, frame_channel=c.frame_channel)
     preds = []
     with torch.inference_mode():
         for k in range(0, len(ds), BATCH):

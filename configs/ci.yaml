@@ -45,6 +45,8 @@ segment:
     cache_mb: 64
     background: true     # as small.yaml: the background class
     refine_masks: true   # as small.yaml: the mask head
+    frame_channel: true  # as small.yaml: the in-frame channel
+    truncate: 0.3        # as small.yaml: made-up border cuts
     flip_test: true        # as small.yaml: mirrored crops averaged in
     drop_background: false # as small.yaml: background-likeliest instances kept, low-scored
 

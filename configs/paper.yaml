@@ -54,6 +54,8 @@ segment:
     val_max: 2048
     background: true     # the background class, as small.yaml (docs/networks.md, "Instance classifier")
     refine_masks: true   # the mask head, as small.yaml (docs/networks.md, "Instance classifier")
+    frame_channel: true  # as small.yaml: the in-frame channel (docs/networks.md, "Instance classifier")
+    truncate: 0.3        # as small.yaml: made-up border cuts
     flip_test: true        # as small.yaml: mirrored crops averaged in
     drop_background: false # as small.yaml: background-likeliest instances kept, low-scored
 

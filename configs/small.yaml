@@ -52,6 +52,9 @@ segment:
     background: true
     # a mask head that redraws each proposal's mask on its crop (docs/networks.md)
     refine_masks: true
+    # an in-frame crop channel, and 0.3 of the training crops cut by a made-up border (docs/networks.md)
+    frame_channel: true
+    truncate: 0.3
     # inference: mirrored crops averaged in; background-likeliest instances kept at a lowered score
     flip_test: true
     drop_background: false

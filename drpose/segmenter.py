@@ -274,7 +274,7 @@ class Segmenter:
                                       f"the frame of the masks, {tuple(det.masks.shape[1:])}")
         height = frame_height(dep) if c.use_height else None
         crops = instance_crops(col, dep, torch.from_numpy(det.masks), c.crop_size, margin=c.margin, height=height,
-                               depth_scale=c.depth_scale, height_scale=c.height_scale)
+                               depth_scale=c.depth_scale, height_scale=c.height_scale, frame=c.frame_channel)
         device = next(self.classifier.parameters()).device
         was = self.classifier.training
         self.classifier.eval()

@@ -225,13 +225,19 @@ class SegmentClassifier(StrictModel):
     # cross-entropy x `mask_weight` on the object samples; docs/networks.md, "Instance classifier")
     refine_masks: bool = False
     mask_weight: float = Field(1.0, gt=0.0)
+    # an in-frame channel in the crops (1 in the frame, 0 beyond its border), and the share of
+    # training crops cut by a made-up border (docs/networks.md, "Instance classifier")
+    frame_channel: bool = False
+    truncate: float = Field(0.0, ge=0.0, le=1.0)
     # inference (segmenter, evaluate, predict): average the softmax and mask logits over each crop
     # and its mirror image; keep the instances the background class finds likeliest, at their
     # category's score (false) or drop them (true) (docs/networks.md, "Instance classifier")
     flip_test: bool = False
     drop_background: bool = True
 
-    LATER: ClassVar[dict[str, Any]] = {"flip_test": False, "drop_background": True}  # added 2026-12-18
+    # added 2026-12-18 (flip_test, drop_background) and 2026-12-25 (frame_channel, truncate)
+    LATER: ClassVar[dict[str, Any]] = {"flip_test": False, "drop_background": True, "frame_channel": False,
+                                       "truncate": 0.0}
 
 
 class SegmentStage(_TrainStage):

@@ -21,6 +21,11 @@ With ``background`` the dataset also yields samples of the classifier's backgrou
 augmented as the objects) and table blobs (:func:`ellipse_mask` around a random non-object
 pixel of a random frame, object pixels cut out), the false proposals a bottom-up segmenter
 makes on clutter and table.
+
+With ``truncate`` a share of the training crops is cut by a made-up frame border
+(:func:`border_cut`): a third of the val instances of ``small`` touch the frame's border, and
+the classifier names them right far less often than the others (docs/status.md); the cut gives
+it more of them, with the in-frame channel (``frame_channel``) marking where the frame ends.
 """
 from __future__ import annotations
 
@@ -44,7 +49,7 @@ from .segmentation import ColorJitter, checked_augmentation, jitter_color
 from .shards import (ShardFormatError, ShardInfo, _LazyShards, category_labels, check_run_categories,
                      checked_categories, read_dataset)
 
-__all__ = ["InstanceCropDataset", "coarsen_mask", "ellipse_mask", "background_count"]
+__all__ = ["InstanceCropDataset", "coarsen_mask", "ellipse_mask", "background_count", "border_cut"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +93,40 @@ def ellipse_mask(shape: tuple[int, int], center: tuple[float, float], axes: tupl
     return (u / max(axes[0], 0.5)) ** 2 + (v / max(axes[1], 0.5)) ** 2 <= 1.0
 
 
+def border_cut(mask: np.ndarray, side: int, keep: float) -> tuple[int, int, int, int]:
+    """Where a frame border would cut ``mask`` so that ``keep`` of its bounding box stays.
+
+    Args:
+        mask: (h, w) bool, with at least one pixel.
+        side: the border: 0 top, 1 bottom, 2 left, 3 right.
+        keep: in (0, 1], the share of the mask's extent across that border that stays
+            (at least one row or column).
+
+    Returns:
+        (ya, yb, xa, xb): the rows ya .. yb-1 and columns xa .. xb-1 of ``mask`` that stay in
+        the frame (the whole of it but for the cut side). The mask's last row (column) on the
+        far side stays, so some mask pixel always does.
+    """
+    h, w = mask.shape
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if rows.size == 0:
+        raise ValueError("border_cut needs a mask with at least one pixel")
+    if side not in (0, 1, 2, 3) or not 0.0 < keep <= 1.0:
+        raise ValueError(f"side must be 0..3 and keep in (0, 1], got {side}, {keep}")
+    lo, hi = (rows[0], rows[-1]) if side < 2 else (cols[0], cols[-1])
+    n = max(int(math.floor(keep * (hi - lo + 1))), 1)
+    ya, yb, xa, xb = 0, h, 0, w
+    if side == 0:
+        ya = int(hi) + 1 - n
+    elif side == 1:
+        yb = int(lo) + n
+    elif side == 2:
+        xa = int(hi) + 1 - n
+    else:
+        xb = int(lo) + n
+    return ya, yb, xa, xb
+
+
 def background_count(objects: int, fraction: float) -> int:
     """Background samples beside ``objects`` object samples so that they are ``fraction`` of all
     (0 <= fraction < 1): round(objects x fraction / (1 - fraction))."""
@@ -107,11 +146,15 @@ class InstanceCropDataset(Dataset):
             horizontal flip (p 0.5), colour jitter (``color_jitter``), depth noise
             (``noise`` with probability ``noise_prob``; ``holes`` thinned to the window's share
             of the frame), mask coarsening (:func:`coarsen_mask`, probability ``mask_jitter``,
-            radius 1..3, threshold uniform in [0.3, 0.7]).
+            radius 1..3, threshold uniform in [0.3, 0.7]). With ``truncate`` > 0, first: with
+            that probability a border cut (:func:`border_cut`: a side uniform of the four,
+            ``keep`` uniform in ``truncate_keep``), kept when at least ``min_pixels`` mask
+            pixels stay; the crop box then fits the cut mask, as for an object the frame cuts.
         seed: base of the per-sample RNG ``default_rng([seed, epoch, index])``.
         min_pixels: instances with fewer mask pixels with depth (the shard's ``visible_pixels``)
             are skipped; :attr:`skipped` counts them per category.
-        use_height, depth_scale, height_scale: the crop channels (as the classifier's config).
+        use_height, depth_scale, height_scale, frame_channel: the crop channels (as the
+            classifier's config).
         cache_mb: memory for decoded windows (per process; samples beyond it are read each
             time). Caching changes no value; it pays with ``num_workers`` 0 (workers are
             restarted every epoch and lose theirs).
@@ -163,6 +206,9 @@ class InstanceCropDataset(Dataset):
         blob_size: tuple[float, float] = (24.0, 160.0),
         mask_targets: bool = False,
         frame_cache: FrameCache | None = None,
+        frame_channel: bool = False,
+        truncate: float = 0.0,
+        truncate_keep: tuple[float, float] = (0.3, 0.9),
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
@@ -188,7 +234,10 @@ class InstanceCropDataset(Dataset):
             raise ValueError(f"background_fraction must be in [0, 1), got {background_fraction}")
         if not 1.0 <= blob_size[0] <= blob_size[1] < math.inf:
             raise ValueError(f"blob_size must be (lo, hi) pixels with 1 <= lo <= hi, got {blob_size!r}")
-        for name, p in (("noise_prob", noise_prob), ("mask_jitter", mask_jitter), ("blob_share", blob_share)):
+        if not 0.0 < truncate_keep[0] <= truncate_keep[1] <= 1.0:
+            raise ValueError(f"truncate_keep must be (lo, hi) with 0 < lo <= hi <= 1, got {truncate_keep!r}")
+        for name, p in (("noise_prob", noise_prob), ("mask_jitter", mask_jitter), ("blob_share", blob_share),
+                        ("truncate", truncate)):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {p}")
         noise, color_jitter = checked_augmentation(noise, color_jitter)
@@ -201,7 +250,8 @@ class InstanceCropDataset(Dataset):
         self.mask_jitter = float(mask_jitter)
         self.background, self.background_fraction = bool(background), float(background_fraction)
         self.blob_share, self.blob_size = float(blob_share), (float(blob_size[0]), float(blob_size[1]))
-        self.mask_targets = bool(mask_targets)
+        self.mask_targets, self.frame_channel = bool(mask_targets), bool(frame_channel)
+        self.truncate, self.truncate_keep = float(truncate), (float(truncate_keep[0]), float(truncate_keep[1]))
 
         self.roots = [Path(r) for r in roots]
         indices = [read_dataset(r) for r in self.roots]
@@ -321,6 +371,8 @@ class InstanceCropDataset(Dataset):
         if self.augment:  # every box the jitter can draw: centre +- shift, side up to the largest scale
             long = max(rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1)
             half = long * (1.0 + 2.0 * self.margin) * (self.box_shift + self.box_scale[1] / 2.0) + 2.0
+            if self.truncate > 0:  # a cut mask's box is centred up to long / 2 away
+                half += long / 2.0
             cy, cx = (rows[0] + rows[-1] + 1) / 2.0, (cols[0] + cols[-1] + 1) / 2.0
             y0, y1, x0, x1 = (int(math.floor(cy - half)), int(math.ceil(cy + half)),
                               int(math.floor(cx - half)), int(math.ceil(cx + half)))
@@ -404,7 +456,8 @@ class InstanceCropDataset(Dataset):
                 self._planes[(si, fr)] = frame_plane(torch.from_numpy(full))
             height = plane_height(depth_t, *self._planes[(si, fr)], origin=(ya, xa))
         crop = instance_crops(color, depth_t, torch.from_numpy(mask)[None], self.crop_size, margin=self.margin,
-                              height=height, depth_scale=self.depth_scale, height_scale=self.height_scale)[0]
+                              height=height, depth_scale=self.depth_scale, height_scale=self.height_scale,
+                              frame=self.frame_channel)[0]
         return crop.flip(-1) if flip else crop
 
     def _instance(self, i: int, rng: np.random.Generator) -> tuple[Tensor, Tensor]:
@@ -413,16 +466,25 @@ class InstanceCropDataset(Dataset):
         w = self._window(i)
         jitter, flip, coarse = None, False, None
         (ya, yb), (xa, xb) = (0, w.mask.shape[0]), (0, w.mask.shape[1])
+        extent = w.extent
+        if self.augment and self.truncate > 0 and rng.random() < self.truncate:
+            border, keep = int(rng.integers(4)), float(rng.uniform(*self.truncate_keep))
+            cut = border_cut(w.mask, border, keep)
+            if int(w.mask[cut[0]:cut[1], cut[2]:cut[3]].sum()) >= self.min_pixels:
+                ya, yb, xa, xb = cut  # the frame ends there: the rest of the window is never read
+                part = w.mask[ya:yb, xa:xb]
+                rows, cols = np.flatnonzero(part.any(1)) + ya, np.flatnonzero(part.any(0)) + xa
+                extent = (int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1]))
         if self.augment:
             dy, dx = rng.uniform(-self.box_shift, self.box_shift, size=2)
             lo, hi = self.box_scale
             jitter = torch.tensor([[dy, dx, math.exp(rng.uniform(math.log(lo), math.log(hi)))]])
             flip = bool(rng.random() < 0.5)
             # only this box (and the mask's bounding box) of the window is needed from here on
-            r0, r1, c0, c1 = w.extent
-            y0, x0, side = boxes_from_extents(torch.tensor([w.extent]), self.margin, jitter)[0].tolist()
-            ya, yb = max(min(y0, r0), 0), min(max(y0 + side, r1 + 1), yb)
-            xa, xb = max(min(x0, c0), 0), min(max(x0 + side, c1 + 1), xb)
+            r0, r1, c0, c1 = extent
+            y0, x0, side = boxes_from_extents(torch.tensor([extent]), self.margin, jitter)[0].tolist()
+            ya, yb = max(min(y0, r0), ya), min(max(y0 + side, r1 + 1), yb)
+            xa, xb = max(min(x0, c0), xa), min(max(x0 + side, c1 + 1), xb)
         color = torch.from_numpy(w.color[ya:yb, xa:xb]).permute(2, 0, 1).float().div_(255.0)
         depth = w.depth[ya:yb, xa:xb].astype(np.float32) * np.float32(w.depth_unit)
         mask = torch.from_numpy(w.mask[ya:yb, xa:xb])
@@ -441,10 +503,11 @@ class InstanceCropDataset(Dataset):
         height = plane_height(depth_t, *w.plane, origin=origin) if self.use_height else None
         crop = instance_crops(color, depth_t, mask[None], self.crop_size, margin=self.margin,
                               height=height, boxes_jitter=jitter, depth_scale=self.depth_scale,
-                              height_scale=self.height_scale)[0]
+                              height_scale=self.height_scale, frame=True)[0]
+        crop, inside = (crop, crop[-1]) if self.frame_channel else (crop[:-1], crop[-1])
         exact = crop[4].clone()
-        if coarse is not None:
-            crop[4] = coarsen_mask(crop[4], *coarse)
+        if coarse is not None:  # a segmenter's mask never reaches beyond the frame: nor does the coarsened one
+            crop[4] = coarsen_mask(crop[4], *coarse) * (inside >= 0.5)
         if flip:
             crop, exact = crop.flip(-1), exact.flip(-1)
         return crop, exact

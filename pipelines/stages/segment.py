@@ -118,7 +118,8 @@ def classifier_config(cfg: PipelineConfig, source: str = "<config>") -> CropClas
     sec = cfg.segment.classifier
     return model_config(CropClassifierConfig, sec.model, "segment.classifier.model",
                         {"num_categories": len(category_names(cfg)), "crop_size": sec.crop_size,
-                         "margin": sec.margin, "background": sec.background, "mask_head": sec.refine_masks},
+                         "margin": sec.margin, "background": sec.background, "mask_head": sec.refine_masks,
+                         "frame_channel": sec.frame_channel},
                         source)
 
 
@@ -158,8 +159,9 @@ def _dataset(ctx: StageContext, split: str, train: bool, frames: FrameCache) -> 
 
 def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClassifierConfig,
                   frames: FrameCache) -> InstanceCropDataset:
-    """Ground-truth instance crops of a split; augmented (box, flip, colour, mask jitter, the data
-    config's depth noise with ``segment.noise_prob``) in training when ``segment.augment``; with
+    """Ground-truth instance crops of a split; augmented (border cuts with
+    ``segment.classifier.truncate``, box, flip, colour, mask jitter, the data config's depth noise
+    with ``segment.noise_prob``) in training when ``segment.augment``; with
     the classifier's background class also distractor and table-blob crops."""
     cfg, sec = ctx.cfg, ctx.cfg.segment
     csec = sec.classifier
@@ -170,7 +172,8 @@ def _crop_dataset(ctx: StageContext, split: str, train: bool, net_cfg: CropClass
                                noise=_noise(cfg), noise_prob=sec.noise_prob,
                                cache_mb=csec.cache_mb, background=net_cfg.background,
                                background_fraction=csec.background_fraction, blob_share=csec.blob_share,
-                               mask_targets=net_cfg.mask_head, frame_cache=frames)
+                               mask_targets=net_cfg.mask_head, frame_cache=frames,
+                               frame_channel=net_cfg.frame_channel, truncate=csec.truncate if train else 0.0)
 
 
 def classifier_terms(net: nn.Module, batch: dict[str, Tensor], *, mask_weight: float = 1.0) -> dict[str, Tensor]:

@@ -61,6 +61,9 @@ class CropClassifierConfig(PresetConfig):
     crop_size: int = Field(64, ge=8, description="S: crops are S x S")
     margin: float = Field(0.15, ge=0.0, le=2.0, description="box side = longer bbox side x (1 + 2 margin)")
     use_height: bool = Field(True, description="add the height above the frame's dominant plane")
+    frame_channel: bool = Field(False, description="add a channel that is 1 where the crop box lies in the frame "
+                                                   "and 0 where it leaves it, so that an object cut by the "
+                                                   "frame's border is told from one that ends there")
     depth_scale: float = Field(0.1, gt=0.0, description="metres per unit of (depth - median depth in the mask)")
     height_scale: float = Field(0.05, gt=0.0, description="metres per unit of the height channel")
     norm: NormKind = "group"
@@ -90,8 +93,8 @@ class CropClassifierConfig(PresetConfig):
 
     @property
     def in_channels(self) -> int:
-        """RGB, relative depth, mask (5) + height (6) with ``use_height``."""
-        return 5 + int(self.use_height)
+        """RGB, relative depth, mask (5), + height with ``use_height``, + in-frame with ``frame_channel``."""
+        return 5 + int(self.use_height) + int(self.frame_channel)
 
 
 class CropClassifier(nn.Module):
@@ -234,7 +237,7 @@ def _masked_median(x: Tensor, keep: Tensor) -> Tensor | None:
 
 def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, margin: float = 0.15,
                    height: Tensor | None = None, boxes_jitter: Tensor | None = None,
-                   depth_scale: float = 0.1, height_scale: float = 0.05) -> Tensor:
+                   depth_scale: float = 0.1, height_scale: float = 0.05, frame: bool = False) -> Tensor:
     """The classifier's input: one S x S crop per mask, from the frame at its own resolution.
 
     Args:
@@ -247,9 +250,11 @@ def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, ma
         height: (H, W) float metres above the table plane (:func:`.plane.frame_height`) or None (no
             height channel).
         depth_scale, height_scale: metres per unit of the depth and height channels.
+        frame: add the in-frame channel, the share of each crop pixel that lies in the frame
+            (1 inside, 0 beyond the border, between on the resampled edge).
 
     Returns:
-        (K, Cin, S, S) float32, channels [R, G, B, depth, mask] (+ height): RGB normalised with
+        (K, Cin, S, S) float32, channels [R, G, B, depth, mask] (+ height) (+ in-frame): RGB normalised with
         the segmentation net's RGB_MEAN / RGB_STD; depth = (d - median valid depth under the
         crop's mask) / depth_scale, 0 at holes (no valid depth under the mask: the median of
         the crop's valid depths; none at all: 0); mask 0/1; height / height_scale, 0 at holes.
@@ -306,9 +311,12 @@ def instance_crops(color: Tensor, depth: Tensor, masks: Tensor, size: int, *, ma
         parts = [rgb, rel[None], m[None]]
         if height is not None:
             parts.append(torch.where(hole, 0.0, smooth[6] / valid_w.clamp_min(1e-6) / height_scale)[None])
+        if frame:
+            parts.append(inside[None])
         out.append(torch.cat(parts, dim=0))
     if not out:
-        return torch.zeros((0, 5 + int(height is not None), S, S), dtype=torch.float32, device=depth.device)
+        return torch.zeros((0, 5 + int(height is not None) + int(frame), S, S), dtype=torch.float32,
+                           device=depth.device)
     return torch.stack(out)
 
 
