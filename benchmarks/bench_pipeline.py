@@ -236,7 +236,10 @@ def ablation_seconds(abl_dir: Path) -> float:
     """Seconds the ablation's own stages took (DONE markers of real, not linked, stage folders),
     so a re-run that only collects results still reports what the study cost."""
     total = 0.0
-    for run in sorted(p for p in abl_dir.iterdir() if p.is_dir()) if abl_dir.is_dir() else []:
+    rows = sorted(p for p in abl_dir.iterdir() if p.is_dir()) if abl_dir.is_dir() else []
+    # another seed's rows live one level down (<name>-ablate/seed<s>/<row>/)
+    rows = [r for p in rows for r in ([p] if (p / "data").exists() else sorted(q for q in p.iterdir() if q.is_dir()))]
+    for run in rows:
         for s in STAGES:
             d = run / s
             if d.is_dir() and not d.is_symlink():

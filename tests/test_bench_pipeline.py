@@ -143,3 +143,21 @@ def test_the_machine_line_names_the_vector_instruction_set():
     assert vector_isa({"avx2", "avx512f", "avx512bw"}) == "AVX-512" and vector_isa({"sse2"}) == ""
     line = machine_line()
     assert " cores" in line and "Machine: " + line in bp.render([{"config": "ci", "stage_s": {}, "timed_out": False}])
+
+
+def test_ablation_seconds_counts_every_seed_s_own_stages(tmp_path):
+    abl = tmp_path / "small-ablate"
+
+    def row(path, **stages):
+        (path / "data").mkdir(parents=True)  # every row has its data stage (linked or not)
+        for s, secs in stages.items():
+            (path / s).mkdir()
+            (path / s / "DONE.json").write_text(json.dumps({"stage": s, "seconds": secs}))
+
+    row(abl / "base", completion=10.0, registration=30.0)
+    row(abl / "no_scaling", registration=5.0)
+    (abl / "no_scaling" / "completion").symlink_to(abl / "base" / "completion")  # shared: counted once
+    row(abl / "seed1" / "base", prior=100.0, registration=20.0)
+    row(abl / "seed1" / "no_scaling", registration=7.0)
+    assert bp.ablation_seconds(abl) == 172.0
+    assert bp.ablation_seconds(tmp_path / "none") == 0.0
