@@ -160,9 +160,10 @@ def test_paper_config_runs_every_stage_on_cpu(tmp_path):
     assert clf["config"] == _expected_config(CropClassifierConfig, models["classifier"], num_categories=n_cats,
                                              crop_size=sec.get("crop_size", 64), margin=sec.get("margin", 0.15),
                                              mask_head=sec.get("refine_masks", False),
-                                             background=sec.get("background", False))
-    # paper.yaml redraws the masks and rejects the proposed distractors as small.yaml does
-    assert clf["config"]["mask_head"] and clf["config"]["background"]
+                                             background=sec.get("background", False),
+                                             frame_channel=sec.get("frame_channel", False))
+    # paper.yaml redraws the masks, rejects the proposed distractors and sees the frame's border as small.yaml does
+    assert clf["config"]["mask_head"] and clf["config"]["background"] and clf["config"]["frame_channel"]
     assert (clf["config"]["crop_size"], clf["config"]["widths"], clf["config"]["depths"]) == (
         96, [32, 64, 128, 256], [2, 2, 2, 2])
     ck["classifier"] = clf

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -26,6 +27,14 @@ def sleepy_registry(workers: int = 1, progress: bool = True):
         t0 = time.time()
         if os.environ.get("DRPOSE_TEST_FAIL") == stage:
             raise ValueError(f"{stage} exploded")  # an input error: one ``error:`` line, exit code 2
+        sync = os.environ.get("DRPOSE_TEST_SYNC")
+        if sync:  # each stage says it started; segment lasts until deformation has (a loaded machine
+            # starts a child in far more than the 3 s the sleeps allow for)
+            Path(sync, f"{stage}.started").touch()
+            if stage == "segment":
+                end = time.time() + 120.0
+                while not Path(sync, "deformation.started").exists() and time.time() < end:
+                    time.sleep(0.05)
         time.sleep(SLEEP.get(stage, 0.3))
         (ctx.stage_dir / "out.json").write_text(json.dumps(
             {"pid": os.getpid(), "threads": torch.get_num_threads(), "start": t0, "end": time.time()}))
@@ -57,7 +66,8 @@ def test_thread_split_and_launch_order():
     assert set(LANE_STAGES) == {"segment", "completion", "deformation"}
 
 
-def test_two_lanes_run_independent_stages_side_by_side(tmp_path):
+def test_two_lanes_run_independent_stages_side_by_side(tmp_path, monkeypatch):
+    monkeypatch.setenv("DRPOSE_TEST_SYNC", str(tmp_path))
     cfg, run_dir = config(), tmp_path / "runs" / "unit"
     lines: list[str] = []
     res = run_parallel(cfg, run_dir, STAGES, parallel=2, echo=lines.append, registry_factory=sleepy_registry,
