@@ -345,7 +345,7 @@ def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path)
     assert stale_ablation_rows(cfg, tmp_path / "runs") == []
     cfg.segment.classifier.truncate = 0.3
     assert stale_ablation_rows(cfg, tmp_path / "runs") == []
-    cfg.registration.train.steps += 1
+    cfg.registration.train.steps *= 4  # (x 0.5 in the study: one step more may round away)
     assert stale_ablation_rows(cfg, tmp_path / "runs") == ["base", "no_scaling"]
 
 
