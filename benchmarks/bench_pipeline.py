@@ -214,21 +214,21 @@ def publish_results(run_dir: Path, dest: Path) -> list[Path]:
     return written
 
 
-def stale_ablation_rows(cfg: Any, runs_root: Path) -> list[str]:
-    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would re-train (a
-    stage the row runs, :func:`pipelines.ablate.study_stages`, not done under it: a row scored
-    with GT masks does not go stale when only the segmenter changed)."""
+def stale_ablation_rows(cfg: Any, runs_root: Path) -> dict[str, str]:
+    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would train: 'missing'
+    (never run: a stage the row runs, :func:`pipelines.ablate.study_stages`, is missing; e.g. a
+    seed the study was stopped before) or 'stale' (a stage done under other inputs). A row
+    scored with GT masks does not go stale when only the segmenter changed."""
     from pipelines import ablate
 
-    def stale(row: Any) -> bool:
-        status = stage_status(row.run_dir, row.cfg)
-        return any(status[s] != "done" for s in ablate.study_stages(row.cfg))
-
-    out = []
+    out: dict[str, str] = {}
     for seed in ablate.study_seeds(cfg):
         tag = "" if seed == cfg.seed else f" (seed {seed})"
-        out += [r.name + tag for r in ablate.study_rows(cfg, runs_root, seed=seed)
-                if not r.run_dir.is_dir() or stale(r)]
+        for r in ablate.study_rows(cfg, runs_root, seed=seed):
+            status = stage_status(r.run_dir, r.cfg) if r.run_dir.is_dir() else {}
+            own = [status.get(s, "missing") for s in ablate.study_stages(r.cfg)]
+            if any(st != "done" for st in own):
+                out[r.name + tag] = "missing" if "missing" in own and "stale" not in own else "stale"
     return out
 
 
@@ -309,10 +309,14 @@ def render(results: list[dict[str, Any]], note: str = "") -> str:
         if r.get("ablation_md") and r["config"] != "ci":  # ci's ablation only shows that the variants run
             body = r["ablation_md"].split("\n", 2)[-1].replace("## ", "#### ")
             cost = _fmt(r.get("ablation_train_s") or r.get("ablation_wall_s"), 0)
-            stale = r.get("ablation_stale")
+            rows = r.get("ablation_stale") or {}
+            stale = [n for n, st in rows.items() if st == "stale"]
+            missing = [n for n, st in rows.items() if st == "missing"]
             when = (f" — **not re-run with the current config** (stale rows: {', '.join(stale)}); the rows were "
                     "trained on an earlier `configs/" + r["config"] + ".yaml` or base run, all on the same recipe"
                     if stale else "")
+            when += (f"{';' if stale else ' —'} **rows the config asks for and the study has not run**: "
+                     f"{', '.join(missing)}" if missing else "")
             lines += ["", f"Ablations of `{r['config']}` (training and evaluation {cost} s){when}:", "",
                       body.strip()]
     lines += ["", "`ci` only shows that every stage runs (a few steps each); `small` trains for real. "

@@ -161,3 +161,13 @@ def test_ablation_seconds_counts_every_seed_s_own_stages(tmp_path):
     row(abl / "seed1" / "no_scaling", registration=7.0)
     assert bp.ablation_seconds(abl) == 172.0
     assert bp.ablation_seconds(tmp_path / "none") == 0.0
+
+
+def test_render_names_the_study_rows_not_run_and_the_stale_ones():
+    r = {"config": "small", "stage_s": {}, "wall_s": None, "timed_out": False, "ablation_md": "# t\n\n## rows\n| a |",
+         "ablation_train_s": 60.0, "ablation_stale": {"base (seed 1)": "missing", "joint": "stale"}}
+    text = bp.render([r])
+    assert "stale rows: joint" in text and "rows the config asks for and the study has not run**: base (seed 1)" in text
+    r["ablation_stale"] = {"base (seed 1)": "missing"}
+    text = bp.render([r])
+    assert "stale rows" not in text and "(training and evaluation 60 s) — **rows the config asks for" in text

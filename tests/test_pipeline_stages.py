@@ -342,11 +342,16 @@ def test_scaled_ablation_retrains_the_base_on_the_short_schedule(tiny, tmp_path)
     from benchmarks.bench_pipeline import stale_ablation_rows
 
     cfg.ablate.variants = ["no_scaling"]
-    assert stale_ablation_rows(cfg, tmp_path / "runs") == []
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == {}
     cfg.segment.classifier.truncate = 0.3
-    assert stale_ablation_rows(cfg, tmp_path / "runs") == []
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == {}
+    other = cfg.seed + 1
+    cfg.ablate.seeds = [cfg.seed, other]  # a seed the study has not run
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == {f"base (seed {other})": "missing",
+                                                           f"no_scaling (seed {other})": "missing"}
+    cfg.ablate.seeds = []
     cfg.registration.train.steps *= 4  # (x 0.5 in the study: one step more may round away)
-    assert stale_ablation_rows(cfg, tmp_path / "runs") == ["base", "no_scaling"]
+    assert stale_ablation_rows(cfg, tmp_path / "runs") == {"base": "stale", "no_scaling": "stale"}
 
 
 def test_study_seeds_rows_and_claims(tmp_path):
