@@ -14,7 +14,6 @@ import torch
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 sys.path.insert(0, str(Path(__file__).parent))
 
-import shardfixture  # noqa: E402
 from drpose.data.crops import InstanceCropDataset, border_cut  # noqa: E402
 from drpose.inference import SegmenterSpec  # noqa: E402
 from drpose.models import MODEL_REGISTRY, build_from_checkpoint, save_checkpoint  # noqa: E402
@@ -23,7 +22,8 @@ from drpose.segmenter import CLASSIFIER_KIND, Segmenter  # noqa: E402
 from pipelines.config import hash_record, load_pipeline_config  # noqa: E402
 from pipelines.stages import segment as segment_stage  # noqa: E402
 from test_pipeline_stages import NOCS_CATS, tiny_config, write_config  # noqa: E402
-from test_segmentation_classifier import CATS, FakeNet, fake_frame, square_frame, H, W  # noqa: E402
+from test_segmentation_classifier import CATS, FakeNet, H, W, fake_frame, square_frame  # noqa: E402
+from test_segmentation_classifier import fixture_root  # noqa: E402,F401  (the 4-frame shard fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -60,13 +60,6 @@ def test_border_cut_keeps_the_share_asked_on_the_far_side():
         border_cut(mask, 0, 0.0)
     with pytest.raises(ValueError, match="side must be"):
         border_cut(mask, 4, 0.5)
-
-
-@pytest.fixture(scope="module")
-def fixture_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("borderfix") / "train"
-    shardfixture.make_dataset(root, num_frames=4, frames_per_shard=2, width=160, height=120, seed=4)
-    return root
 
 
 def test_training_crops_cut_by_a_made_up_border(fixture_root):
