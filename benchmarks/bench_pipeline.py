@@ -215,9 +215,9 @@ def publish_results(run_dir: Path, dest: Path) -> list[Path]:
 
 
 def stale_ablation_rows(cfg: Any, runs_root: Path) -> dict[str, str]:
-    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would train: 'missing'
-    (never run: a stage the row runs, :func:`pipelines.ablate.study_stages`, is missing; e.g. a
-    seed the study was stopped before) or 'stale' (a stage done under other inputs). A row
+    """Rows of ``cfg``'s study under ``runs_root`` that the current ``cfg`` would train: 'stale'
+    (a stage the row runs, :func:`pipelines.ablate.study_stages`, done under other inputs) or
+    'missing' (such a stage not run, or not to its end: e.g. a seed the study was stopped in). A row
     scored with GT masks does not go stale when only the segmenter changed."""
     from pipelines import ablate
 
@@ -228,7 +228,7 @@ def stale_ablation_rows(cfg: Any, runs_root: Path) -> dict[str, str]:
             status = stage_status(r.run_dir, r.cfg) if r.run_dir.is_dir() else {}
             own = [status.get(s, "missing") for s in ablate.study_stages(r.cfg)]
             if any(st != "done" for st in own):
-                out[r.name + tag] = "missing" if "missing" in own and "stale" not in own else "stale"
+                out[r.name + tag] = "stale" if "stale" in own else "missing"  # missing or partly run
     return out
 
 
