@@ -62,16 +62,16 @@ def classify(run: Path, split: str) -> dict[str, Any]:
     # the samples come in shard and frame order: one file open per shard, one frame's mask held,
     # read by the shards' own (checksummed) reader
     border, area, reader = [], [], FrameCache(0)
-    f, at, mask = None, None, None
+    f = shard = frame = mask = None
     try:
         for i in range(len(ds)):
             d = ds.describe(i)
-            if f is None or d["shard"] != at[0]:
+            if d["shard"] != shard:
                 if f is not None:
                     f.close()
-                f, at = h5py.File(d["shard"], "r"), (d["shard"], None)
-            if d["frame"] != at[1]:
-                mask, at = reader.read(f, Path(d["shard"]), "mask", d["frame"]), (d["shard"], d["frame"])
+                f, shard, frame = h5py.File(d["shard"], "r"), d["shard"], None
+            if d["frame"] != frame:
+                mask, frame = reader.read(f, Path(shard), "mask", d["frame"]), d["frame"]
             m = mask == d["instance"]
             border.append(touches_border(m))
             area.append(int(m.sum()))
@@ -135,7 +135,7 @@ def draw_wrong(res: dict[str, Any], category: str, path: Path, n: int = 24) -> i
         s = res["ds"][int(i)]["crop"].numpy()
         rgb = np.clip((s[:3] * std + mean) * 255, 0, 255).astype(np.uint8).transpose(1, 2, 0)
         rgb[s[4] < 0.5] //= 3
-        h = s[5] if s.shape[0] > 5 else np.zeros_like(s[4])
+        h = s[5] if res["net"].config.use_height else np.zeros_like(s[4])  # (channel 5 may be the in-frame one)
         hv = np.clip(h / max(float(h.max()), 1e-6) * 255, 0, 255).astype(np.uint8)
         tiles.append(np.concatenate([rgb, np.repeat(hv[..., None], 3, 2)], 1))
     if not tiles:
